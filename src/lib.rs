@@ -1,0 +1,25 @@
+//! skupatch: the SKU-Patch network (patch-guided instance segmentation of unseen SKUs) served over gRPC.
+//!
+//! Layout follows `DESIGN.md`: `api` (tonic services), `store` (SQLite), `batcher` (dynamic batching),
+//! `model` (the network), `postprocess` + `rle` (instances out), `train`/`eval`/`synth` (reproducible
+//! checkpoint).
+
+pub mod api;
+pub mod batcher;
+pub mod config;
+pub mod eval;
+pub mod imageio;
+pub mod model;
+pub mod pipeline;
+pub mod postprocess;
+pub mod rle;
+pub mod store;
+pub mod synth;
+pub mod train;
+
+/// Generated gRPC contract, package `skupatch.v1`.
+pub mod proto {
+    tonic::include_proto!("skupatch.v1");
+    /// Encoded descriptor set for server reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("skupatch_descriptor");
+}

@@ -1,0 +1,23 @@
+//! The SKU-Patch network (paper section III) in candle.
+//!
+//! `backbone` (trait) with `efficientnet` (the pretrained CPU trunk, `depthwise` kernel) and `swin`
+//! (the paper's Swin-T); `encoder` (patch-image correlation, eqs. 1-3), `decoder` (pyramid fusion, eq. 4,
+//! `deformable` attention eq. 5 on `sampling`), `heads`, `n_to_1` (eq. 6), `dct` (UQR mask codec),
+//! `net` (the whole model), `checkpoint` (load/save, model id), `config` (presets).
+
+pub mod attention;
+pub mod backbone;
+pub mod checkpoint;
+pub mod config;
+pub mod dct;
+pub mod decoder;
+pub mod deformable;
+pub mod depthwise;
+pub mod efficientnet;
+pub mod encoder;
+pub mod heads;
+pub mod n_to_1;
+pub mod net;
+pub mod preprocess;
+pub mod sampling;
+pub mod swin;
