@@ -7,6 +7,7 @@
 pub mod api;
 pub mod batcher;
 pub mod config;
+pub mod dataset;
 pub mod eval;
 pub mod imageio;
 pub mod model;
