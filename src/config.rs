@@ -1,1 +1,98 @@
-//! TODO
+//! Server settings: command-line flags, each also read from `SKUPATCH_<NAME>`, with embedded defaults
+//! (a SQLite file in the working directory, the shipped checkpoint in `models/`).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::{Args, ValueEnum};
+
+use crate::batcher::BatcherConfig;
+
+/// The checkpoint the service loads when `--model` is not given.
+pub const DEFAULT_MODEL_DIR: &str = "models/cpu";
+pub const DEFAULT_DATABASE: &str = "sqlite://skupatch.db?mode=rwc";
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ServeConfig {
+    /// gRPC listen address.
+    #[arg(long, env = "SKUPATCH_LISTEN", default_value = "127.0.0.1:50051")]
+    pub listen: SocketAddr,
+    /// sqlx SQLite URL (or a plain file path).
+    #[arg(long, env = "SKUPATCH_DATABASE", default_value = DEFAULT_DATABASE)]
+    pub database: String,
+    /// Checkpoint directory (config.json + model.safetensors).
+    #[arg(long, env = "SKUPATCH_MODEL", default_value = DEFAULT_MODEL_DIR)]
+    pub model: PathBuf,
+    /// Prometheus metrics HTTP listen address; metrics are off when not set.
+    #[arg(long, env = "SKUPATCH_METRICS_LISTEN")]
+    pub metrics_listen: Option<SocketAddr>,
+    /// Most (scene, SKU) items in one forward pass; 1 turns batching off.
+    #[arg(long, env = "SKUPATCH_MAX_BATCH_SIZE", default_value_t = 8)]
+    pub max_batch_size: usize,
+    /// Longest wait for a batch to fill once its first item is queued.
+    #[arg(long, env = "SKUPATCH_MAX_WAIT_MS", default_value_t = 4)]
+    pub max_wait_ms: u64,
+    /// Most items waiting for the model; more are refused with RESOURCE_EXHAUSTED.
+    #[arg(long, env = "SKUPATCH_MAX_QUEUE", default_value_t = 128)]
+    pub max_queue: usize,
+    /// File holding the bearer token clients must send (`authorization: Bearer <token>`); auth is off when not set.
+    #[arg(long, env = "SKUPATCH_AUTH_TOKEN_FILE")]
+    pub auth_token_file: Option<PathBuf>,
+    /// PEM certificate chain; TLS is on when both --tls-cert and --tls-key are given.
+    #[arg(long, env = "SKUPATCH_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    #[arg(long, env = "SKUPATCH_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    #[arg(long, env = "SKUPATCH_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+    /// Largest gRPC message accepted, in MiB (scene images are bigger than tonic's 4 MiB default).
+    #[arg(long, env = "SKUPATCH_MAX_MESSAGE_MB", default_value_t = 32)]
+    pub max_message_mb: usize,
+    /// Largest decoded image, in megapixels (a decompression bomb is refused before it is decoded).
+    #[arg(long, env = "SKUPATCH_MAX_IMAGE_MEGAPIXELS", default_value_t = 40.0)]
+    pub max_image_megapixels: f64,
+    /// Score threshold when a request leaves it 0.
+    #[arg(long, env = "SKUPATCH_DEFAULT_SCORE_THRESHOLD", default_value_t = 0.3)]
+    pub default_score_threshold: f32,
+    /// Instances per request when a request leaves max_instances 0.
+    #[arg(long, env = "SKUPATCH_DEFAULT_MAX_INSTANCES", default_value_t = 100)]
+    pub default_max_instances: u32,
+    /// Threads for the model worker's compute (0: all cores).
+    #[arg(long, env = "SKUPATCH_THREADS", default_value_t = 0)]
+    pub threads: usize,
+}
+
+impl ServeConfig {
+    pub fn batcher(&self) -> BatcherConfig {
+        BatcherConfig {
+            max_batch_size: self.max_batch_size.max(1),
+            max_wait: Duration::from_millis(self.max_wait_ms),
+            max_queue: self.max_queue.max(1),
+        }
+    }
+
+    pub fn max_message_bytes(&self) -> usize {
+        self.max_message_mb.max(1) * 1024 * 1024
+    }
+
+    pub fn max_image_pixels(&self) -> u64 {
+        (self.max_image_megapixels.max(0.001) * 1e6) as u64
+    }
+
+    /// Defaults as `serve` would see them with no flags (and no SKUPATCH_* env), for tests and tools.
+    pub fn defaults() -> Self {
+        #[derive(clap::Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            inner: ServeConfig,
+        }
+        <Wrapper as clap::Parser>::parse_from(["skupatch"]).inner
+    }
+}
