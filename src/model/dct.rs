@@ -229,3 +229,301 @@ fn span(w: &[Vec<(usize, f64)>]) -> (usize, usize) {
     let hi = w.iter().flatten().map(|&(p, _)| p + 1).max().unwrap_or(0);
     (lo, hi)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::rngs::SmallRng;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn basis_is_orthonormal() {
+        let r = 32;
+        let a = dct_matrix(r);
+        for i in 0..r {
+            for j in 0..r {
+                let d: f32 = (0..r).map(|n| a[i * r + n] * a[j * r + n]).sum();
+                let want = if i == j { 1.0 } else { 0.0 };
+                assert!((d - want).abs() < 1e-5, "A Aᵀ[{i}][{j}] = {d}");
+            }
+        }
+    }
+
+    #[test]
+    fn zigzag_is_jpeg_order() {
+        let z = zigzag_order(8, 10);
+        assert_eq!(
+            z,
+            vec![
+                (0, 0),
+                (0, 1),
+                (1, 0),
+                (2, 0),
+                (1, 1),
+                (0, 2),
+                (0, 3),
+                (1, 2),
+                (2, 1),
+                (3, 0)
+            ]
+        );
+        // The full scan is a permutation of the grid ending at the far corner.
+        let full = zigzag_order(5, 25);
+        let mut seen = full.clone();
+        seen.sort();
+        seen.dedup();
+        assert_eq!(seen.len(), 25);
+        assert_eq!(full[24], (4, 4));
+    }
+
+    #[test]
+    fn exact_round_trip_with_all_coefficients() {
+        let mut rng = SmallRng::seed_from_u64(5);
+        for r in [8usize, 64] {
+            let codec = MaskCodec::new(MaskCodecConfig {
+                resolution: r,
+                coefficients: r * r,
+            });
+            let s: Vec<f32> = (0..r * r).map(|_| rng.random::<f32>()).collect();
+            let f = codec.encode(&s);
+            assert_eq!(f.len(), r * r);
+            // DC coefficient of an orthonormal DCT is sum / R.
+            let dc = s.iter().sum::<f32>() / r as f32;
+            assert!((f[0] - dc).abs() < 1e-3 * dc.abs().max(1.0));
+            let back = codec.decode(&f);
+            let err = s
+                .iter()
+                .zip(&back)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(err < 1e-4, "R={r}: max error {err}");
+        }
+    }
+
+    #[test]
+    fn encode_matches_direct_formula() {
+        // F[i][j] = sum_{n,m} A[i][n] S[n][m] A[j][m], checked naively at the kept positions.
+        let r = 16;
+        let codec = MaskCodec::new(MaskCodecConfig {
+            resolution: r,
+            coefficients: 40,
+        });
+        let a = dct_matrix(r);
+        let mut rng = SmallRng::seed_from_u64(9);
+        let s: Vec<f32> = (0..r * r)
+            .map(|_| (rng.random::<f32>() > 0.5) as u8 as f32)
+            .collect();
+        let f = codec.encode(&s);
+        for (k, &(i, j)) in zigzag_order(r, 40).iter().enumerate() {
+            let mut want = 0f32;
+            for n in 0..r {
+                for m in 0..r {
+                    want += a[i * r + n] * s[n * r + m] * a[j * r + m];
+                }
+            }
+            assert!((f[k] - want).abs() < 1e-4, "coefficient {k}");
+        }
+    }
+
+    #[test]
+    fn crop_area_averages() {
+        // 4x4 image, left half object; box = whole image at R = 2 -> [1, 0; 1, 0].
+        let mut m = vec![0u8; 16];
+        for y in 0..4 {
+            m[y * 4] = 1;
+            m[y * 4 + 1] = 1;
+        }
+        assert_eq!(
+            crop_to_box(&m, 4, 4, [0.0, 0.0, 4.0, 4.0], 2),
+            vec![1.0, 0.0, 1.0, 0.0]
+        );
+        // A box straddling the boundary column halves: x in [1, 3) -> cells [1,2) and [2,3).
+        assert_eq!(
+            crop_to_box(&m, 4, 4, [1.0, 0.0, 3.0, 4.0], 2),
+            vec![1.0, 0.0, 1.0, 0.0]
+        );
+        // Half-pixel cells: x in [1.5, 2.5) at R = 1 covers half object, half background.
+        let v = crop_to_box(&m, 4, 4, [1.5, 0.0, 2.5, 4.0], 1);
+        assert!((v[0] - 0.5).abs() < 1e-6);
+        // Outside the image counts as background; degenerate boxes give zeros.
+        let v = crop_to_box(&[1u8; 16], 4, 4, [-4.0, 0.0, 4.0, 4.0], 2);
+        assert_eq!(v, vec![0.0, 1.0, 0.0, 1.0]);
+        assert_eq!(crop_to_box(&m, 4, 4, [2.0, 0.0, 2.0, 4.0], 2), vec![0.0; 4]);
+        assert_eq!(
+            crop_to_box(&m, 4, 4, [f32::NAN, 0.0, 2.0, 4.0], 2),
+            vec![0.0; 4]
+        );
+        // Upsampling a small box: every value stays in [0, 1].
+        let v = crop_to_box(&m, 4, 4, [0.3, 0.2, 3.1, 2.9], 64);
+        assert!(v.iter().all(|x| (0.0..=1.0).contains(x)));
+    }
+
+    /// Shape families seen in bins: each is a point-membership test in a local frame.
+    #[derive(Clone, Copy, Debug)]
+    enum Kind {
+        RotatedRect,
+        Ellipse,
+        Occluded,
+        LShape,
+        Bottle,
+    }
+
+    const KINDS: [Kind; 5] = [
+        Kind::RotatedRect,
+        Kind::Ellipse,
+        Kind::Occluded,
+        Kind::LShape,
+        Kind::Bottle,
+    ];
+
+    /// Rasterises one random shape of `kind` (pixel centres) on a w x h image.
+    fn shape(rng: &mut SmallRng, kind: Kind, w: usize, h: usize) -> Vec<u8> {
+        let theta = rng.random_range(0.0..std::f32::consts::PI);
+        let (s, c) = theta.sin_cos();
+        let (cx, cy) = (w as f32 / 2.0, h as f32 / 2.0);
+        let a = rng.random_range(30.0..150.0f32);
+        let b = rng.random_range(15.0..110.0f32);
+        // Occluder: a rectangle or disc centred near the shape's rim.
+        let occ = (
+            rng.random_range(-a..a),
+            rng.random_range(-b..b),
+            rng.random_range(0.3..0.8f32) * a,
+            rng.random_range(0.3..0.8f32) * b,
+            rng.random::<bool>(),
+        );
+        let (arm_a, arm_b) = (rng.random_range(0.3..0.6f32), rng.random_range(0.3..0.6f32));
+        let body_w = rng.random_range(10.0..30.0f32);
+        let body_l = rng.random_range(70.0..150.0f32);
+        let inside = |x: f32, y: f32| -> bool {
+            let (u, v) = (x * c + y * s, -x * s + y * c);
+            match kind {
+                Kind::RotatedRect => u.abs() <= a && v.abs() <= b,
+                Kind::Ellipse => (u / a).powi(2) + (v / b).powi(2) <= 1.0,
+                Kind::Occluded => {
+                    let base = (u / a).powi(2) + (v / b).powi(2) <= 1.0;
+                    let (ox, oy, ow, oh, disc) = occ;
+                    let hit = if disc {
+                        ((u - ox) / ow).powi(2) + ((v - oy) / oh).powi(2) <= 1.0
+                    } else {
+                        (u - ox).abs() <= ow && (v - oy).abs() <= oh
+                    };
+                    base && !hit
+                }
+                Kind::LShape => {
+                    let in_box = u.abs() <= a && v.abs() <= b;
+                    // Remove the top-right quadrant block: an L.
+                    let notch = u > a * (1.0 - 2.0 * arm_a) && v < -b * (1.0 - 2.0 * arm_b);
+                    in_box && !notch
+                }
+                Kind::Bottle => {
+                    // Body along u, a narrower neck, a round shoulder.
+                    let body = u.abs() <= body_l * 0.5 && v.abs() <= body_w;
+                    let shoulder =
+                        ((u - body_l * 0.5) / (0.3 * body_w)).powi(2) + (v / body_w).powi(2) <= 1.0;
+                    let neck = u >= body_l * 0.5
+                        && u <= body_l * 0.5 + 0.5 * body_l
+                        && v.abs() <= 0.4 * body_w;
+                    body || shoulder || neck
+                }
+            }
+        };
+        let mut m = vec![0u8; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                m[y * w + x] = inside(x as f32 + 0.5 - cx, y as f32 + 0.5 - cy) as u8;
+            }
+        }
+        m
+    }
+
+    fn tight_box(m: &[u8], w: usize) -> [f32; 4] {
+        let mut b = [f32::MAX, f32::MAX, 0.0f32, 0.0f32];
+        for (k, _) in m.iter().enumerate().filter(|(_, v)| **v != 0) {
+            let (x, y) = ((k % w) as f32, (k / w) as f32);
+            b = [
+                b[0].min(x),
+                b[1].min(y),
+                b[2].max(x + 1.0),
+                b[3].max(y + 1.0),
+            ];
+        }
+        b
+    }
+
+    fn binary_iou(a: &[f32], b: &[f32]) -> f64 {
+        let (mut i, mut u) = (0usize, 0usize);
+        for (x, y) in a.iter().zip(b) {
+            let (p, q) = (*x >= 0.5, *y >= 0.5);
+            i += (p && q) as usize;
+            u += (p || q) as usize;
+        }
+        if u == 0 {
+            1.0
+        } else {
+            i as f64 / u as f64
+        }
+    }
+
+    /// crop -> encode -> decode -> threshold 0.5, IoU against the thresholded crop at R x R.
+    /// Prints the table used to choose `MaskCodecConfig::default()` and asserts the default's ceiling.
+    #[test]
+    fn codec_iou_table() {
+        let (w, h) = (400usize, 400usize);
+        let per_kind = 24;
+        let mut rng = SmallRng::seed_from_u64(2024);
+        let shapes: Vec<(usize, Vec<u8>)> = KINDS
+            .iter()
+            .enumerate()
+            .flat_map(|(k, &kind)| (0..per_kind).map(move |_| (k, kind)))
+            .map(|(k, kind)| (k, shape(&mut rng, kind, w, h)))
+            .filter(|(_, m)| m.iter().filter(|v| **v != 0).count() > 50)
+            .collect();
+        let default = MaskCodecConfig::default();
+        let mut default_checked = false;
+        println!(
+            "R    M    mean    min   worst-kind-mean  (per kind: rect ellipse occluded L bottle)"
+        );
+        for r in [64usize, 128] {
+            let crops: Vec<(usize, Vec<f32>)> = shapes
+                .iter()
+                .map(|(k, m)| (*k, crop_to_box(m, h, w, tight_box(m, w), r)))
+                .collect();
+            for m in [64usize, 128, 200, 256, 300] {
+                let cfg = MaskCodecConfig {
+                    resolution: r,
+                    coefficients: m,
+                };
+                let codec = MaskCodec::new(cfg);
+                let mut sums = [0f64; 5];
+                let mut counts = [0usize; 5];
+                let mut min = f64::MAX;
+                for (k, crop) in &crops {
+                    let iou = binary_iou(crop, &codec.decode(&codec.encode(crop)));
+                    sums[*k] += iou;
+                    counts[*k] += 1;
+                    min = min.min(iou);
+                }
+                let means: Vec<f64> = (0..5).map(|k| sums[k] / counts[k].max(1) as f64).collect();
+                let mean = sums.iter().sum::<f64>() / counts.iter().sum::<usize>() as f64;
+                let worst = means.iter().cloned().fold(f64::MAX, f64::min);
+                println!(
+                    "{r:<4} {m:<4} {mean:.4}  {min:.4}  {worst:.4}           {}",
+                    means
+                        .iter()
+                        .map(|v| format!("{v:.3}"))
+                        .collect::<Vec<_>>()
+                        .join(" ")
+                );
+                if cfg == default {
+                    default_checked = true;
+                    // Every family's mean clears 0.95; the single worst shape (an ellipse cut down to a
+                    // 2-3 cell sliver by an occluder) sits near 0.86.
+                    assert!(worst >= 0.95, "default codec: worst kind mean IoU {worst}");
+                    assert!(mean >= 0.97, "default codec: mean IoU {mean}");
+                    assert!(min >= 0.85, "default codec: worst shape IoU {min}");
+                }
+            }
+        }
+        assert!(default_checked, "default config must be in the table");
+    }
+}
