@@ -1,0 +1,393 @@
+//! The set-prediction loss (paper sec. III-E with Deformable-DETR habits): per decoder layer, match
+//! queries to GT with the Hungarian matcher, then sigmoid focal loss on the class logit (normalised by
+//! the number of GT), L1 + GIoU on matched boxes, smooth-L1 on matched mask DCT vectors. The final layer
+//! and every auxiliary layer get the same loss, each with its own matching.
+
+use anyhow::{ensure, Result};
+use candle_core::{DType, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::boxes::{cxcywh_to_xyxy, cxcywh_to_xyxy_t, giou_xyxy_t};
+use super::matcher::MatchCost;
+
+/// Loss weights and shapes.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct LossConfig {
+    pub class: f64,
+    pub bbox_l1: f64,
+    pub giou: f64,
+    pub mask: f64,
+    pub focal_alpha: f64,
+    pub focal_gamma: f64,
+    /// Smooth-L1 transition point for mask coefficients (orthonormal DCT of a 0/1 grid: the DC term is
+    /// up to R, the rest mostly well below 1).
+    pub mask_beta: f64,
+    /// Losses on every decoder layer, not only the last.
+    pub aux: bool,
+    pub matcher: MatchCost,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            class: 2.0,
+            bbox_l1: 5.0,
+            giou: 2.0,
+            mask: 5.0,
+            focal_alpha: 0.25,
+            focal_gamma: 2.0,
+            mask_beta: 1.0,
+            aux: true,
+            matcher: MatchCost::default(),
+        }
+    }
+}
+
+/// Ground truth of one (scene, SKU) sample.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Target {
+    /// `cxcywh` normalised to the canvas.
+    pub boxes: Vec<[f32; 4]>,
+    /// One mask coefficient vector (length M) per box.
+    pub masks: Vec<Vec<f32>>,
+    /// Crowd regions (`cxcywh`, normalised): unmatched queries mostly inside one are not pushed
+    /// towards "no object".
+    pub ignore: Vec<[f32; 4]>,
+}
+
+/// One decoder layer's outputs: `logits [B, K]`, `boxes [B, K, 4]`, `masks [B, K, M]`.
+#[derive(Debug, Clone, Copy)]
+pub struct LayerPreds<'a> {
+    pub logits: &'a Tensor,
+    pub boxes: &'a Tensor,
+    pub masks: &'a Tensor,
+}
+
+/// Unweighted loss terms of one layer (scalar tensors, with gradients).
+#[derive(Debug, Clone)]
+pub struct LayerLoss {
+    pub class: Tensor,
+    pub bbox_l1: Tensor,
+    pub giou: Tensor,
+    pub mask: Tensor,
+}
+
+/// What a training step reports: the weighted total to back-propagate and the final layer's parts.
+#[derive(Debug, Clone)]
+pub struct LossParts {
+    pub total: Tensor,
+    pub class: f32,
+    pub bbox_l1: f32,
+    pub giou: f32,
+    pub mask: f32,
+    pub num_gt: usize,
+}
+
+/// Sigmoid focal loss summed over all elements (Lin et al.): `alpha_t (1 - p_t)^gamma BCE(x, t)`.
+pub fn sigmoid_focal_loss(
+    logits: &Tensor,
+    targets: &Tensor,
+    alpha: f64,
+    gamma: f64,
+) -> Result<Tensor> {
+    Ok(sigmoid_focal_elems(logits, targets, alpha, gamma)?.sum_all()?)
+}
+
+/// Elementwise sigmoid focal loss.
+pub fn sigmoid_focal_elems(
+    logits: &Tensor,
+    targets: &Tensor,
+    alpha: f64,
+    gamma: f64,
+) -> Result<Tensor> {
+    // Stable BCE with logits: max(x, 0) - x t + ln(1 + e^{-|x|}).
+    let ce =
+        ((logits.relu()? - (logits * targets)?)? + (logits.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+    let p = candle_nn::ops::sigmoid(logits)?;
+    // t is 0/1, so 1 - p_t = |p - t|.
+    let one_minus_pt = (&p - targets)?.abs()?;
+    let modulator = if gamma == 2.0 {
+        one_minus_pt.sqr()?
+    } else {
+        // Clamped so the power's gradient stays finite at 0.
+        one_minus_pt.clamp(1e-12f32, 1f32)?.powf(gamma)?
+    };
+    let alpha_t = targets.affine(2.0 * alpha - 1.0, 1.0 - alpha)?;
+    Ok((alpha_t * modulator)?.mul(&ce)?)
+}
+
+/// Smooth-L1 summed over all elements: `0.5 d^2 / beta` below `beta`, `d - 0.5 beta` above.
+pub fn smooth_l1(pred: &Tensor, target: &Tensor, beta: f64) -> Result<Tensor> {
+    let d = (pred - target)?.abs()?;
+    let small = d.minimum(beta)?;
+    let quad = (small.sqr()? * (0.5 / beta))?;
+    Ok((quad + (d - small)?)?.sum_all()?)
+}
+
+/// Loss of one layer for given matches (`(query, gt)` per image); `num_gt` normalises.
+pub fn layer_loss(
+    layer: LayerPreds,
+    targets: &[Target],
+    matches: &[Vec<(usize, usize)>],
+    num_gt: f64,
+    cfg: &LossConfig,
+) -> Result<LayerLoss> {
+    let (b, k) = layer.logits.dims2()?;
+    let m = layer.masks.dim(2)?;
+    let dev = layer.logits.device();
+    ensure!(
+        targets.len() == b && matches.len() == b,
+        "{b} predictions, {} targets",
+        targets.len()
+    );
+    let mut cls_t = vec![0f32; b * k];
+    let mut idx = Vec::new();
+    let mut tgt_boxes = Vec::new();
+    let mut tgt_masks = Vec::new();
+    for (i, (t, ms)) in targets.iter().zip(matches).enumerate() {
+        for &(q, g) in ms {
+            cls_t[i * k + q] = 1.0;
+            idx.push((i * k + q) as u32);
+            tgt_boxes.extend_from_slice(&t.boxes[g]);
+            ensure!(
+                t.masks[g].len() == m,
+                "target mask has {} coefficients, head gives {m}",
+                t.masks[g].len()
+            );
+            tgt_masks.extend_from_slice(&t.masks[g]);
+        }
+    }
+    let logits = layer.logits.to_dtype(DType::F32)?;
+    let cls_w = ignore_weights(layer.boxes, targets, &cls_t, k)?;
+    let cls_t = Tensor::from_vec(cls_t, (b, k), dev)?;
+    let focal = sigmoid_focal_elems(&logits, &cls_t, cfg.focal_alpha, cfg.focal_gamma)?;
+    let focal = match cls_w {
+        Some(w) => (focal * Tensor::from_vec(w, (b, k), dev)?)?,
+        None => focal,
+    };
+    let class = (focal.sum_all()? / num_gt)?;
+    let n = idx.len();
+    if n == 0 {
+        let zero = Tensor::zeros((), DType::F32, dev)?;
+        return Ok(LayerLoss {
+            class,
+            bbox_l1: zero.clone(),
+            giou: zero.clone(),
+            mask: zero,
+        });
+    }
+    let idx = Tensor::from_vec(idx, n, dev)?;
+    let pb = layer
+        .boxes
+        .to_dtype(DType::F32)?
+        .reshape((b * k, 4))?
+        .index_select(&idx, 0)?;
+    let tb = Tensor::from_vec(tgt_boxes, (n, 4), dev)?;
+    let bbox_l1 = ((&pb - &tb)?.abs()?.sum_all()? / num_gt)?;
+    let giou = giou_xyxy_t(&cxcywh_to_xyxy_t(&pb)?, &cxcywh_to_xyxy_t(&tb)?)?;
+    let giou = (giou.affine(-1.0, 1.0)?.sum_all()? / num_gt)?;
+    let pm = layer
+        .masks
+        .to_dtype(DType::F32)?
+        .reshape((b * k, m))?
+        .index_select(&idx, 0)?;
+    let tm = Tensor::from_vec(tgt_masks, (n, m), dev)?;
+    // Mean over the M coefficients so the term's scale does not grow with M.
+    let mask = (smooth_l1(&pm, &tm, cfg.mask_beta)? / (num_gt * m as f64))?;
+    Ok(LayerLoss {
+        class,
+        bbox_l1,
+        giou,
+        mask,
+    })
+}
+
+/// Class-loss weights that drop unmatched queries whose (detached) box lies at least half inside a
+/// crowd region; `None` when no target has crowd regions.
+fn ignore_weights(
+    boxes: &Tensor,
+    targets: &[Target],
+    cls_t: &[f32],
+    k: usize,
+) -> Result<Option<Vec<f32>>> {
+    if targets.iter().all(|t| t.ignore.is_empty()) {
+        return Ok(None);
+    }
+    let boxes: Vec<Vec<Vec<f32>>> = boxes.detach().to_dtype(DType::F32)?.to_vec3()?;
+    let mut w = vec![1f32; cls_t.len()];
+    for (i, t) in targets.iter().enumerate() {
+        for (q, b) in boxes[i].iter().enumerate() {
+            if cls_t[i * k + q] > 0.0 {
+                continue;
+            }
+            let p = cxcywh_to_xyxy([b[0], b[1], b[2], b[3]].map(f64::from));
+            let area = ((p[2] - p[0]) * (p[3] - p[1])).max(1e-12);
+            let inside = t.ignore.iter().any(|g| {
+                let g = cxcywh_to_xyxy(g.map(f64::from));
+                let iw = (p[2].min(g[2]) - p[0].max(g[0])).max(0.0);
+                let ih = (p[3].min(g[3]) - p[1].max(g[1])).max(0.0);
+                iw * ih / area > 0.5
+            });
+            if inside {
+                w[i * k + q] = 0.0;
+            }
+        }
+    }
+    Ok(Some(w))
+}
+
+/// Full criterion: `layers` lists the final layer first, then the auxiliary ones (ignored when
+/// `!cfg.aux`). Each layer is matched on its own detached predictions.
+pub fn criterion(layers: &[LayerPreds], targets: &[Target], cfg: &LossConfig) -> Result<LossParts> {
+    ensure!(!layers.is_empty(), "no decoder layer outputs");
+    let num_gt_count: usize = targets.iter().map(|t| t.boxes.len()).sum();
+    let num_gt = num_gt_count.max(1) as f64;
+    let gt: Vec<Vec<[f32; 4]>> = targets.iter().map(|t| t.boxes.clone()).collect();
+    let used = if cfg.aux { layers.len() } else { 1 };
+    let mut total: Option<Tensor> = None;
+    let mut last = None;
+    for (li, layer) in layers.iter().take(used).enumerate() {
+        let matches = cfg.matcher.match_batch(layer.logits, layer.boxes, &gt)?;
+        let l = layer_loss(*layer, targets, &matches, num_gt, cfg)?;
+        let weighted = ((((&l.class * cfg.class)? + (&l.bbox_l1 * cfg.bbox_l1)?)?
+            + (&l.giou * cfg.giou)?)?
+            + (&l.mask * cfg.mask)?)?;
+        total = Some(match total {
+            None => weighted,
+            Some(t) => (t + weighted)?,
+        });
+        if li == 0 {
+            last = Some(l);
+        }
+    }
+    let (total, l) = (
+        total.expect("at least one layer"),
+        last.expect("at least one layer"),
+    );
+    Ok(LossParts {
+        total,
+        class: l.class.to_scalar()?,
+        bbox_l1: l.bbox_l1.to_scalar()?,
+        giou: l.giou.to_scalar()?,
+        mask: l.mask.to_scalar()?,
+        num_gt: num_gt_count,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn t1(v: &[f32]) -> Tensor {
+        Tensor::from_slice(v, v.len(), &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn focal_matches_hand_value() -> Result<()> {
+        // x = 0, t = 1: p = 0.5, BCE = ln 2, alpha_t = 0.25, (1 - p)^2 = 0.25.
+        let l: f32 = sigmoid_focal_loss(&t1(&[0.0]), &t1(&[1.0]), 0.25, 2.0)?.to_scalar()?;
+        assert!((l as f64 - 0.25 * 0.25 * 2f64.ln()).abs() < 1e-6, "{l}");
+        // x = 2, t = 0: p = sigmoid(2), BCE = ln(1 + e^2), alpha_t = 0.75, p^2.
+        let p = 1.0 / (1.0 + (-2f64).exp());
+        let want = 0.75 * p * p * (1.0 + 2f64.exp()).ln();
+        let l: f32 = sigmoid_focal_loss(&t1(&[2.0]), &t1(&[0.0]), 0.25, 2.0)?.to_scalar()?;
+        assert!((l as f64 - want).abs() < 1e-5, "{l} vs {want}");
+        // The general power path agrees with the squared fast path.
+        let a: f32 =
+            sigmoid_focal_loss(&t1(&[0.3, -1.0]), &t1(&[1.0, 0.0]), 0.25, 2.0)?.to_scalar()?;
+        let b: f32 = sigmoid_focal_loss(&t1(&[0.3, -1.0]), &t1(&[1.0, 0.0]), 0.25, 2.0000001)?
+            .to_scalar()?;
+        assert!((a - b).abs() < 1e-5);
+        // Stable for large logits.
+        let l: f32 =
+            sigmoid_focal_loss(&t1(&[80.0, -80.0]), &t1(&[1.0, 0.0]), 0.25, 2.0)?.to_scalar()?;
+        assert!(l.is_finite() && l < 1e-6);
+        Ok(())
+    }
+
+    #[test]
+    fn smooth_l1_both_regimes() -> Result<()> {
+        let l: f32 = smooth_l1(&t1(&[0.05, 2.0]), &t1(&[0.0, 0.0]), 0.1)?.to_scalar()?;
+        let want = 0.5 * 0.05 * 0.05 / 0.1 + (2.0 - 0.05);
+        assert!((l as f64 - want).abs() < 1e-6);
+        Ok(())
+    }
+
+    #[test]
+    fn identical_boxes_give_zero_box_losses() -> Result<()> {
+        let dev = Device::Cpu;
+        let boxes = Tensor::from_slice(
+            &[0.5f32, 0.5, 0.2, 0.3, 0.1, 0.1, 0.1, 0.1],
+            (1, 2, 4),
+            &dev,
+        )?;
+        let logits = Tensor::from_slice(&[5.0f32, -5.0], (1, 2), &dev)?;
+        let masks = Tensor::from_slice(&[1.0f32, 0.5, 0.0, 0.0], (1, 2, 2), &dev)?;
+        let targets = vec![Target {
+            boxes: vec![[0.5, 0.5, 0.2, 0.3]],
+            masks: vec![vec![1.0, 0.5]],
+            ignore: vec![],
+        }];
+        let cfg = LossConfig::default();
+        let layer = LayerPreds {
+            logits: &logits,
+            boxes: &boxes,
+            masks: &masks,
+        };
+        let parts = criterion(&[layer], &targets, &cfg)?;
+        assert!(
+            parts.bbox_l1.abs() < 1e-6 && parts.giou.abs() < 1e-5 && parts.mask.abs() < 1e-6,
+            "{parts:?}"
+        );
+        assert!(parts.class > 0.0 && parts.class < 1e-3);
+        assert_eq!(parts.num_gt, 1);
+        // Aux layers add their own loss: two copies of the layer give twice the total.
+        let one: f32 = parts.total.to_scalar()?;
+        let two: f32 = criterion(&[layer, layer], &targets, &cfg)?
+            .total
+            .to_scalar()?;
+        assert!((two - 2.0 * one).abs() < 1e-6);
+        // A negative sample (no GT) still yields a finite class loss and zero box terms.
+        let neg = vec![Target::default()];
+        let p = criterion(&[layer], &neg, &cfg)?;
+        assert!(p.class > 0.0 && p.bbox_l1 == 0.0);
+        // A crowd region covering the unmatched query removes its (confidently negative) class loss.
+        let crowd = vec![Target {
+            ignore: vec![[0.1, 0.1, 0.2, 0.2]],
+            ..targets[0].clone()
+        }];
+        let with_crowd = criterion(&[layer], &crowd, &cfg)?;
+        assert!(with_crowd.class < parts.class);
+        Ok(())
+    }
+
+    #[test]
+    fn mask_loss_is_mean_per_coefficient() -> Result<()> {
+        let dev = Device::Cpu;
+        let boxes = Tensor::from_slice(&[0.5f32, 0.5, 0.2, 0.3], (1, 1, 4), &dev)?;
+        let logits = Tensor::from_slice(&[0.0f32], (1, 1), &dev)?;
+        let masks = Tensor::from_slice(&[2.0f32, 0.0], (1, 1, 2), &dev)?;
+        let targets = vec![Target {
+            boxes: vec![[0.5, 0.5, 0.2, 0.3]],
+            masks: vec![vec![0.0, 0.0]],
+            ignore: vec![],
+        }];
+        let layer = LayerPreds {
+            logits: &logits,
+            boxes: &boxes,
+            masks: &masks,
+        };
+        let p = criterion(
+            &[layer],
+            &targets,
+            &LossConfig {
+                mask_beta: 1.0,
+                ..Default::default()
+            },
+        )?;
+        // smooth-L1(2, beta 1) = 1.5 and 0 for the other coefficient: mean 0.75.
+        assert!((p.mask - 0.75).abs() < 1e-6, "{}", p.mask);
+        Ok(())
+    }
+}
