@@ -1,1 +1,157 @@
-//! TODO
+//! The whole inference path on one loaded checkpoint, shared by the service, `segment` and `eval`:
+//! patches -> embedding; scene -> canvas tensor; batched forward -> raw detections -> instances.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor};
+use image::RgbImage;
+
+use crate::model::checkpoint;
+use crate::model::config::ModelConfig;
+use crate::model::dct::MaskCodec;
+use crate::model::net::{PatchEmbedding, SkuPatchNet};
+use crate::model::preprocess;
+use crate::postprocess::{self, Instance, Letterbox, PostprocessConfig, RawDetections};
+
+/// A scene fitted onto the model canvas, ready to batch.
+#[derive(Debug, Clone)]
+pub struct Scene {
+    /// `[3, H, W]` raw RGB 0..255 on the canvas.
+    pub tensor: Tensor,
+    pub letterbox: Letterbox,
+}
+
+pub struct Pipeline {
+    net: SkuPatchNet,
+    config: ModelConfig,
+    model_id: String,
+    codec: MaskCodec,
+    device: Device,
+}
+
+impl Pipeline {
+    pub fn load(dir: &Path) -> Result<Self> {
+        let device = Device::Cpu;
+        let loaded = checkpoint::load(dir, &device)
+            .with_context(|| format!("loading the checkpoint in {}", dir.display()))?;
+        Ok(Self::from_parts(loaded.net, loaded.config, loaded.model_id, device))
+    }
+
+    pub fn from_parts(net: SkuPatchNet, config: ModelConfig, model_id: String, device: Device) -> Self {
+        let codec = MaskCodec::new(config.mask);
+        Self { net, config, model_id, codec, device }
+    }
+
+    pub fn model_id(&self) -> &str {
+        &self.model_id
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    pub fn net(&self) -> &SkuPatchNet {
+        &self.net
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// N-to-1 fused embedding of one SKU's patches.
+    pub fn embed_patches(&self, patches: &[RgbImage]) -> Result<PatchEmbedding> {
+        anyhow::ensure!(!patches.is_empty(), "no patches to embed");
+        let size = self.config.patch_size as u32;
+        let tensors = patches
+            .iter()
+            .map(|p| preprocess::patch_to_tensor(p, size))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let batch = Tensor::stack(&tensors, 0)?;
+        Ok(self.net.embed_patches(&batch)?)
+    }
+
+    pub fn embedding_to_bytes(&self, e: &PatchEmbedding) -> Vec<u8> {
+        e.to_bytes()
+    }
+
+    pub fn embedding_from_bytes(&self, bytes: &[u8]) -> Result<PatchEmbedding> {
+        Ok(PatchEmbedding::from_bytes(bytes, &self.device)?)
+    }
+
+    pub fn prepare_scene(&self, image: &RgbImage) -> Result<Scene> {
+        let (tensor, letterbox) = preprocess::image_to_canvas(image, self.config.canvas)?;
+        Ok(Scene { tensor, letterbox })
+    }
+
+    /// One batched forward pass over (scene, SKU embedding) items; one result per item.
+    pub fn infer(&self, items: &[(&Scene, &PatchEmbedding)]) -> Result<Vec<RawDetections>> {
+        if items.is_empty() {
+            return Ok(Vec::new());
+        }
+        let images: Vec<&Tensor> = items.iter().map(|(s, _)| &s.tensor).collect();
+        let images = Tensor::stack(&images, 0)?;
+        let embeddings: Vec<&PatchEmbedding> = items.iter().map(|(_, e)| *e).collect();
+        let pred = self.net.forward(&images, &embeddings)?;
+        let scores = candle_nn::ops::sigmoid(&pred.logits)?.to_vec2::<f32>()?;
+        let boxes = pred.boxes.to_vec3::<f32>()?;
+        let masks = pred.masks.to_vec3::<f32>()?;
+        Ok(scores
+            .into_iter()
+            .zip(boxes)
+            .zip(masks)
+            .map(|((scores, boxes), mask_coeffs)| RawDetections {
+                scores,
+                boxes: boxes.into_iter().map(|b| [b[0], b[1], b[2], b[3]]).collect(),
+                mask_coeffs,
+            })
+            .collect())
+    }
+
+    pub fn postprocess(&self, raw: &RawDetections, letterbox: &Letterbox, cfg: &PostprocessConfig) -> Vec<Instance> {
+        postprocess::instances(raw, letterbox, &self.codec, cfg)
+    }
+
+    /// Scene + several SKUs, whole pipeline, instances per SKU in the order given.
+    pub fn segment(
+        &self,
+        image: &RgbImage,
+        embeddings: &[&PatchEmbedding],
+        cfg: &PostprocessConfig,
+    ) -> Result<Vec<Vec<Instance>>> {
+        let scene = self.prepare_scene(image)?;
+        let items: Vec<_> = embeddings.iter().map(|e| (&scene, *e)).collect();
+        let raws = self.infer(&items)?;
+        Ok(raws.iter().map(|r| self.postprocess(r, &scene.letterbox, cfg)).collect())
+    }
+}
+
+/// The batcher's runner: owns a handle on the pipeline on the model worker thread.
+pub struct SegmentRunner {
+    pub pipeline: Arc<Pipeline>,
+}
+
+/// One (scene, SKU) item of a Segment call.
+pub struct SegmentItem {
+    pub scene: Arc<Scene>,
+    pub embedding: Arc<PatchEmbedding>,
+}
+
+impl crate::batcher::BatchRunner for SegmentRunner {
+    type Item = SegmentItem;
+    type Output = RawDetections;
+
+    fn run(&mut self, items: Vec<SegmentItem>) -> Vec<Result<RawDetections>> {
+        let pairs: Vec<(&Scene, &PatchEmbedding)> =
+            items.iter().map(|i| (i.scene.as_ref(), i.embedding.as_ref())).collect();
+        match self.pipeline.infer(&pairs) {
+            Ok(v) => v.into_iter().map(Ok).collect(),
+            Err(e) => {
+                let msg = format!("{e:#}");
+                items.iter().map(|_| Err(anyhow::anyhow!(msg.clone()))).collect()
+            }
+        }
+    }
+}
+

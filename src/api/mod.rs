@@ -1,1 +1,257 @@
-//! TODO
+//! The gRPC server: `SkuRegistry` and `Segmenter` (package `skupatch.v1`), server reflection (v1 and
+//! v1alpha, for grpcurl 1.8), `grpc.health.v1` (NOT_SERVING until the model is loaded and warmed up),
+//! bearer auth, TLS, Prometheus metrics and graceful shutdown.
+
+pub mod auth;
+pub mod convert;
+pub mod engine;
+pub mod error;
+pub mod registry;
+pub mod segmenter;
+pub mod validate;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::{Arc, OnceLock};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Identity, ServerTlsConfig};
+use tonic::{Response, Status};
+use tonic_health::ServingStatus;
+
+use crate::config::ServeConfig;
+use crate::pipeline::Pipeline;
+use crate::proto::segmenter_server::SegmenterServer;
+use crate::proto::sku_registry_server::SkuRegistryServer;
+use crate::store::{Store, StoreConfig};
+use engine::Engine;
+use error::ApiError;
+
+/// What every handler shares.
+pub struct AppState {
+    pub config: ServeConfig,
+    pub store: Store,
+    engine: OnceLock<Arc<Engine>>,
+}
+
+impl AppState {
+    /// The loaded model, or UNAVAILABLE while it is still loading.
+    pub fn engine(&self) -> Result<Arc<Engine>, ApiError> {
+        self.engine
+            .get()
+            .cloned()
+            .ok_or_else(|| ApiError::Unavailable("the model is still loading; retry shortly".into()))
+    }
+}
+
+/// Runs a handler body, counts the call by method and status code, and converts its error.
+pub(crate) async fn observe<T>(
+    method: &'static str,
+    fut: impl Future<Output = Result<T, ApiError>>,
+) -> Result<Response<T>, Status> {
+    let started = Instant::now();
+    let result = fut.await;
+    let code = match &result {
+        Ok(_) => "OK".to_string(),
+        Err(e) => format!("{:?}", e.code()),
+    };
+    metrics::counter!("skupatch_requests_total", "method" => method, "code" => code.clone()).increment(1);
+    metrics::histogram!("skupatch_request_seconds", "method" => method).record(started.elapsed().as_secs_f64());
+    if let Err(e) = &result {
+        tracing::debug!(method, code, error = %e, "request failed");
+    }
+    result.map(Response::new).map_err(Status::from)
+}
+
+/// A running server (tests, `serve`): its address and a handle to stop it gracefully.
+pub struct RunningServer {
+    pub addr: SocketAddr,
+    pub state: Arc<AppState>,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<Result<()>>,
+}
+
+impl RunningServer {
+    /// Stops accepting calls, lets in-flight calls and queued work finish, closes the database.
+    pub async fn shutdown(mut self) -> Result<()> {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        self.task.await.context("server task")?
+    }
+
+    /// Waits until the server stops by itself (its shutdown signal fired).
+    pub async fn wait(self) -> Result<()> {
+        self.task.await.context("server task")?
+    }
+
+    /// Waits until the model is loaded and warmed up (health SERVING).
+    pub async fn ready(&self) -> Result<()> {
+        for _ in 0..6000 {
+            if self.state.engine.get().is_some() {
+                return Ok(());
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
+        anyhow::bail!("the model did not load within 120 s")
+    }
+}
+
+/// Binds, opens the database, starts serving (health NOT_SERVING) and loads the model in the background.
+/// `shutdown` ends the server gracefully when it resolves.
+pub async fn start(config: ServeConfig, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<RunningServer> {
+    let store = Store::open(&StoreConfig {
+        url: config.database.clone(),
+        max_connections: 4,
+        embedding_cache_capacity: 4096,
+    })
+    .await
+    .with_context(|| format!("opening the database {}", config.database))?;
+    let auth = auth::BearerAuth::new(match &config.auth_token_file {
+        Some(p) => Some(auth::read_token_file(p)?),
+        None => None,
+    });
+    let tls = match (&config.tls_cert, &config.tls_key) {
+        (Some(c), Some(k)) => {
+            let cert = std::fs::read(c).with_context(|| format!("reading --tls-cert {}", c.display()))?;
+            let key = std::fs::read(k).with_context(|| format!("reading --tls-key {}", k.display()))?;
+            Some(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))
+        }
+        _ => None,
+    };
+    let listener = TcpListener::bind(config.listen).await.with_context(|| format!("binding {}", config.listen))?;
+    let addr = listener.local_addr()?;
+
+    let state = Arc::new(AppState { config: config.clone(), store: store.clone(), engine: OnceLock::new() });
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_service_status("", ServingStatus::NotServing).await;
+    health.set_not_serving::<SegmenterServer<segmenter::SegmenterService>>().await;
+    health.set_not_serving::<SkuRegistryServer<registry::RegistryService>>().await;
+
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+
+    let max = config.max_message_bytes();
+    let registry_auth = auth.clone();
+    let registry = InterceptedService::new(
+        SkuRegistryServer::new(registry::RegistryService { state: state.clone() })
+            .max_decoding_message_size(max)
+            .max_encoding_message_size(max),
+        move |r| registry_auth.check(r),
+    );
+    let segmenter = InterceptedService::new(
+        SegmenterServer::new(segmenter::SegmenterService { state: state.clone() })
+            .max_decoding_message_size(max)
+            .max_encoding_message_size(max),
+        move |r| auth.check(r),
+    );
+
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls).context("TLS configuration")?;
+    }
+    let router = builder
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(registry)
+        .add_service(segmenter);
+
+    // Load and warm the model while the port already answers health checks.
+    let loader_state = state.clone();
+    let loader_health = health.clone();
+    let model_dir = config.model.clone();
+    let batcher_cfg = config.batcher();
+    tokio::spawn(async move {
+        let loaded = tokio::task::spawn_blocking(move || -> Result<Engine> {
+            let t = Instant::now();
+            let pipeline = Arc::new(Pipeline::load(&model_dir)?);
+            let engine = Engine::new(pipeline, batcher_cfg);
+            engine.warm_up()?;
+            tracing::info!(model_id = engine.model_id(), ms = t.elapsed().as_millis() as u64, "model loaded and warmed up");
+            Ok(engine)
+        })
+        .await;
+        match loaded {
+            Ok(Ok(engine)) => {
+                let engine = Arc::new(engine);
+                let _ = loader_state.engine.set(engine.clone());
+                loader_health.set_service_status("", ServingStatus::Serving).await;
+                loader_health.set_serving::<SegmenterServer<segmenter::SegmenterService>>().await;
+                loader_health.set_serving::<SkuRegistryServer<registry::RegistryService>>().await;
+                engine.backfill(loader_state.store.clone()).await;
+            }
+            Ok(Err(e)) => tracing::error!(error = format!("{e:#}"), "the model failed to load; health stays NOT_SERVING"),
+            Err(e) => tracing::error!(error = %e, "the model loader panicked"),
+        }
+    });
+
+    let (stop_tx, stop_rx) = oneshot::channel::<()>();
+    let task_state = state.clone();
+    let task = tokio::spawn(async move {
+        let signal = async move {
+            tokio::select! {
+                _ = shutdown => {},
+                _ = stop_rx => {},
+            }
+            tracing::info!("shutting down: no new calls; finishing queued work");
+        };
+        let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+        let served = router.serve_with_incoming_shutdown(incoming, signal).await;
+        if let Some(engine) = task_state.engine.get() {
+            let engine = engine.clone();
+            tokio::task::spawn_blocking(move || engine.batcher.shutdown()).await.ok();
+        }
+        task_state.store.close().await;
+        served.context("gRPC server")
+    });
+    tracing::info!(%addr, "listening");
+    Ok(RunningServer { addr, state, stop: Some(stop_tx), task })
+}
+
+/// SIGINT or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}
+
+/// Prometheus exporter on its own HTTP port.
+pub fn install_metrics(addr: SocketAddr) -> Result<()> {
+    let buckets = [0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0];
+    metrics_exporter_prometheus::PrometheusBuilder::new()
+        .with_http_listener(addr)
+        .set_buckets_for_metric(metrics_exporter_prometheus::Matcher::Suffix("_seconds".into()), &buckets)?
+        .set_buckets_for_metric(
+            metrics_exporter_prometheus::Matcher::Full("skupatch_batch_size".into()),
+            &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 32.0],
+        )?
+        .install()
+        .context("starting the metrics exporter")?;
+    Ok(())
+}

@@ -1,0 +1,89 @@
+//! Every failure a client can meet, and its gRPC status, in one place. Messages are written for a WMS
+//! operator: which field, what was wrong, what is allowed.
+
+use tonic::{Code, Status};
+
+use crate::batcher::{ItemError, SubmitError};
+use crate::store::StoreError;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    #[error("{0}")]
+    InvalidArgument(String),
+    #[error("{0}")]
+    NotFound(String),
+    #[error("{0}")]
+    ResourceExhausted(String),
+    #[error("{0}")]
+    DeadlineExceeded(String),
+    #[error("{0}")]
+    Unavailable(String),
+    #[error("{0}")]
+    Aborted(String),
+    #[error("{0}")]
+    Internal(String),
+}
+
+impl ApiError {
+    pub fn invalid(msg: impl Into<String>) -> Self {
+        Self::InvalidArgument(msg.into())
+    }
+
+    pub fn internal(err: impl std::fmt::Display) -> Self {
+        Self::Internal(err.to_string())
+    }
+
+    pub fn code(&self) -> Code {
+        match self {
+            Self::InvalidArgument(_) => Code::InvalidArgument,
+            Self::NotFound(_) => Code::NotFound,
+            Self::ResourceExhausted(_) => Code::ResourceExhausted,
+            Self::DeadlineExceeded(_) => Code::DeadlineExceeded,
+            Self::Unavailable(_) => Code::Unavailable,
+            Self::Aborted(_) => Code::Aborted,
+            Self::Internal(_) => Code::Internal,
+        }
+    }
+}
+
+impl From<ApiError> for Status {
+    fn from(e: ApiError) -> Self {
+        if let ApiError::Internal(msg) = &e {
+            // Details stay in the log; the client gets a stable message.
+            tracing::error!(error = %msg, "internal error");
+            return Status::internal("internal error; see the server log");
+        }
+        Status::new(e.code(), e.to_string())
+    }
+}
+
+impl From<StoreError> for ApiError {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::NotFound(_) => Self::NotFound(e.to_string()),
+            StoreError::TooManyPatches { .. } => Self::InvalidArgument(e.to_string()),
+            StoreError::Conflict(_) => Self::Aborted(format!("{e}; retry the call")),
+            other => Self::Internal(other.to_string()),
+        }
+    }
+}
+
+impl From<SubmitError> for ApiError {
+    fn from(e: SubmitError) -> Self {
+        match e {
+            SubmitError::QueueFull { .. } => Self::ResourceExhausted(e.to_string()),
+            SubmitError::ShuttingDown => Self::Unavailable(e.to_string()),
+            SubmitError::Empty => Self::Internal(e.to_string()),
+        }
+    }
+}
+
+impl From<ItemError> for ApiError {
+    fn from(e: ItemError) -> Self {
+        match e {
+            ItemError::DeadlineExceeded { .. } => Self::DeadlineExceeded(e.to_string()),
+            ItemError::ShuttingDown => Self::Unavailable(e.to_string()),
+            ItemError::Failed(m) => Self::Internal(m),
+        }
+    }
+}
