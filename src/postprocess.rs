@@ -244,6 +244,17 @@ pub fn paste_mask(
         (Some(f), Some(l)) => (f.0, l.1 + 1),
         _ => return b.finish(),
     };
+    // Consecutive output rows between the same two grid rows: within such a group the lerp is monotone
+    // in the weight, so the threshold splits it at one point found by binary search (exactly the per-pixel
+    // result, at ~R evaluations per column instead of one per pixel).
+    let mut groups: Vec<(usize, usize, usize, usize)> = Vec::new(); // (v0, v1, first, end) into `rows`
+    for (i, &(v0, v1, _)) in rows.iter().enumerate() {
+        match groups.last_mut() {
+            Some(g) if g.0 == v0 && g.1 == v1 => g.3 = i + 1,
+            _ => groups.push((v0, v1, i, i + 1)),
+        }
+    }
+    let fv: Vec<f32> = rows.iter().map(|r| r.2).collect();
     let mut col = vec![0f32; r];
     for (k, &(u0, u1, fu)) in cols.iter().enumerate() {
         // Interpolate the two grid columns once; then each output pixel is a 1-D lerp along rows.
@@ -252,18 +263,38 @@ pub fn paste_mask(
             col[g] = row[u0] + (row[u1] - row[u0]) * fu;
         }
         b.zeros_until((xa + k) as u64 * height as u64 + ya as u64);
-        let mut run_val = false;
-        let mut run_len = 0u64;
-        for &(v0, v1, fv) in &rows {
-            let one = col[v0] + (col[v1] - col[v0]) * fv >= threshold;
-            if one != run_val {
-                b.push(run_val, run_len);
-                run_val = one;
+        // Runs of this column are gathered locally and handed to the builder only at value changes.
+        let (mut run_one, mut run_len) = (false, 0u64);
+        let mut emit = |one: bool, len: usize| {
+            if len == 0 {
+                return;
+            }
+            if one != run_one {
+                b.push(run_one, run_len);
+                run_one = one;
                 run_len = 0;
             }
-            run_len += 1;
+            run_len += len as u64;
+        };
+        for &(v0, v1, first, end) in &groups {
+            let (a, d) = (col[v0], col[v1] - col[v0]);
+            let one = |f: &f32| a + d * *f >= threshold;
+            let ws = &fv[first..end];
+            // Fast paths: the whole group on one side of the threshold (the lerp is monotone).
+            let (lo, hi) = (one(&ws[0]), one(&ws[ws.len() - 1]));
+            if lo == hi {
+                emit(lo, ws.len());
+            } else if d >= 0.0 {
+                let split = ws.partition_point(|f| !one(f));
+                emit(false, split);
+                emit(true, ws.len() - split);
+            } else {
+                let split = ws.partition_point(one);
+                emit(true, split);
+                emit(false, ws.len() - split);
+            }
         }
-        b.push(run_val, run_len);
+        b.push(run_one, run_len);
     }
     b.finish()
 }
@@ -533,6 +564,57 @@ mod tests {
         assert_eq!(out[0].mask.area(), 100 * 50);
     }
 
+    /// The grouped run construction must equal plain per-pixel bilinear sampling + threshold.
+    #[test]
+    fn paste_equals_per_pixel_reference() {
+        use rand::rngs::SmallRng;
+        use rand::{Rng, SeedableRng};
+        let mut rng = SmallRng::seed_from_u64(17);
+        let codec = MaskCodec::new(MaskCodecConfig {
+            resolution: 16,
+            coefficients: 30,
+        });
+        let r = 16;
+        let (w, h) = (97u32, 83u32);
+        let mut mixed = 0;
+        for _ in 0..40 {
+            let coeffs: Vec<f32> = (0..30)
+                .map(|k| rng.random_range(-1.0..1.0f32) * 8.0 / (1.0 + k as f32))
+                .collect();
+            let soft = codec.decode(&coeffs);
+            let x0 = rng.random_range(-30.0..90.0f32);
+            let y0 = rng.random_range(-30.0..80.0f32);
+            let xyxy = [
+                x0,
+                y0,
+                x0 + rng.random_range(0.5..90.0f32),
+                y0 + rng.random_range(0.5..90.0f32),
+            ];
+            let thr = rng.random_range(0.2..0.8f32);
+            let got = paste_mask(&soft, r, xyxy, w, h, thr);
+            let mut want = vec![0u8; (w * h) as usize];
+            let (bw, bh) = ((xyxy[2] - xyxy[0]) as f64, (xyxy[3] - xyxy[1]) as f64);
+            for py in 0..h as usize {
+                for px in 0..w as usize {
+                    let (cx, cy) = (px as f32 + 0.5, py as f32 + 0.5);
+                    if cx < xyxy[0] || cx >= xyxy[2] || cy < xyxy[1] || cy >= xyxy[3] {
+                        continue;
+                    }
+                    let (u0, u1, fu) = axis_samples(xyxy[0] as f64, bw, r, px, px + 1)[0];
+                    let (v0, v1, fv) = axis_samples(xyxy[1] as f64, bh, r, py, py + 1)[0];
+                    let at =
+                        |v: usize| soft[v * r + u0] + (soft[v * r + u1] - soft[v * r + u0]) * fu;
+                    let val = at(v0) + (at(v1) - at(v0)) * fv;
+                    want[py * w as usize + px] = (val >= thr) as u8;
+                }
+            }
+            assert_eq!(got, Rle::from_mask(&want, h, w), "box {xyxy:?} thr {thr}");
+            let area = got.area() as usize;
+            mixed += (area > 0 && area < want.len()) as usize;
+        }
+        assert!(mixed >= 20, "only {mixed} non-trivial masks");
+    }
+
     #[test]
     fn threshold_sort_and_max() {
         let lb = Letterbox::fit(200, 200, 200, 200);
@@ -688,16 +770,22 @@ mod tests {
             nms_iou: Some(0.7),
         };
         let _ = instances(&raw, &lb, &codec, &cfg);
-        let runs = 10;
-        let t = Instant::now();
+        // Best of several runs: the machine is shared, the minimum is the figure that reproduces.
         let mut n = 0;
+        let mut best = f64::MAX;
+        let mut sum = 0.0;
+        let runs = 10;
         for _ in 0..runs {
+            let t = Instant::now();
             n = instances(&raw, &lb, &codec, &cfg).len();
+            let ms = t.elapsed().as_secs_f64() * 1000.0;
+            best = best.min(ms);
+            sum += ms;
         }
-        let ms = t.elapsed().as_secs_f64() * 1000.0 / runs as f64;
         println!(
-            "postprocess: {n} instances on 1920x1080 (boxes {:.0} px total): {ms:.2} ms per call",
-            total_area
+            "postprocess: {n} instances on 1920x1080 (boxes {total_area:.0} px total): best {best:.2} ms, \
+             mean {:.2} ms per call",
+            sum / runs as f64
         );
         assert_eq!(n, 10);
     }
