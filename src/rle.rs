@@ -74,7 +74,8 @@ impl Rle {
         Rle {
             height,
             width,
-            counts: vec![height * width],
+            // Saturates rather than overflowing: u32 counts cannot describe more pixels anyway.
+            counts: vec![height.saturating_mul(width)],
         }
     }
 
@@ -199,38 +200,44 @@ impl Rle {
     /// Tight box `[x, y, w, h]` in pixels, exactly as pycocotools `toBbox` (zeros for an empty mask).
     pub fn bbox(&self) -> [f32; 4] {
         let h = self.height as u64;
-        let m = self.counts.len() / 2 * 2;
-        if m == 0 || h == 0 {
+        if h == 0 {
             return [0.0; 4];
         }
-        let (mut xs, mut ys) = (self.width as u64, h);
+        let (mut xs, mut ys) = (u64::MAX, u64::MAX);
         let (mut xe, mut ye) = (0u64, 0u64);
         let mut cc: u64 = 0;
-        let mut xp = 0u64;
-        for j in 0..m {
-            cc += self.counts[j] as u64;
-            // Start pixel of a one-run, or last pixel of it (the wrap of u64 never happens: cc >= 1 there
-            // except for malformed zero-length runs, which pycocotools treats the same way).
-            let t = cc.wrapping_sub((j % 2) as u64);
-            let y = t % h;
-            let x = t / h;
-            if j % 2 == 0 {
-                xp = x;
-            } else if xp < x {
-                // The run wraps over a column boundary: it covers every row.
+        let mut any = false;
+        // (zero run, one run) pairs; a trailing zero run is ignored, as in pycocotools.
+        for pair in self.counts.chunks_exact(2) {
+            cc += pair[0] as u64;
+            let len = pair[1] as u64;
+            if len == 0 {
+                // Only malformed RLEs have empty one-runs; pycocotools would read pixel -1 here.
+                continue;
+            }
+            any = true;
+            let (first, last) = (cc, cc + len - 1);
+            cc += len;
+            let (x0, y0) = (first / h, first % h);
+            let (x1, y1) = (last / h, last % h);
+            if x0 < x1 {
+                // The run wraps over a column boundary: pycocotools then takes every row.
                 ys = 0;
                 ye = h - 1;
             }
-            xs = xs.min(x);
-            xe = xe.max(x);
-            ys = ys.min(y);
-            ye = ye.max(y);
+            xs = xs.min(x0);
+            xe = xe.max(x1);
+            ys = ys.min(y0.min(y1));
+            ye = ye.max(y0.max(y1));
+        }
+        if !any {
+            return [0.0; 4];
         }
         [
             xs as f32,
             ys as f32,
-            (xe + 1).saturating_sub(xs) as f32,
-            (ye + 1).saturating_sub(ys) as f32,
+            (xe + 1 - xs) as f32,
+            (ye + 1 - ys) as f32,
         ]
     }
 }
@@ -466,6 +473,17 @@ mod tests {
         assert_eq!(r.counts, vec![1, 2, 1, 1]);
         assert_eq!(r.to_mask(), col);
         assert_eq!(r.bbox(), [0.0, 1.0, 1.0, 4.0]);
+        // Malformed empty one-runs (accepted by from_compressed: the sum is right) do not upset bbox.
+        let odd = Rle::from_compressed("0050", 1, 5).unwrap();
+        assert_eq!(odd.counts, vec![0, 0, 5, 0]);
+        assert_eq!(odd.bbox(), [0.0; 4]);
+        assert_eq!(odd.to_mask(), vec![0; 5]);
+        let odd = Rle {
+            height: 1,
+            width: 5,
+            counts: vec![2, 0, 1, 2],
+        };
+        assert_eq!(odd.bbox(), [3.0, 0.0, 2.0, 1.0]);
         // Zero-sized mask.
         let z = Rle::from_mask(&[], 0, 5);
         assert_eq!(z.counts, vec![0]);
