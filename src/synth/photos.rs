@@ -1,0 +1,82 @@
+//! Real photos as artwork sources, split by a hash of the file name so Train and Test never share one
+//! (and adding photos does not move the others between splits).
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use image::imageops::FilterType;
+
+use super::texture::Texture;
+use super::Split;
+
+/// Share of photos that go to the Test split.
+const TEST_SHARE: u64 = 30;
+/// Photos are downscaled to at most this long side: artwork is sampled at a few hundred texels.
+const MAX_SIDE: u32 = 384;
+/// At most this many photos per split are kept in memory.
+const MAX_PHOTOS: usize = 400;
+
+fn fnv1a(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+/// Which split a photo file belongs to.
+pub fn split_of(file_name: &str) -> Split {
+    if fnv1a(file_name) % 100 < TEST_SHARE {
+        Split::Test
+    } else {
+        Split::Train
+    }
+}
+
+/// Loads the photos of `split` from `dir` (PNG/JPEG; unreadable files are skipped with a warning).
+pub fn load(dir: &Path, split: Split) -> Result<Vec<Texture>> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .with_context(|| format!("listing photos in {}", dir.display()))?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_type().map(|t| t.is_file()).unwrap_or(false))
+        .filter_map(|e| e.file_name().into_string().ok())
+        .filter(|n| {
+            let l = n.to_ascii_lowercase();
+            l.ends_with(".png") || l.ends_with(".jpg") || l.ends_with(".jpeg")
+        })
+        .filter(|n| split_of(n) == split)
+        .collect();
+    names.sort();
+    names.truncate(MAX_PHOTOS);
+    let mut out = Vec::with_capacity(names.len());
+    for n in names {
+        let path = dir.join(&n);
+        match image::open(&path) {
+            Ok(img) => {
+                let img = if img.width().max(img.height()) > MAX_SIDE {
+                    img.resize(MAX_SIDE, MAX_SIDE, FilterType::Triangle)
+                } else {
+                    img
+                };
+                if img.width() >= 16 && img.height() >= 16 {
+                    out.push(Texture::from_image(&img.to_rgb8()));
+                }
+            }
+            Err(e) => {
+                tracing::warn!(path = %path.display(), error = %e, "skipping unreadable photo")
+            }
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn photos_split_both_ways_and_stably() {
+        let names: Vec<String> = (0..200).map(|i| format!("photo_{i}.jpg")).collect();
+        let test = names.iter().filter(|n| split_of(n) == Split::Test).count();
+        assert!((30..=90).contains(&test), "{test} of 200 in test");
+        assert_eq!(split_of("photo_3.jpg"), split_of("photo_3.jpg"));
+    }
+}

@@ -1,0 +1,235 @@
+//! End-to-end checks of `skupatch synth` on a small run: layout, COCO validity, mask/box/area
+//! consistency, occlusion (disjoint visible masks), determinism and the Train/Test split.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use skupatch::dataset::{CocoDataset, DatasetDir};
+use skupatch::rle::Rle;
+use skupatch::synth::{generate, Split, SynthConfig};
+
+fn small(out: &Path, split: Split, seed: u64) -> SynthConfig {
+    SynthConfig {
+        out_dir: out.to_path_buf(),
+        scenes: 12,
+        skus: 6,
+        patches_per_sku: 3,
+        seed,
+        split,
+        width: 320,
+        height: 240,
+        ..SynthConfig::default()
+    }
+}
+
+#[test]
+fn small_run_is_a_valid_consistent_dataset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = small(tmp.path(), Split::Train, 7);
+    let summary = generate(&cfg).unwrap();
+    assert_eq!(summary.images, 12);
+    assert_eq!(summary.skus, 6);
+
+    let ds = DatasetDir::open(tmp.path()).unwrap();
+    let coco = &ds.coco;
+    assert_eq!(coco.images.len(), 12);
+    assert_eq!(coco.annotations.len(), summary.annotations);
+    assert_eq!(coco.categories.len(), 6);
+    let cat_ids: BTreeSet<u64> = coco.categories.iter().map(|c| c.id).collect();
+    for c in &coco.categories {
+        assert!(c.name.starts_with("train-"), "{}", c.name);
+        let patches = ds.patch_paths(&c.name).unwrap();
+        assert_eq!(patches.len(), 3, "patches of {}", c.name);
+        for p in patches {
+            let img = image::open(&p).unwrap();
+            let (w, h) = (img.width(), img.height());
+            assert!(
+                w.max(h) >= 96 && w.max(h) <= 160,
+                "{} is {w}x{h}",
+                p.display()
+            );
+            assert!(
+                w.min(h) * 2 >= w.max(h),
+                "{} is not square-ish: {w}x{h}",
+                p.display()
+            );
+        }
+    }
+
+    let difficulties: BTreeSet<&str> = coco
+        .images
+        .iter()
+        .filter_map(|i| i.difficulty.as_deref())
+        .collect();
+    assert_eq!(difficulties, BTreeSet::from(["easy", "hard"]));
+
+    let by_image = coco.annotations_by_image();
+    let mut per_difficulty: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+    for im in &coco.images {
+        let img = image::open(ds.image_path(im)).unwrap();
+        assert_eq!((img.width(), img.height()), (320, 240));
+        let anns = by_image.get(&im.id).cloned().unwrap_or_default();
+        per_difficulty
+            .entry(im.difficulty.as_deref().unwrap())
+            .or_default()
+            .push(anns.len());
+        let mut covered = vec![0u8; 320 * 240];
+        for a in anns {
+            assert!(cat_ids.contains(&a.category_id));
+            assert_eq!(a.segmentation.size, [240, 320]);
+            let rle = Rle::from_compressed(&a.segmentation.counts, 240, 320).unwrap();
+            assert_eq!(rle.area() as f32, a.area);
+            assert!(a.area > 0.0);
+            assert_eq!(rle.bbox(), a.bbox);
+            let mask = rle.to_mask();
+            assert_eq!(mask.iter().filter(|&&v| v != 0).count() as f32, a.area);
+            for (c, m) in covered.iter_mut().zip(&mask) {
+                assert!(
+                    !(*c != 0 && *m != 0),
+                    "visible masks of image {} overlap",
+                    im.id
+                );
+                *c |= *m;
+            }
+        }
+    }
+    // Hard scenes hold clearly more instances than easy ones.
+    let mean = |v: &Vec<usize>| v.iter().sum::<usize>() as f32 / v.len() as f32;
+    assert!(
+        mean(&per_difficulty["hard"]) > mean(&per_difficulty["easy"]) + 3.0,
+        "{per_difficulty:?}"
+    );
+    assert!(per_difficulty["easy"].iter().all(|&n| (1..=6).contains(&n)));
+    assert!(coco.annotations.iter().any(|a| a.iscrowd == 0));
+}
+
+#[test]
+fn same_seed_same_bytes_other_seed_other_data() {
+    let (a, b, c) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    let mut cfg = small(a.path(), Split::Test, 3);
+    cfg.scenes = 4;
+    generate(&cfg).unwrap();
+    generate(&SynthConfig {
+        out_dir: b.path().to_path_buf(),
+        ..cfg.clone()
+    })
+    .unwrap();
+    generate(&SynthConfig {
+        out_dir: c.path().to_path_buf(),
+        seed: 4,
+        ..cfg.clone()
+    })
+    .unwrap();
+    let read = |p: &Path, f: &str| std::fs::read(p.join(f)).unwrap();
+    assert_eq!(
+        read(a.path(), "annotations.json"),
+        read(b.path(), "annotations.json")
+    );
+    assert_eq!(
+        read(a.path(), "images/test_000002.png"),
+        read(b.path(), "images/test_000002.png")
+    );
+    assert_eq!(
+        read(a.path(), "patches/test-0001/0.png"),
+        read(b.path(), "patches/test-0001/0.png")
+    );
+    assert_ne!(
+        read(a.path(), "annotations.json"),
+        read(c.path(), "annotations.json")
+    );
+}
+
+#[test]
+fn train_and_test_skus_are_disjoint() {
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let mut cfg = small(a.path(), Split::Train, 1);
+    cfg.scenes = 1;
+    generate(&cfg).unwrap();
+    generate(&SynthConfig {
+        out_dir: b.path().to_path_buf(),
+        split: Split::Test,
+        ..cfg.clone()
+    })
+    .unwrap();
+    let names = |p: &Path| -> BTreeSet<String> {
+        CocoDataset::load_json(&p.join("annotations.json"))
+            .unwrap()
+            .categories
+            .into_iter()
+            .map(|c| c.name)
+            .collect()
+    };
+    let (train, test) = (names(a.path()), names(b.path()));
+    assert_eq!(train.len(), 6);
+    assert!(train.is_disjoint(&test));
+    // Not just other names: other artwork too (the same seed must not give the same first patch).
+    let p_train = std::fs::read(a.path().join("patches/train-0000/0.png")).unwrap();
+    let p_test = std::fs::read(b.path().join("patches/test-0000/0.png")).unwrap();
+    assert_ne!(p_train, p_test);
+}
+
+#[test]
+fn bad_config_is_an_error_not_a_panic() {
+    let tmp = tempfile::tempdir().unwrap();
+    for cfg in [
+        SynthConfig {
+            skus: 0,
+            ..small(tmp.path(), Split::Train, 0)
+        },
+        SynthConfig {
+            width: 8,
+            ..small(tmp.path(), Split::Train, 0)
+        },
+        SynthConfig {
+            hard_fraction: 1.5,
+            ..small(tmp.path(), Split::Train, 0)
+        },
+        SynthConfig {
+            photos_dir: Some(tmp.path().join("missing")),
+            ..small(tmp.path(), Split::Train, 0)
+        },
+    ] {
+        assert!(generate(&cfg).is_err());
+    }
+}
+
+/// Writes example scenes and patches to /tmp/synth_preview for a human to look at.
+#[test]
+#[ignore]
+fn preview() {
+    let out = Path::new("/tmp/synth_preview");
+    let cfg = SynthConfig {
+        out_dir: out.to_path_buf(),
+        scenes: 16,
+        skus: 12,
+        seed: 11,
+        ..SynthConfig::default()
+    };
+    let t = std::time::Instant::now();
+    let s = generate(&cfg).unwrap();
+    eprintln!("{s:?} in {:?}", t.elapsed());
+    // Contact sheets: 4 scenes at half size per sheet, and all patches of the first SKUs.
+    let ds = DatasetDir::open(out).unwrap();
+    for (sheet, chunk) in ds.coco.images.chunks(4).enumerate() {
+        let mut m = image::RgbImage::new(640, 480);
+        for (k, im) in chunk.iter().enumerate() {
+            let img = image::open(ds.image_path(im)).unwrap().to_rgb8();
+            let small =
+                image::imageops::resize(&img, 320, 240, image::imageops::FilterType::Triangle);
+            image::imageops::replace(&mut m, &small, (k % 2) as i64 * 320, (k / 2) as i64 * 240);
+        }
+        m.save(out.join(format!("sheet_{sheet}.png"))).unwrap();
+    }
+    let mut m = image::RgbImage::new(5 * 164, 12 * 164);
+    for (r, c) in ds.coco.categories.iter().enumerate() {
+        for (k, p) in ds.patch_paths(&c.name).unwrap().iter().enumerate() {
+            let img = image::open(p).unwrap().to_rgb8();
+            image::imageops::replace(&mut m, &img, k as i64 * 164, r as i64 * 164);
+        }
+    }
+    m.save(out.join("patches_sheet.png")).unwrap();
+}
