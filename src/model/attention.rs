@@ -1,1 +1,232 @@
-//! TODO
+//! Multi-head attention `Softmax(Q(x) K(y)^T / sqrt(d)) V(y)` (the paper's eqs. 1-4, 6), the post-norm
+//! residual blocks DETR wraps it in, the FFN, and 2-D sine position encodings of image tokens.
+//!
+//! candle's fast `softmax_last_dim` / `layer_norm` kernels have no backward pass, so [`softmax`] and
+//! [`Norm`] use them only when no gradient is being tracked (inference) and fall back to the composed,
+//! differentiable form while training.
+
+use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+/// Softmax over the last dimension: fast kernel for inference, differentiable ops for training.
+pub fn softmax(x: &Tensor) -> Result<Tensor> {
+    if x.track_op() {
+        candle_nn::ops::softmax(x, D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(&x.contiguous()?)
+    }
+}
+
+/// LayerNorm over the last dimension (see the module note on the fast path).
+#[derive(Clone, Debug)]
+pub struct Norm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl Norm {
+    pub fn new(vb: VarBuilder, dim: usize) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?,
+            bias: vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?,
+            eps: 1e-5,
+        })
+    }
+}
+
+impl Module for Norm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if !x.track_op() && !self.weight.track_op() {
+            return candle_nn::ops::layer_norm(
+                &x.contiguous()?,
+                &self.weight,
+                &self.bias,
+                self.eps as f32,
+            );
+        }
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        let xn = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        xn.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+    }
+}
+
+/// A linear layer named like PyTorch's (`weight` `[out, in]`, `bias`).
+pub fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
+    candle_nn::linear(in_dim, out_dim, vb)
+}
+
+/// Linear layer whose weight and bias start at given constants (zero-init heads, prior-biased logits).
+pub fn linear_const(
+    vb: VarBuilder,
+    in_dim: usize,
+    out_dim: usize,
+    weight: f64,
+    bias: f64,
+) -> Result<Linear> {
+    let w = vb.get_with_hints((out_dim, in_dim), "weight", candle_nn::Init::Const(weight))?;
+    let b = vb.get_with_hints(out_dim, "bias", candle_nn::Init::Const(bias))?;
+    Ok(Linear::new(w, Some(b)))
+}
+
+/// Applies a linear layer to `[.., in]` of any rank (candle's Linear wants rank 2 or 3 for fast paths).
+pub fn apply_linear(layer: &Linear, x: &Tensor) -> Result<Tensor> {
+    let dims = x.dims().to_vec();
+    let last = dims[dims.len() - 1];
+    let rows: usize = dims[..dims.len() - 1].iter().product();
+    let y = layer.forward(&x.reshape((rows, last))?)?;
+    let mut out = dims;
+    let n = out.len();
+    out[n - 1] = y.dim(1)?;
+    y.reshape(out)
+}
+
+fn add_pos(x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
+    match pos {
+        Some(p) => x.broadcast_add(p),
+        None => Ok(x.clone()),
+    }
+}
+
+/// Multi-head attention: queries from one token set, keys and values from another.
+#[derive(Clone, Debug)]
+pub struct MultiHeadAttention {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    out: Linear,
+    heads: usize,
+    head_dim: usize,
+}
+
+impl MultiHeadAttention {
+    pub fn new(vb: VarBuilder, dim: usize, heads: usize) -> Result<Self> {
+        if heads == 0 || dim % heads != 0 {
+            candle_core::bail!("attention dim {dim} is not a multiple of heads {heads}");
+        }
+        Ok(Self {
+            q: linear(vb.pp("q"), dim, dim)?,
+            k: linear(vb.pp("k"), dim, dim)?,
+            v: linear(vb.pp("v"), dim, dim)?,
+            out: linear(vb.pp("out"), dim, dim)?,
+            heads,
+            head_dim: dim / heads,
+        })
+    }
+
+    /// `q_in` `[B, Nq, d]`, `kv_in` `[B, Nk, d]`; positions (broadcastable to them) are added to the
+    /// query and key inputs, never to the values (DETR). Returns `[B, Nq, d]`.
+    pub fn forward(
+        &self,
+        q_in: &Tensor,
+        kv_in: &Tensor,
+        pos_q: Option<&Tensor>,
+        pos_k: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let (b, nq, d) = q_in.dims3()?;
+        let nk = kv_in.dim(1)?;
+        let split = |t: Tensor, n: usize| -> Result<Tensor> {
+            t.reshape((b, n, self.heads, self.head_dim))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let q = split(self.q.forward(&add_pos(q_in, pos_q)?)?, nq)?;
+        let k = split(self.k.forward(&add_pos(kv_in, pos_k)?)?, nk)?;
+        let v = split(self.v.forward(kv_in)?, nk)?;
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let attn = softmax(&(q.matmul(&k.t()?)? * scale)?)?;
+        let o = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, nq, d))?;
+        self.out.forward(&o)
+    }
+}
+
+/// `LN(x + MHA(x, kv))`: the post-norm residual wrapper used by every attention in the net.
+#[derive(Clone, Debug)]
+pub struct AttentionBlock {
+    attn: MultiHeadAttention,
+    norm: Norm,
+}
+
+impl AttentionBlock {
+    pub fn new(vb: VarBuilder, dim: usize, heads: usize) -> Result<Self> {
+        Ok(Self {
+            attn: MultiHeadAttention::new(vb.pp("attn"), dim, heads)?,
+            norm: Norm::new(vb.pp("norm"), dim)?,
+        })
+    }
+
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        kv: &Tensor,
+        pos_q: Option<&Tensor>,
+        pos_k: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let y = self.attn.forward(x, kv, pos_q, pos_k)?;
+        self.norm.forward(&(x + y)?)
+    }
+
+    /// Self-attention: queries, keys and values from `x`.
+    pub fn forward_self(&self, x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
+        self.forward(x, x, pos, pos)
+    }
+}
+
+/// `LN(x + W2 relu(W1 x))`.
+#[derive(Clone, Debug)]
+pub struct FeedForward {
+    fc1: Linear,
+    fc2: Linear,
+    norm: Norm,
+}
+
+impl FeedForward {
+    pub fn new(vb: VarBuilder, dim: usize, hidden: usize) -> Result<Self> {
+        Ok(Self {
+            fc1: linear(vb.pp("fc1"), dim, hidden)?,
+            fc2: linear(vb.pp("fc2"), hidden, dim)?,
+            norm: Norm::new(vb.pp("norm"), dim)?,
+        })
+    }
+}
+
+impl Module for FeedForward {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.fc2.forward(&self.fc1.forward(x)?.relu()?)?;
+        self.norm.forward(&(x + y)?)
+    }
+}
+
+/// DETR's 2-D sine position encoding of an `h` x `w` grid, `[h*w, dim]` (row-major): the first half
+/// encodes y, the second x, each as interleaved sin/cos of normalised coordinates times 2π.
+pub fn sine_position_encoding(h: usize, w: usize, dim: usize, device: &Device) -> Result<Tensor> {
+    if dim % 4 != 0 {
+        candle_core::bail!("sine position encoding needs dim % 4 == 0, got {dim}");
+    }
+    let half = dim / 2;
+    let two_pi = 2.0 * std::f64::consts::PI;
+    let mut data = vec![0f32; h * w * dim];
+    let freq: Vec<f64> = (0..half)
+        .map(|i| 10000f64.powf((2 * (i / 2)) as f64 / half as f64))
+        .collect();
+    for yy in 0..h {
+        let ye = (yy as f64 + 1.0) / (h as f64 + 1e-6) * two_pi;
+        for xx in 0..w {
+            let xe = (xx as f64 + 1.0) / (w as f64 + 1e-6) * two_pi;
+            let row = &mut data[(yy * w + xx) * dim..(yy * w + xx + 1) * dim];
+            for i in 0..half {
+                let (vy, vx) = (ye / freq[i], xe / freq[i]);
+                if i % 2 == 0 {
+                    row[i] = vy.sin() as f32;
+                    row[half + i] = vx.sin() as f32;
+                } else {
+                    row[i] = vy.cos() as f32;
+                    row[half + i] = vx.cos() as f32;
+                }
+            }
+        }
+    }
+    Tensor::from_vec(data, (h * w, dim), device)?.to_dtype(DType::F32)
+}

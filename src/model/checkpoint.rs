@@ -1,1 +1,97 @@
-//! TODO
+//! Checkpoint directory: `config.json` (ModelConfig) + `model.safetensors` (f16 or f32 weights).
+//! The model id (`<preset>-<12 hex>`) hashes both files, so a cache keyed by it never mixes models.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{bail, Context};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use sha2::{Digest, Sha256};
+
+use crate::model::config::ModelConfig;
+use crate::model::net::SkuPatchNet;
+
+pub const CONFIG_FILE: &str = "config.json";
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+
+pub struct LoadedModel {
+    pub net: SkuPatchNet,
+    pub config: ModelConfig,
+    pub model_id: String,
+}
+
+/// `preset + "-" +` the first 12 hex digits of sha256(config bytes || weight bytes).
+pub fn model_id(config_json: &[u8], weights: &[u8]) -> String {
+    let preset = serde_json::from_slice::<ModelConfig>(config_json)
+        .map(|c| c.preset)
+        .unwrap_or_else(|_| "model".into());
+    let mut h = Sha256::new();
+    h.update(config_json);
+    h.update(weights);
+    let digest = hex::encode(h.finalize());
+    format!("{preset}-{}", &digest[..12])
+}
+
+/// Loads a checkpoint dir; f16 weights are cast to f32.
+pub fn load(dir: &Path, device: &Device) -> anyhow::Result<LoadedModel> {
+    let config_path = dir.join(CONFIG_FILE);
+    let weights_path = dir.join(WEIGHTS_FILE);
+    let config_json = std::fs::read(&config_path)
+        .with_context(|| format!("reading {}", config_path.display()))?;
+    let weights = std::fs::read(&weights_path)
+        .with_context(|| format!("reading {}", weights_path.display()))?;
+    let config: ModelConfig = serde_json::from_slice(&config_json)
+        .with_context(|| format!("parsing {}", config_path.display()))?;
+    let tensors = candle_core::safetensors::load_buffer(&weights, device)
+        .with_context(|| format!("parsing {}", weights_path.display()))?;
+    let mut f32_tensors = HashMap::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let t = match t.dtype() {
+            DType::F32 => t,
+            DType::F16 | DType::BF16 | DType::F64 => t.to_dtype(DType::F32)?,
+            other => bail!("weight {name} has unsupported dtype {other:?}"),
+        };
+        f32_tensors.insert(name, t);
+    }
+    let vb = VarBuilder::from_tensors(f32_tensors, DType::F32, device);
+    let net = SkuPatchNet::new(&config, vb).context("building the network from the checkpoint")?;
+    Ok(LoadedModel {
+        net,
+        config,
+        model_id: model_id(&config_json, &weights),
+    })
+}
+
+/// Writes `config.json` and `model.safetensors` (weights cast to `dtype`: F32 or F16). Returns the
+/// model id of what was written.
+pub fn save(
+    dir: &Path,
+    vars: &VarMap,
+    config: &ModelConfig,
+    dtype: DType,
+) -> anyhow::Result<String> {
+    if !matches!(dtype, DType::F32 | DType::F16) {
+        bail!("checkpoints are f32 or f16, not {dtype:?}");
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let config_json = serde_json::to_vec_pretty(config)?;
+    let data = vars
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("var map lock poisoned"))?;
+    let mut tensors: HashMap<String, Tensor> = HashMap::with_capacity(data.len());
+    for (name, var) in data.iter() {
+        tensors.insert(
+            name.clone(),
+            var.as_tensor().to_dtype(dtype)?.to_device(&Device::Cpu)?,
+        );
+    }
+    drop(data);
+    let weights_path = dir.join(WEIGHTS_FILE);
+    candle_core::safetensors::save(&tensors, &weights_path)
+        .with_context(|| format!("writing {}", weights_path.display()))?;
+    std::fs::write(dir.join(CONFIG_FILE), &config_json)?;
+    let weights = std::fs::read(&weights_path)?;
+    Ok(model_id(&config_json, &weights))
+}

@@ -1,1 +1,169 @@
-//! TODO
+//! Network sizes: one config type, presets `cpu` (EfficientNet-Lite0 trunk, what we train and ship) and
+//! `swin-t` (the paper's), plus `tiny` for tests. Same code path, different numbers.
+
+use serde::{Deserialize, Serialize};
+
+use crate::model::dct::MaskCodecConfig;
+use crate::model::swin::SwinConfig;
+
+/// Which trunk tokenizes images and patches.
+#[derive(Serialize, Deserialize, Clone, Debug, PartialEq)]
+#[serde(rename_all = "snake_case")]
+pub enum BackboneKind {
+    /// Pretrained, frozen EfficientNet-Lite0: strides 8/16/32, channels 40/112/320.
+    EfficientNetLite0,
+    /// Swin-T (paper): four stages at strides 4/8/16/32.
+    SwinT(SwinConfig),
+}
+
+#[derive(Serialize, Deserialize, Clone, Debug)]
+pub struct ModelConfig {
+    /// Preset name; the model id starts with it.
+    pub preset: String,
+    pub backbone: BackboneKind,
+    /// When false the trunk output is detached (no gradients into it).
+    pub train_backbone: bool,
+    /// Token dimension d.
+    pub d_model: usize,
+    pub heads: usize,
+    pub ffn_dim: usize,
+    /// How many of the trunk's last (coarsest) levels feed the pyramid.
+    pub trunk_levels: usize,
+    /// Pyramid levels L: the trunk's last levels, plus stride-2 3x3 conv levels when it has fewer.
+    pub num_levels: usize,
+    /// Object queries K.
+    pub num_queries: usize,
+    /// Window of the encoder's intermediate (Swin) self-attention.
+    pub window: usize,
+    /// Sampled points D per query and head in deformable attention (eq. 5).
+    pub deform_points: usize,
+    /// Decoder layers: a multiple of `num_levels`; they visit levels coarse to fine.
+    pub decoder_layers: usize,
+    /// Fixed input canvas `[W, H]` in pixels.
+    pub canvas: [u32; 2],
+    /// Patches are letterboxed to `patch_size` x `patch_size`.
+    pub patch_size: u32,
+    /// Most patch tokens per level after average pooling.
+    pub patch_tokens: usize,
+    /// Hidden layers of the window-attention MLP, relative to d.
+    pub mlp_ratio: f32,
+    pub mask: MaskCodecConfig,
+}
+
+impl ModelConfig {
+    /// The CPU default: frozen EfficientNet-Lite0 at 384x384, d = 128, K = 100.
+    pub fn cpu() -> Self {
+        Self {
+            preset: "cpu".into(),
+            backbone: BackboneKind::EfficientNetLite0,
+            train_backbone: false,
+            d_model: 128,
+            heads: 8,
+            ffn_dim: 512,
+            trunk_levels: 3,
+            num_levels: 4,
+            num_queries: 100,
+            window: 8,
+            deform_points: 4,
+            decoder_layers: 4,
+            canvas: [384, 384],
+            patch_size: 128,
+            patch_tokens: 64,
+            mlp_ratio: 2.0,
+            mask: MaskCodecConfig::default(),
+        }
+    }
+
+    /// The paper's configuration: Swin-T trunk, d = 256, K = 200, window 7.
+    pub fn swin_t() -> Self {
+        Self {
+            preset: "swin-t".into(),
+            backbone: BackboneKind::SwinT(SwinConfig::tiny()),
+            train_backbone: true,
+            d_model: 256,
+            heads: 8,
+            ffn_dim: 1024,
+            trunk_levels: 3,
+            num_levels: 4,
+            num_queries: 200,
+            window: 7,
+            deform_points: 4,
+            decoder_layers: 4,
+            canvas: [800, 800],
+            patch_size: 128,
+            patch_tokens: 64,
+            mlp_ratio: 4.0,
+            mask: MaskCodecConfig::default(),
+        }
+    }
+
+    /// Small numbers for unit tests (pair it with a stand-in backbone).
+    pub fn tiny() -> Self {
+        Self {
+            preset: "tiny".into(),
+            d_model: 32,
+            heads: 4,
+            ffn_dim: 64,
+            num_queries: 10,
+            window: 4,
+            deform_points: 4,
+            canvas: [64, 64],
+            patch_size: 32,
+            patch_tokens: 4,
+            ..Self::cpu()
+        }
+    }
+
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "cpu" => Some(Self::cpu()),
+            "swin-t" | "swin_t" => Some(Self::swin_t()),
+            "tiny" => Some(Self::tiny()),
+            _ => None,
+        }
+    }
+
+    /// Checks the numbers fit together; `SkuPatchNet::new` calls it.
+    pub fn validate(&self) -> Result<(), String> {
+        let d = self.d_model;
+        if self.heads == 0 || d % self.heads != 0 {
+            return Err(format!(
+                "d_model {d} is not a multiple of heads {}",
+                self.heads
+            ));
+        }
+        if d % 4 != 0 {
+            return Err(format!(
+                "d_model {d} must be a multiple of 4 (2-D sine encoding)"
+            ));
+        }
+        if self.num_levels == 0
+            || self.decoder_layers == 0
+            || self.decoder_layers % self.num_levels != 0
+        {
+            return Err(format!(
+                "decoder_layers {} must be a positive multiple of num_levels {}",
+                self.decoder_layers, self.num_levels
+            ));
+        }
+        if self.trunk_levels == 0 || self.trunk_levels > self.num_levels {
+            return Err(format!(
+                "trunk_levels {} must be in 1..=num_levels {}",
+                self.trunk_levels, self.num_levels
+            ));
+        }
+        if self.num_queries == 0
+            || self.deform_points == 0
+            || self.patch_tokens == 0
+            || self.window == 0
+        {
+            return Err(
+                "num_queries, deform_points, patch_tokens and window must be positive".into(),
+            );
+        }
+        if self.canvas[0] == 0 || self.canvas[1] == 0 || self.patch_size == 0 {
+            return Err("canvas and patch_size must be positive".into());
+        }
+        Ok(())
+    }
+}

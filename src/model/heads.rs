@@ -1,1 +1,94 @@
-//! TODO
+//! Task heads (paper III-D), 4-layer FFNs each: class (one logit, target SKU vs no object), box (delta on
+//! the reference box in inverse-sigmoid space) and mask (UQR coefficient vector).
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Linear, VarBuilder};
+
+use crate::model::attention::{linear, linear_const};
+use crate::model::sampling::inverse_sigmoid;
+
+/// Class logit bias: sigmoid(-4.6) ≈ 0.01, the focal-loss prior (few queries are objects at first).
+pub const CLASS_PRIOR_BIAS: f64 = -4.6;
+
+/// `layers` linear layers with ReLU between them.
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+}
+
+impl Mlp {
+    /// Hidden layers are `dim` wide; the last layer's weights are `last_init` (weight, bias) when given.
+    pub fn new(
+        vb: VarBuilder,
+        dim: usize,
+        out: usize,
+        layers: usize,
+        last_init: Option<(f64, f64)>,
+    ) -> Result<Self> {
+        let mut v = Vec::with_capacity(layers);
+        for i in 0..layers {
+            let o = if i + 1 == layers { out } else { dim };
+            let l = match (i + 1 == layers, last_init) {
+                (true, Some((w, b))) => linear_const(vb.pp(i), dim, o, w, b)?,
+                _ => linear(vb.pp(i), dim, o)?,
+            };
+            v.push(l);
+        }
+        Ok(Self { layers: v })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut x = x.clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            x = l.forward(&x)?;
+            if i + 1 < self.layers.len() {
+                x = x.relu()?;
+            }
+        }
+        Ok(x)
+    }
+}
+
+/// What the heads say after one decoder layer.
+#[derive(Clone, Debug)]
+pub struct LayerOutput {
+    /// `[B, K]` class logits (sigmoid = probability of the target SKU).
+    pub logits: Tensor,
+    /// `[B, K, 4]` boxes `(cx, cy, w, h)` in [0, 1] of the canvas.
+    pub boxes: Tensor,
+    /// `[B, K, M]` mask coefficient vectors.
+    pub masks: Tensor,
+}
+
+#[derive(Clone, Debug)]
+pub struct Heads {
+    class: Mlp,
+    boxes: Mlp,
+    mask: Mlp,
+}
+
+impl Heads {
+    pub fn new(vb: VarBuilder, dim: usize, mask_len: usize) -> Result<Self> {
+        Ok(Self {
+            class: Mlp::new(vb.pp("class"), dim, 1, 4, Some((0.0, CLASS_PRIOR_BIAS)))?,
+            // Zero-initialised so the first predictions are the reference boxes.
+            boxes: Mlp::new(vb.pp("box"), dim, 4, 4, Some((0.0, 0.0)))?,
+            mask: Mlp::new(vb.pp("mask"), dim, mask_len, 4, None)?,
+        })
+    }
+
+    /// `objects` `[B, K, d]`, `reference` `[B, K, 4]` boxes the box head refines.
+    pub fn forward(&self, objects: &Tensor, reference: &Tensor) -> Result<LayerOutput> {
+        let logits = self.class.forward(objects)?.squeeze(2)?;
+        let delta = self.boxes.forward(objects)?;
+        let boxes = candle_nn::ops::sigmoid(&(inverse_sigmoid(reference)? + delta)?)?;
+        let masks = self.mask.forward(objects)?;
+        Ok(LayerOutput {
+            logits,
+            boxes,
+            masks,
+        })
+    }
+}

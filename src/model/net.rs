@@ -1,1 +1,462 @@
-//! TODO
+//! The whole SKU-Patch network: trunk -> pyramid tokens -> patch-image correlation encoder -> pyramid
+//! fusion + patch-aware decoder -> heads, and the patch side (trunk -> tokens -> N-to-1).
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
+
+use crate::model::attention::{linear, sine_position_encoding, Norm};
+use crate::model::backbone::Backbone;
+use crate::model::config::{BackboneKind, ModelConfig};
+use crate::model::decoder::{Decoder, DecoderConfig, DecoderInput};
+use crate::model::encoder::{Encoder, EncoderLayerConfig, EncoderState, ImageLevel};
+use crate::model::heads::LayerOutput;
+use crate::model::n_to_1::NToOne;
+
+/// Fused patch tokens of one SKU (N-to-1 output), per level `[T_l, d]`. The registry caches it as bytes.
+#[derive(Clone, Debug)]
+pub struct PatchEmbedding {
+    pub levels: Vec<Tensor>,
+}
+
+const EMBEDDING_MAGIC: &[u8; 4] = b"SKPE";
+const EMBEDDING_VERSION: u32 = 1;
+/// Guards `from_bytes` against absurd headers before it allocates.
+const MAX_LEVELS: usize = 16;
+
+impl PatchEmbedding {
+    /// `"SKPE"`, version u32, level count u32, then per level `T u32, d u32` and `T*d` f32, all
+    /// little-endian. Bit-exact round trip.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut out = Vec::new();
+        out.extend_from_slice(EMBEDDING_MAGIC);
+        out.extend_from_slice(&EMBEDDING_VERSION.to_le_bytes());
+        out.extend_from_slice(&(self.levels.len() as u32).to_le_bytes());
+        for l in &self.levels {
+            // A level that is not [T, d] f32 cannot come from embed_patches; encode it flattened.
+            let (t, d) = l.dims2().unwrap_or((1, l.elem_count()));
+            let data: Vec<f32> = l
+                .to_dtype(DType::F32)
+                .and_then(|x| x.flatten_all())
+                .and_then(|x| x.to_vec1())
+                .unwrap_or_default();
+            out.extend_from_slice(&(t as u32).to_le_bytes());
+            out.extend_from_slice(&(d as u32).to_le_bytes());
+            for v in data {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        out
+    }
+
+    pub fn from_bytes(bytes: &[u8], device: &Device) -> Result<Self> {
+        let mut r = ByteReader { bytes, pos: 0 };
+        if r.take(4)? != EMBEDDING_MAGIC {
+            candle_core::bail!("patch embedding: bad magic");
+        }
+        let version = r.u32()?;
+        if version != EMBEDDING_VERSION {
+            candle_core::bail!("patch embedding: unsupported version {version}");
+        }
+        let n = r.u32()? as usize;
+        if n == 0 || n > MAX_LEVELS {
+            candle_core::bail!("patch embedding: {n} levels");
+        }
+        let mut levels = Vec::with_capacity(n);
+        for _ in 0..n {
+            let t = r.u32()? as usize;
+            let d = r.u32()? as usize;
+            let len = t.checked_mul(d).and_then(|x| x.checked_mul(4));
+            let raw = match len {
+                Some(len) if t > 0 && d > 0 => r.take(len)?,
+                _ => candle_core::bail!("patch embedding: bad level shape {t}x{d}"),
+            };
+            let data: Vec<f32> = raw
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            if data.iter().any(|v| !v.is_finite()) {
+                candle_core::bail!("patch embedding: non-finite value");
+            }
+            levels.push(Tensor::from_vec(data, (t, d), device)?);
+        }
+        if r.pos != bytes.len() {
+            candle_core::bail!("patch embedding: {} trailing bytes", bytes.len() - r.pos);
+        }
+        Ok(Self { levels })
+    }
+}
+
+struct ByteReader<'a> {
+    bytes: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> ByteReader<'a> {
+    fn take(&mut self, n: usize) -> Result<&'a [u8]> {
+        let end = self.pos.checked_add(n).filter(|&e| e <= self.bytes.len());
+        match end {
+            Some(e) => {
+                let s = &self.bytes[self.pos..e];
+                self.pos = e;
+                Ok(s)
+            }
+            None => candle_core::bail!("patch embedding: truncated"),
+        }
+    }
+
+    fn u32(&mut self) -> Result<u32> {
+        let b = self.take(4)?;
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+}
+
+/// Final head outputs plus those of every earlier decoder layer (auxiliary losses).
+#[derive(Clone, Debug)]
+pub struct Predictions {
+    /// `[B, K]` class logits.
+    pub logits: Tensor,
+    /// `[B, K, 4]` `(cx, cy, w, h)` in [0, 1] of the canvas.
+    pub boxes: Tensor,
+    /// `[B, K, M]` mask coefficient vectors.
+    pub masks: Tensor,
+    pub aux: Vec<LayerOutput>,
+}
+
+/// Maps a trunk level (or the previous pyramid level) to d-dim tokens.
+#[derive(Clone, Debug)]
+enum LevelProjection {
+    /// 1x1 projection of a trunk level.
+    Trunk { proj: Linear, norm: Norm },
+    /// Stride-2 3x3 conv on the level below (Deformable-DETR's extra levels).
+    Extra { conv: Conv2d, norm: Norm },
+}
+
+pub struct SkuPatchNet {
+    cfg: ModelConfig,
+    backbone: Box<dyn Backbone>,
+    /// Which trunk outputs feed the pyramid.
+    trunk_start: usize,
+    projections: Vec<LevelProjection>,
+    /// `[L, d]`, added to the image tokens' sine encodings.
+    level_embed: Tensor,
+    /// `[K, d]` initial object tokens and their position embedding.
+    object_init: Tensor,
+    query_pos: Tensor,
+    /// `[K, 2]` each: initial reference boxes, inverse-sigmoid space.
+    ref_centre: Tensor,
+    ref_size: Tensor,
+    encoder: Encoder,
+    decoder: Decoder,
+    n_to_1: NToOne,
+    /// Sine encodings per grid size: they depend only on the shape.
+    pos_cache: Arc<Mutex<HashMap<(usize, usize), Tensor>>>,
+}
+
+impl SkuPatchNet {
+    /// Builds the configured trunk under `vb.pp("backbone")`.
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let backbone: Box<dyn Backbone> = match &cfg.backbone {
+            BackboneKind::EfficientNetLite0 => Box::new(
+                crate::model::efficientnet::EfficientNetLite0::new(vb.pp("backbone"))?,
+            ),
+            BackboneKind::SwinT(s) => {
+                Box::new(crate::model::swin::SwinT::new(vb.pp("backbone"), s)?)
+            }
+        };
+        Self::with_backbone(cfg, backbone, vb)
+    }
+
+    /// Same with a given trunk (tests use small stand-ins).
+    pub fn with_backbone(
+        cfg: &ModelConfig,
+        backbone: Box<dyn Backbone>,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        cfg.validate().map_err(candle_core::Error::msg)?;
+        let d = cfg.d_model;
+        let channels = backbone.out_channels();
+        let strides = backbone.strides();
+        if channels.len() < cfg.trunk_levels || strides.len() != channels.len() {
+            candle_core::bail!(
+                "backbone has {} levels, config wants {}",
+                channels.len(),
+                cfg.trunk_levels
+            );
+        }
+        let trunk_start = channels.len() - cfg.trunk_levels;
+        let mut projections = Vec::with_capacity(cfg.num_levels);
+        let mut level_strides = Vec::with_capacity(cfg.num_levels);
+        for l in 0..cfg.num_levels {
+            let vb = vb.pp(format!("input_proj.{l}"));
+            if l < cfg.trunk_levels {
+                let c = channels[trunk_start + l];
+                projections.push(LevelProjection::Trunk {
+                    proj: linear(vb.pp("proj"), c, d)?,
+                    norm: Norm::new(vb.pp("norm"), d)?,
+                });
+                level_strides.push(strides[trunk_start + l]);
+            } else {
+                // The first extra level reads the coarsest trunk map, later ones the previous extra level.
+                let c_in = if l == cfg.trunk_levels {
+                    channels[channels.len() - 1]
+                } else {
+                    d
+                };
+                let conv_cfg = Conv2dConfig {
+                    padding: 1,
+                    stride: 2,
+                    ..Default::default()
+                };
+                projections.push(LevelProjection::Extra {
+                    conv: candle_nn::conv2d(c_in, d, 3, conv_cfg, vb.pp("conv"))?,
+                    norm: Norm::new(vb.pp("norm"), d)?,
+                });
+                level_strides.push(level_strides[l - 1] * 2);
+            }
+        }
+        // Shifted windows on odd levels, where the map is larger than a window (else a shift does nothing).
+        let shifts: Vec<bool> = level_strides
+            .iter()
+            .enumerate()
+            .map(|(l, &s)| {
+                let side = (cfg.canvas[0].min(cfg.canvas[1]) as usize).div_ceil(s);
+                l % 2 == 1 && side > cfg.window
+            })
+            .collect();
+        let k = cfg.num_queries;
+        let randn = candle_nn::Init::Randn {
+            mean: 0.0,
+            stdev: 1.0,
+        };
+        let encoder = Encoder::new(
+            vb.pp("encoder"),
+            &shifts,
+            EncoderLayerConfig {
+                dim: d,
+                heads: cfg.heads,
+                ffn_dim: cfg.ffn_dim,
+                window: cfg.window,
+                shift: false,
+                mlp_ratio: cfg.mlp_ratio,
+            },
+        )?;
+        let decoder = Decoder::new(
+            vb.pp("decoder"),
+            DecoderConfig {
+                dim: d,
+                heads: cfg.heads,
+                ffn_dim: cfg.ffn_dim,
+                points: cfg.deform_points,
+                levels: cfg.num_levels,
+                layers: cfg.decoder_layers,
+                mask_len: cfg.mask.coefficients,
+            },
+        )?;
+        Ok(Self {
+            trunk_start,
+            projections,
+            level_embed: vb.get_with_hints((cfg.num_levels, d), "level_embed", randn)?,
+            object_init: vb.get_with_hints((k, d), "object_init", randn)?,
+            query_pos: vb.get_with_hints((k, d), "query_pos", randn)?,
+            // Centres spread over the canvas (sigmoid(±2.5) = 0.08..0.92), sizes start at ~0.1.
+            ref_centre: vb.get_with_hints(
+                (k, 2),
+                "ref_centre",
+                candle_nn::Init::Uniform { lo: -2.5, up: 2.5 },
+            )?,
+            ref_size: vb.get_with_hints((k, 2), "ref_size", candle_nn::Init::Const(-2.2))?,
+            encoder,
+            decoder,
+            n_to_1: NToOne::new(vb.pp("n_to_1"), d, cfg.heads, cfg.num_levels)?,
+            pos_cache: Arc::default(),
+            backbone,
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    pub fn backbone(&self) -> &dyn Backbone {
+        self.backbone.as_ref()
+    }
+
+    /// Raw 0..255 images `[B, 3, H, W]` -> pyramid maps `[B, d, h_l, w_l]`, finest first.
+    fn pyramid(&self, images: &Tensor) -> Result<Vec<Tensor>> {
+        let x = self.backbone.normalize(images)?;
+        let mut feats = self.backbone.forward(&x)?;
+        if !self.cfg.train_backbone {
+            feats = feats.iter().map(|f| f.detach()).collect();
+        }
+        let mut out: Vec<Tensor> = Vec::with_capacity(self.projections.len());
+        for (l, p) in self.projections.iter().enumerate() {
+            let map = match p {
+                LevelProjection::Trunk { proj, norm } => {
+                    let f = &feats[self.trunk_start + l];
+                    let (b, c, h, w) = f.dims4()?;
+                    let t = f.reshape((b, c, h * w))?.transpose(1, 2)?;
+                    let t = norm.forward(&proj.forward(&t)?)?;
+                    t.transpose(1, 2)?.reshape((b, self.cfg.d_model, h, w))?
+                }
+                LevelProjection::Extra { conv, norm } => {
+                    let src = if l == self.cfg.trunk_levels {
+                        &feats[feats.len() - 1]
+                    } else {
+                        &out[l - 1]
+                    };
+                    let f = conv.forward(src)?;
+                    let (b, c, h, w) = f.dims4()?;
+                    let t = norm.forward(&f.reshape((b, c, h * w))?.transpose(1, 2)?)?;
+                    t.transpose(1, 2)?.reshape((b, c, h, w))?
+                }
+            };
+            out.push(map);
+        }
+        Ok(out)
+    }
+
+    fn position(&self, h: usize, w: usize, device: &Device) -> Result<Tensor> {
+        let mut cache = self.pos_cache.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(p) = cache.get(&(h, w)) {
+            return Ok(p.clone());
+        }
+        let p = sine_position_encoding(h, w, self.cfg.d_model, device)?;
+        cache.insert((h, w), p.clone());
+        Ok(p)
+    }
+
+    /// `patches`: `[N, 3, P, P]` raw 0..255 of ONE SKU -> fused embedding (N-to-1 over the patches).
+    pub fn embed_patches(&self, patches: &Tensor) -> Result<PatchEmbedding> {
+        let each = self.embed_each(patches)?;
+        self.fuse(&each)
+    }
+
+    /// Per-patch tokens before fusion: trunk levels projected to d, average-pooled to at most
+    /// `patch_tokens` per level.
+    pub fn embed_each(&self, patches: &Tensor) -> Result<Vec<PatchEmbedding>> {
+        let (n, c, _, _) = patches.dims4()?;
+        if n == 0 || c != 3 {
+            candle_core::bail!(
+                "embed_each: expected [N>0, 3, P, P], got {:?}",
+                patches.dims()
+            );
+        }
+        let maps = self.pyramid(patches)?;
+        let mut per_level = Vec::with_capacity(maps.len());
+        for m in &maps {
+            let (_, d, h, w) = m.dims4()?;
+            let k = pool_factor(h, w, self.cfg.patch_tokens);
+            let pooled = if k > 1 {
+                m.avg_pool2d_with_stride((k.min(h), k.min(w)), (k.min(h), k.min(w)))?
+            } else {
+                m.clone()
+            };
+            let (_, _, ph, pw) = pooled.dims4()?;
+            per_level.push(
+                pooled
+                    .reshape((n, d, ph * pw))?
+                    .transpose(1, 2)?
+                    .contiguous()?,
+            );
+        }
+        (0..n)
+            .map(|j| {
+                Ok(PatchEmbedding {
+                    levels: per_level.iter().map(|t| t.get(j)).collect::<Result<_>>()?,
+                })
+            })
+            .collect()
+    }
+
+    /// N-to-1 (eq. 6) over per-patch embeddings, in the given order (the first one is the anchor).
+    pub fn fuse(&self, each: &[PatchEmbedding]) -> Result<PatchEmbedding> {
+        let sets: Vec<Vec<Tensor>> = each.iter().map(|e| e.levels.clone()).collect();
+        Ok(PatchEmbedding {
+            levels: self.n_to_1.forward(&sets)?,
+        })
+    }
+
+    /// `images` `[B, 3, H, W]` raw 0..255 on the canvas; `embeddings`: one per batch item (items may
+    /// share a scene).
+    pub fn forward(&self, images: &Tensor, embeddings: &[&PatchEmbedding]) -> Result<Predictions> {
+        let (b, c, _, _) = images.dims4()?;
+        if c != 3 || b != embeddings.len() || b == 0 {
+            candle_core::bail!(
+                "forward: images {:?} with {} embeddings",
+                images.dims(),
+                embeddings.len()
+            );
+        }
+        let d = self.cfg.d_model;
+        let device = images.device();
+        let levels = self.cfg.num_levels;
+        let mut patch = Vec::with_capacity(levels);
+        for l in 0..levels {
+            let mut items = Vec::with_capacity(b);
+            for e in embeddings {
+                match e.levels.get(l) {
+                    Some(t) if t.rank() == 2 && t.dim(1)? == d => items.push(t.to_device(device)?),
+                    _ => candle_core::bail!("forward: embedding level {l} missing or not [T, {d}]"),
+                }
+            }
+            patch.push(Tensor::stack(&items, 0)?);
+        }
+        let maps = self.pyramid(images)?;
+        let mut image = Vec::with_capacity(levels);
+        for (l, m) in maps.iter().enumerate() {
+            let (_, _, h, w) = m.dims4()?;
+            let pos = self
+                .position(h, w, device)?
+                .broadcast_add(&self.level_embed.get(l)?)?;
+            let tokens = m.reshape((b, d, h * w))?.transpose(1, 2)?.contiguous()?;
+            image.push(ImageLevel { tokens, h, w, pos });
+        }
+        let k = self.cfg.num_queries;
+        let objects = self
+            .object_init
+            .unsqueeze(0)?
+            .broadcast_as((b, k, d))?
+            .contiguous()?;
+        let state = self.encoder.forward(EncoderState {
+            image,
+            patch,
+            objects,
+            query_pos: self.query_pos.clone(),
+        })?;
+        let reference =
+            candle_nn::ops::sigmoid(&Tensor::cat(&[&self.ref_centre, &self.ref_size], 1)?)?
+                .unsqueeze(0)?
+                .broadcast_as((b, k, 4))?
+                .contiguous()?;
+        let mut outputs = self.decoder.forward(&DecoderInput {
+            image: &state.image,
+            patch: &state.patch,
+            objects: &state.objects,
+            query_pos: &state.query_pos,
+            reference: &reference,
+        })?;
+        let last = match outputs.pop() {
+            Some(o) => o,
+            None => candle_core::bail!("decoder produced no output"),
+        };
+        Ok(Predictions {
+            logits: last.logits,
+            boxes: last.boxes,
+            masks: last.masks,
+            aux: outputs,
+        })
+    }
+}
+
+/// Smallest square pooling factor that leaves at most `max_tokens` tokens of an `h` x `w` map.
+fn pool_factor(h: usize, w: usize, max_tokens: usize) -> usize {
+    let mut k = 1;
+    while (h / k).max(1) * (w / k).max(1) > max_tokens && k < h.max(w) {
+        k += 1;
+    }
+    k
+}

@@ -1,1 +1,128 @@
-//! TODO
+//! Bilinear sampling of feature maps at fractional points (candle has no `grid_sample`), and bilinear
+//! resizing of whole maps. Both are built from differentiable ops (index_select, mul, add, matmul) so
+//! gradients reach the values and, for sampling, the point coordinates through the bilinear weights.
+
+use candle_core::{DType, Device, Result, Tensor};
+
+/// Samples `value` at `points` like `grid_sample(mode=bilinear, padding_mode=zeros,
+/// align_corners=False)`.
+///
+/// - `value`: `[B, H*W, C]` (row-major tokens) or `[B, C, H, W]`;
+/// - `points`: `[B, Q, 2]`, normalised `(x, y)` with 0 and 1 the outer edges of the map.
+///
+/// Returns `[B, Q, C]`; corners outside the map contribute zero.
+pub fn bilinear_sample(value: &Tensor, h: usize, w: usize, points: &Tensor) -> Result<Tensor> {
+    let value = match value.rank() {
+        3 => value.clone(),
+        4 => {
+            let (_, _, vh, vw) = value.dims4()?;
+            if (vh, vw) != (h, w) {
+                candle_core::bail!("bilinear_sample: map is {vh}x{vw}, told {h}x{w}");
+            }
+            value.flatten_from(2)?.transpose(1, 2)?
+        }
+        r => candle_core::bail!("bilinear_sample: value must be rank 3 or 4, got {r}"),
+    };
+    let (b, n, c) = value.dims3()?;
+    if n != h * w {
+        candle_core::bail!("bilinear_sample: {n} tokens is not {h}x{w}");
+    }
+    let (pb, q, two) = points.dims3()?;
+    if pb != b || two != 2 {
+        candle_core::bail!(
+            "bilinear_sample: points {:?} do not match value {:?}",
+            points.dims(),
+            value.dims()
+        );
+    }
+    let points = points.to_dtype(value.dtype())?;
+    // Pixel-centre coordinates (align_corners = False).
+    let x = ((points.narrow(2, 0, 1)?.squeeze(2)? * w as f64)? - 0.5)?;
+    let y = ((points.narrow(2, 1, 1)?.squeeze(2)? * h as f64)? - 0.5)?;
+    // Corner positions carry no gradient; the fractional parts do.
+    let x0 = x.detach().floor()?;
+    let y0 = y.detach().floor()?;
+    let fx = (&x - &x0)?;
+    let fy = (&y - &y0)?;
+    let x1 = (&x0 + 1.0)?;
+    let y1 = (&y0 + 1.0)?;
+    let gx = fx.affine(-1.0, 1.0)?;
+    let gy = fy.affine(-1.0, 1.0)?;
+    let corners = [
+        (&x0, &y0, (&gx * &gy)?),
+        (&x1, &y0, (&fx * &gy)?),
+        (&x0, &y1, (&gx * &fy)?),
+        (&x1, &y1, (&fx * &fy)?),
+    ];
+    let mut idx = Vec::with_capacity(4);
+    let mut wts = Vec::with_capacity(4);
+    for (cx, cy, wt) in corners {
+        let inside = cx
+            .ge(0.0)?
+            .to_dtype(DType::F32)?
+            .mul(&cx.le((w - 1) as f64)?.to_dtype(DType::F32)?)?
+            .mul(&cy.ge(0.0)?.to_dtype(DType::F32)?)?
+            .mul(&cy.le((h - 1) as f64)?.to_dtype(DType::F32)?)?
+            .to_dtype(wt.dtype())?;
+        wts.push((wt * inside)?);
+        let flat =
+            ((cy.clamp(0.0, (h - 1) as f64)? * w as f64)? + cx.clamp(0.0, (w - 1) as f64)?)?;
+        idx.push(flat.to_dtype(DType::U32)?);
+    }
+    // [B, Q, 4] row indices into the flattened [B*N, C] value, batch offsets added in u32.
+    let offsets = Tensor::arange(0u32, b as u32, value.device())?
+        .affine(n as f64, 0.0)?
+        .reshape((b, 1, 1))?;
+    let idx = Tensor::stack(&idx, 2)?
+        .broadcast_add(&offsets)?
+        .flatten_all()?;
+    let wts = Tensor::stack(&wts, 2)?.unsqueeze(3)?; // [B, Q, 4, 1]
+    let gathered = value
+        .reshape((b * n, c))?
+        .index_select(&idx, 0)?
+        .reshape((b, q, 4, c))?;
+    gathered.broadcast_mul(&wts)?.sum(2)
+}
+
+/// `[out, in]` matrix of 1-D bilinear interpolation weights, PyTorch `align_corners=False` semantics.
+fn interpolation_matrix(input: usize, output: usize, device: &Device) -> Result<Tensor> {
+    let mut m = vec![0f32; output * input];
+    let scale = input as f64 / output as f64;
+    for o in 0..output {
+        let src = ((o as f64 + 0.5) * scale - 0.5).max(0.0);
+        let i0 = (src.floor() as usize).min(input - 1);
+        let i1 = (i0 + 1).min(input - 1);
+        let l1 = (src - i0 as f64) as f32;
+        m[o * input + i0] += 1.0 - l1;
+        m[o * input + i1] += l1;
+    }
+    Tensor::from_vec(m, (output, input), device)
+}
+
+/// Bilinear resize of `[B, C, h, w]` to `[B, C, out_h, out_w]` (like `F.interpolate(mode="bilinear",
+/// align_corners=False)`), as two matmuls so it has a backward pass (candle's `upsample_bilinear2d`
+/// does not).
+pub fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    if h == 0 || w == 0 {
+        candle_core::bail!("resize_bilinear: empty input");
+    }
+    let aw = interpolation_matrix(w, out_w, x.device())?.to_dtype(x.dtype())?; // [out_w, w]
+    let ah = interpolation_matrix(h, out_h, x.device())?.to_dtype(x.dtype())?; // [out_h, h]
+    let t = x.reshape((b * c * h, w))?.matmul(&aw.t()?)?; // [B*C*h, out_w]
+    let t = t.reshape((b * c, h, out_w))?;
+    let ah = ah
+        .unsqueeze(0)?
+        .broadcast_as((b * c, out_h, h))?
+        .contiguous()?;
+    ah.matmul(&t)?.reshape((b, c, out_h, out_w))
+}
+
+/// `log(x / (1 - x))`, clamped so boxes at 0 or 1 stay finite (Deformable-DETR box refinement).
+pub fn inverse_sigmoid(x: &Tensor) -> Result<Tensor> {
+    let eps = 1e-5;
+    let x = x.clamp(0.0, 1.0)?;
+    let num = x.clamp(eps, 1.0)?;
+    let den = x.affine(-1.0, 1.0)?.clamp(eps, 1.0)?;
+    num.log()? - den.log()?
+}

@@ -1,0 +1,495 @@
+//! The SKU-Patch network: shapes, batching exactness, checkpoint and embedding round trips, bilinear
+//! sampling against a naive loop (values and gradients), N-to-1, and CPU latency.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Module, Result, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use skupatch::model::backbone::Backbone;
+use skupatch::model::checkpoint;
+use skupatch::model::config::ModelConfig;
+use skupatch::model::net::{PatchEmbedding, SkuPatchNet};
+use skupatch::model::sampling::{bilinear_sample, resize_bilinear};
+
+/// A small trunk for fast tests: average pooling to strides 8/16/32 and a 1x1 conv per level.
+struct StandIn {
+    convs: Vec<candle_nn::Conv2d>,
+}
+
+impl StandIn {
+    fn new(vb: VarBuilder) -> Result<Self> {
+        let convs = [8usize, 12, 16]
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| candle_nn::conv2d(3, c, 1, Default::default(), vb.pp(i)))
+            .collect::<Result<_>>()?;
+        Ok(Self { convs })
+    }
+}
+
+impl Backbone for StandIn {
+    fn forward(&self, x: &Tensor) -> Result<Vec<Tensor>> {
+        [8usize, 16, 32]
+            .iter()
+            .zip(&self.convs)
+            .map(|(&s, conv)| conv.forward(&x.avg_pool2d(s)?)?.relu())
+            .collect()
+    }
+    fn out_channels(&self) -> Vec<usize> {
+        vec![8, 12, 16]
+    }
+    fn strides(&self) -> Vec<usize> {
+        vec![8, 16, 32]
+    }
+    fn normalize(&self, rgb: &Tensor) -> Result<Tensor> {
+        (rgb - 127.0)? / 128.0
+    }
+}
+
+fn tiny_net(vm: &VarMap, cfg: &ModelConfig) -> SkuPatchNet {
+    let vb = VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu);
+    let backbone = StandIn::new(vb.pp("backbone")).unwrap();
+    SkuPatchNet::with_backbone(cfg, Box::new(backbone), vb).unwrap()
+}
+
+fn rand_images(n: usize, h: usize, w: usize, seed: f64) -> Tensor {
+    // Deterministic "images": smooth patterns plus noise, in 0..255.
+    let noise = Tensor::rand(0f32, 255f32, (n, 3, h, w), &Device::Cpu).unwrap();
+    noise
+        .affine(0.5, seed)
+        .unwrap()
+        .clamp(0f32, 255f32)
+        .unwrap()
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn output_shapes_tiny() {
+    let cfg = ModelConfig::tiny();
+    let vm = VarMap::new();
+    let net = tiny_net(&vm, &cfg);
+    let p = cfg.patch_size as usize;
+    let emb = net.embed_patches(&rand_images(3, p, p, 10.0)).unwrap();
+    assert_eq!(emb.levels.len(), cfg.num_levels);
+    for l in &emb.levels {
+        let (t, d) = l.dims2().unwrap();
+        assert!(t >= 1 && t <= cfg.patch_tokens, "{t} tokens");
+        assert_eq!(d, cfg.d_model);
+    }
+    let [w, h] = cfg.canvas;
+    let out = net
+        .forward(&rand_images(2, h as usize, w as usize, 0.0), &[&emb, &emb])
+        .unwrap();
+    let k = cfg.num_queries;
+    assert_eq!(out.logits.dims(), &[2, k]);
+    assert_eq!(out.boxes.dims(), &[2, k, 4]);
+    assert_eq!(out.masks.dims(), &[2, k, cfg.mask.coefficients]);
+    assert_eq!(out.aux.len(), cfg.decoder_layers - 1);
+    let b: Vec<f32> = out.boxes.flatten_all().unwrap().to_vec1().unwrap();
+    assert!(b.iter().all(|v| (0.0..=1.0).contains(v)), "boxes in [0, 1]");
+    // Class prior: sigmoid(logit) starts near 0.01.
+    let mean_logit = out.logits.mean_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!((mean_logit + 4.6).abs() < 1.0, "mean logit {mean_logit}");
+}
+
+#[test]
+fn batched_forward_equals_per_item() {
+    let cfg = ModelConfig::tiny();
+    let vm = VarMap::new();
+    let net = tiny_net(&vm, &cfg);
+    let p = cfg.patch_size as usize;
+    let e1 = net.embed_patches(&rand_images(1, p, p, 0.0)).unwrap();
+    let e2 = net.embed_patches(&rand_images(2, p, p, 60.0)).unwrap();
+    let [w, h] = cfg.canvas;
+    let scene = rand_images(1, h as usize, w as usize, 20.0);
+    let other = rand_images(1, h as usize, w as usize, 90.0);
+    // Items 0 and 1 share a scene with different SKUs, item 2 is another scene.
+    let images = Tensor::cat(&[&scene, &scene, &other], 0).unwrap();
+    let embs = [&e1, &e2, &e1];
+    let batched = net.forward(&images, &embs).unwrap();
+    let mut worst = 0f32;
+    for i in 0..3 {
+        let single = net
+            .forward(&images.narrow(0, i, 1).unwrap(), &[embs[i]])
+            .unwrap();
+        for (a, b) in [
+            (&batched.logits, &single.logits),
+            (&batched.boxes, &single.boxes),
+            (&batched.masks, &single.masks),
+            (&batched.aux[0].boxes, &single.aux[0].boxes),
+        ] {
+            worst = worst.max(max_abs_diff(&a.narrow(0, i, 1).unwrap(), b));
+        }
+    }
+    println!("batched vs single max abs diff {worst:e}");
+    assert!(worst <= 1e-4, "batched vs single differ by {worst}");
+    // Different SKUs on one scene give different answers (the patch matters).
+    assert!(
+        max_abs_diff(
+            &batched.logits.get(0).unwrap(),
+            &batched.logits.get(1).unwrap()
+        ) > 1e-6
+    );
+}
+
+#[test]
+fn embedding_bytes_round_trip_and_garbage() {
+    let cfg = ModelConfig::tiny();
+    let vm = VarMap::new();
+    let net = tiny_net(&vm, &cfg);
+    let p = cfg.patch_size as usize;
+    let emb = net.embed_patches(&rand_images(2, p, p, 5.0)).unwrap();
+    let bytes = emb.to_bytes();
+    let back = PatchEmbedding::from_bytes(&bytes, &Device::Cpu).unwrap();
+    assert_eq!(back.levels.len(), emb.levels.len());
+    for (a, b) in emb.levels.iter().zip(&back.levels) {
+        assert_eq!(a.dims(), b.dims());
+        let a: Vec<u32> = a
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .map(|v| v.to_bits())
+            .collect();
+        let b: Vec<u32> = b
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+            .iter()
+            .map(|v| v.to_bits())
+            .collect();
+        assert_eq!(a, b, "bit-exact");
+    }
+    assert_eq!(back.to_bytes(), bytes);
+    let dev = Device::Cpu;
+    assert!(PatchEmbedding::from_bytes(&[], &dev).is_err());
+    assert!(PatchEmbedding::from_bytes(b"hello world, not an embedding", &dev).is_err());
+    assert!(
+        PatchEmbedding::from_bytes(&bytes[..bytes.len() - 1], &dev).is_err(),
+        "truncated"
+    );
+    let mut extra = bytes.clone();
+    extra.push(0);
+    assert!(
+        PatchEmbedding::from_bytes(&extra, &dev).is_err(),
+        "trailing byte"
+    );
+    let mut version = bytes.clone();
+    version[4] = 99;
+    assert!(
+        PatchEmbedding::from_bytes(&version, &dev).is_err(),
+        "unknown version"
+    );
+    let mut huge = bytes[..12].to_vec();
+    huge.extend_from_slice(&u32::MAX.to_le_bytes());
+    huge.extend_from_slice(&u32::MAX.to_le_bytes());
+    assert!(
+        PatchEmbedding::from_bytes(&huge, &dev).is_err(),
+        "absurd shape"
+    );
+    let mut nan = bytes.clone();
+    let first_value = 12 + 8;
+    nan[first_value..first_value + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    assert!(PatchEmbedding::from_bytes(&nan, &dev).is_err(), "NaN");
+}
+
+#[test]
+fn n_to_1_with_one_patch_is_the_first_patch() {
+    let cfg = ModelConfig::tiny();
+    let vm = VarMap::new();
+    let net = tiny_net(&vm, &cfg);
+    let p = cfg.patch_size as usize;
+    let each = net.embed_each(&rand_images(3, p, p, 30.0)).unwrap();
+    assert_eq!(each.len(), 3);
+    let one = net.fuse(&each[..1]).unwrap();
+    for (a, b) in one.levels.iter().zip(&each[0].levels) {
+        assert_eq!(max_abs_diff(a, b), 0.0);
+    }
+    let three = net.fuse(&each).unwrap();
+    let moved: f32 = three
+        .levels
+        .iter()
+        .zip(&each[0].levels)
+        .map(|(a, b)| max_abs_diff(a, b))
+        .fold(0.0, f32::max);
+    assert!(moved > 1e-4, "other patches change the fused tokens");
+    // embed_patches is embed_each + fuse.
+    let direct = net.embed_patches(&rand_images(3, p, p, 30.0));
+    assert!(direct.is_ok());
+}
+
+/// Naive per-point bilinear sampling (grid_sample, zeros padding, align_corners=False).
+fn naive_sample(value: &[f64], h: usize, w: usize, c: usize, px: f64, py: f64) -> Vec<f64> {
+    let x = px * w as f64 - 0.5;
+    let y = py * h as f64 - 0.5;
+    let (x0, y0) = (x.floor(), y.floor());
+    let mut out = vec![0.0; c];
+    for (dx, dy) in [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (1.0, 1.0)] {
+        let (cx, cy) = (x0 + dx, y0 + dy);
+        let wt = (1.0 - (x - cx).abs()) * (1.0 - (y - cy).abs());
+        if cx < 0.0 || cy < 0.0 || cx > (w - 1) as f64 || cy > (h - 1) as f64 {
+            continue;
+        }
+        let idx = (cy as usize * w + cx as usize) * c;
+        for k in 0..c {
+            out[k] += wt * value[idx + k];
+        }
+    }
+    out
+}
+
+#[test]
+fn bilinear_sample_matches_naive_loop() {
+    let dev = Device::Cpu;
+    let (b, h, w, c, q) = (2, 5, 7, 3, 40);
+    let value = Tensor::randn(0f32, 1f32, (b, h * w, c), &dev).unwrap();
+    // Points include some outside the map, to check zero padding.
+    let points = Tensor::rand(-0.2f32, 1.2f32, (b, q, 2), &dev).unwrap();
+    let got = bilinear_sample(&value, h, w, &points).unwrap();
+    assert_eq!(got.dims(), &[b, q, c]);
+    let v: Vec<Vec<Vec<f32>>> = value.to_vec3().unwrap();
+    let p: Vec<Vec<Vec<f32>>> = points.to_vec3().unwrap();
+    let g: Vec<Vec<Vec<f32>>> = got.to_vec3().unwrap();
+    let mut worst = 0f64;
+    for bi in 0..b {
+        let flat: Vec<f64> = v[bi].iter().flatten().map(|&x| x as f64).collect();
+        for qi in 0..q {
+            let want = naive_sample(&flat, h, w, c, p[bi][qi][0] as f64, p[bi][qi][1] as f64);
+            for k in 0..c {
+                worst = worst.max((want[k] - g[bi][qi][k] as f64).abs());
+            }
+        }
+    }
+    println!("bilinear_sample vs loop max abs diff {worst:e}");
+    assert!(worst <= 1e-5, "max abs diff {worst}");
+    // [B, C, H, W] input gives the same.
+    let nchw = value
+        .transpose(1, 2)
+        .unwrap()
+        .reshape((b, c, h, w))
+        .unwrap();
+    assert!(max_abs_diff(&bilinear_sample(&nchw, h, w, &points).unwrap(), &got) <= 1e-6);
+}
+
+#[test]
+fn bilinear_sample_gradient_wrt_points() {
+    let dev = Device::Cpu;
+    let (b, h, w, c, q) = (1, 4, 6, 2, 12);
+    let value = Tensor::randn(0f64, 1f64, (b, h * w, c), &dev).unwrap();
+    let weights = Tensor::randn(0f64, 1f64, (b, q, c), &dev).unwrap();
+    // Keep points away from pixel-centre lines, where bilinear interpolation has kinks.
+    let mut pts = Vec::new();
+    for i in 0..q {
+        let fx = ((i * 7 % 11) as f64 + 0.3) / 11.0;
+        let fy = ((i * 5 % 9) as f64 + 0.4) / 9.0;
+        pts.push(((fx * w as f64).floor() + 0.5 + 0.37) / w as f64);
+        pts.push(((fy * h as f64).floor() + 0.5 + 0.61) / h as f64);
+    }
+    let points = Var::from_vec(pts.clone(), (b, q, 2), &dev).unwrap();
+    let loss = |p: &Tensor| -> Tensor {
+        (bilinear_sample(&value, h, w, p).unwrap() * &weights)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+    };
+    let grads = loss(points.as_tensor()).backward().unwrap();
+    let g: Vec<f64> = grads
+        .get(points.as_tensor())
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let eps = 1e-6;
+    let mut worst = 0f64;
+    for i in 0..pts.len() {
+        let mut plus = pts.clone();
+        plus[i] += eps;
+        let mut minus = pts.clone();
+        minus[i] -= eps;
+        let lp = loss(&Tensor::from_vec(plus, (b, q, 2), &dev).unwrap())
+            .to_scalar::<f64>()
+            .unwrap();
+        let lm = loss(&Tensor::from_vec(minus, (b, q, 2), &dev).unwrap())
+            .to_scalar::<f64>()
+            .unwrap();
+        worst = worst.max(((lp - lm) / (2.0 * eps) - g[i]).abs());
+    }
+    assert!(
+        g.iter().any(|v| v.abs() > 1e-3),
+        "gradient is not trivially zero"
+    );
+    println!("points gradient vs finite differences max abs diff {worst:e}");
+    assert!(worst < 1e-5, "max abs diff {worst}");
+    // Values get gradients too.
+    let vvar = Var::from_tensor(&value).unwrap();
+    let grads = (bilinear_sample(vvar.as_tensor(), h, w, points.as_tensor()).unwrap() * &weights)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    assert!(grads.get(vvar.as_tensor()).is_some());
+}
+
+#[test]
+fn resize_bilinear_matches_candle_upsample() {
+    let dev = Device::Cpu;
+    let x = Tensor::randn(0f32, 1f32, (2, 3, 5, 7), &dev).unwrap();
+    for (oh, ow) in [(10, 14), (9, 13), (5, 7), (3, 4)] {
+        let ours = resize_bilinear(&x, oh, ow).unwrap();
+        let theirs = x.upsample_bilinear2d(oh, ow, false).unwrap();
+        let diff = max_abs_diff(&ours, &theirs);
+        assert!(diff <= 1e-5, "{oh}x{ow}: {diff}");
+    }
+}
+
+#[test]
+fn training_mode_backward_reaches_new_layers() {
+    let cfg = ModelConfig::tiny();
+    let vm = VarMap::new();
+    let net = tiny_net(&vm, &cfg);
+    let p = cfg.patch_size as usize;
+    let each = net.embed_each(&rand_images(2, p, p, 40.0)).unwrap();
+    let emb = net.fuse(&each).unwrap();
+    let [w, h] = cfg.canvas;
+    let out = net
+        .forward(&rand_images(1, h as usize, w as usize, 0.0), &[&emb])
+        .unwrap();
+    let loss = (out.logits.sum_all().unwrap()
+        + out.boxes.sum_all().unwrap()
+        + out.masks.sqr().unwrap().sum_all().unwrap())
+    .unwrap();
+    let grads = loss.backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    let with_grad = data
+        .values()
+        .filter(|v| grads.get(v.as_tensor()).is_some())
+        .count();
+    let names_with_grad: Vec<&String> = data
+        .iter()
+        .filter(|(_, v)| grads.get(v.as_tensor()).is_some())
+        .map(|(k, _)| k)
+        .collect();
+    for must in [
+        "ref_centre",
+        "decoder.layers.0.deformable.offsets.weight",
+        "n_to_1.0.attn.q.weight",
+        "input_proj.3.conv.weight",
+    ] {
+        assert!(
+            names_with_grad.iter().any(|n| n.as_str() == must),
+            "{must} gets no gradient"
+        );
+    }
+    // The trunk is frozen (train_backbone = false): no gradient reaches it.
+    assert!(!names_with_grad.iter().any(|n| n.starts_with("backbone.")));
+    println!("{with_grad} of {} variables get gradients", data.len());
+}
+
+#[test]
+fn checkpoint_round_trip_identical_outputs() {
+    // The real EfficientNet-Lite0 trunk (random weights) at the tiny sizes.
+    let cfg = ModelConfig::tiny();
+    let vm = VarMap::new();
+    let net =
+        SkuPatchNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let p = cfg.patch_size as usize;
+    let patches = rand_images(2, p, p, 15.0);
+    let [w, h] = cfg.canvas;
+    let images = rand_images(1, h as usize, w as usize, 25.0);
+    let emb = net.embed_patches(&patches).unwrap();
+    let before = net.forward(&images, &[&emb]).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let id = checkpoint::save(dir.path(), &vm, &cfg, DType::F32).unwrap();
+    assert!(
+        id.starts_with("tiny-") && id.len() == "tiny-".len() + 12,
+        "{id}"
+    );
+    let loaded = checkpoint::load(dir.path(), &Device::Cpu).unwrap();
+    assert_eq!(loaded.model_id, id);
+    let emb2 = loaded.net.embed_patches(&patches).unwrap();
+    let after = loaded.net.forward(&images, &[&emb2]).unwrap();
+    assert_eq!(max_abs_diff(&before.logits, &after.logits), 0.0);
+    assert_eq!(max_abs_diff(&before.boxes, &after.boxes), 0.0);
+    assert_eq!(max_abs_diff(&before.masks, &after.masks), 0.0);
+    // f16 checkpoints load (cast to f32) and stay close; their id differs.
+    let dir16 = tempfile::tempdir().unwrap();
+    let id16 = checkpoint::save(dir16.path(), &vm, &cfg, DType::F16).unwrap();
+    assert_ne!(id16, id);
+    let l16 = checkpoint::load(dir16.path(), &Device::Cpu).unwrap();
+    let out16 = l16
+        .net
+        .forward(&images, &[&l16.net.embed_patches(&patches).unwrap()])
+        .unwrap();
+    let d16 = max_abs_diff(&before.boxes, &out16.boxes);
+    println!("f16 checkpoint: max box diff {d16:e}");
+    assert!(d16 < 0.05, "f16 box diff {d16}");
+    assert!(checkpoint::load(&dir.path().join("missing"), &Device::Cpu).is_err());
+}
+
+#[test]
+fn swin_t_preset_small_canvas() {
+    let mut cfg = ModelConfig::swin_t();
+    cfg.canvas = [128, 128];
+    cfg.num_queries = 20;
+    let vm = VarMap::new();
+    let net =
+        SkuPatchNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    let emb = net.embed_patches(&rand_images(1, 64, 64, 0.0)).unwrap();
+    let out = net
+        .forward(&rand_images(2, 128, 128, 9.0), &[&emb, &emb])
+        .unwrap();
+    assert_eq!(out.logits.dims(), &[2, 20]);
+    assert_eq!(out.boxes.dims(), &[2, 20, 4]);
+    assert_eq!(out.masks.dims(), &[2, 20, cfg.mask.coefficients]);
+}
+
+#[test]
+fn cpu_preset_latency() {
+    let cfg = ModelConfig::cpu();
+    let vm = VarMap::new();
+    let net =
+        SkuPatchNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    // Inference path: plain tensors (no Vars), so fast kernels are used, as after checkpoint::load.
+    let dir = tempfile::tempdir().unwrap();
+    checkpoint::save(dir.path(), &vm, &cfg, DType::F32).unwrap();
+    let net_inf = checkpoint::load(dir.path(), &Device::Cpu).unwrap().net;
+    drop(net);
+    let p = cfg.patch_size as usize;
+    let emb = net_inf.embed_patches(&rand_images(3, p, p, 0.0)).unwrap();
+    let [w, h] = cfg.canvas;
+    for batch in [1usize, 4] {
+        let images = rand_images(batch, h as usize, w as usize, 0.0);
+        let embs: Vec<&PatchEmbedding> = (0..batch).map(|_| &emb).collect();
+        let out = net_inf.forward(&images, &embs).unwrap(); // warm-up
+        assert_eq!(out.logits.dims(), &[batch, cfg.num_queries]);
+        let runs = 3;
+        let t = Instant::now();
+        for _ in 0..runs {
+            net_inf.forward(&images, &embs).unwrap();
+        }
+        let ms = t.elapsed().as_secs_f64() * 1000.0 / runs as f64;
+        let trunk = Instant::now();
+        for _ in 0..runs {
+            let x = net_inf.backbone().normalize(&images).unwrap();
+            net_inf.backbone().forward(&x).unwrap();
+        }
+        let trunk_ms = trunk.elapsed().as_secs_f64() * 1000.0 / runs as f64;
+        println!("cpu preset forward, batch {batch}: {ms:.1} ms ({trunk_ms:.1} ms trunk)");
+    }
+}
