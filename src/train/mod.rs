@@ -1,10 +1,656 @@
-//! Training of the SKU-Patch network on the dataset format of `crate::dataset`.
+//! Training of the SKU-Patch network on the dataset format of `crate::dataset` (`skupatch train`).
 //!
 //! `matcher` (Hungarian, matching cost), `loss` (focal + L1 + GIoU + mask vector, auxiliary layers),
 //! `boxes` (box geometry), `optim` (AdamW with groups, clipping, schedule), `data` (sampling,
-//! augmentation, prefetch).
+//! augmentation, prefetch). A run directory holds `config.json` + `model.safetensors` (f32, loadable
+//! by `model::checkpoint::load`), `optimizer.safetensors` (AdamW moments) and `train_state.json`.
 
 pub mod boxes;
+pub mod data;
 pub mod loss;
 pub mod matcher;
 pub mod optim;
+
+use std::collections::HashMap;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use serde::{Deserialize, Serialize};
+
+use crate::model::checkpoint;
+use crate::model::config::ModelConfig;
+use crate::model::net::{PatchEmbedding, SkuPatchNet};
+use data::{AugmentConfig, Batch, DataConfig, Prefetcher, TrainData};
+use loss::{criterion, LayerPreds, LossConfig, LossParts};
+use optim::{clip_factor, global_grad_norm, AdamW, AdamWConfig, LrSchedule, ParamGroup};
+
+/// Prefix of the trunk's variables (the network builds it under `vb.pp("backbone")`).
+pub const BACKBONE_PREFIX: &str = "backbone.";
+pub const STATE_FILE: &str = "train_state.json";
+pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+
+/// Everything a run needs; serialised into `train_state.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Model preset (`ModelConfig::preset`), unless `model` is given.
+    pub preset: String,
+    /// Explicit model config (tests, experiments); overrides `preset`.
+    #[serde(default)]
+    pub model: Option<ModelConfig>,
+    pub data_dir: PathBuf,
+    pub out_dir: PathBuf,
+    /// Total steps of the run (a resumed run stops at the same total).
+    pub steps: u64,
+    pub batch_size: usize,
+    /// Peak learning rate of the new layers.
+    pub lr: f64,
+    /// Trunk learning rate relative to `lr` (used only when the model config trains the trunk).
+    pub backbone_lr_mult: f64,
+    pub weight_decay: f64,
+    /// Max global gradient norm; 0 disables clipping.
+    pub grad_clip: f64,
+    pub warmup_steps: u64,
+    /// Cosine decay ends at `lr * min_lr_factor`.
+    pub min_lr_factor: f64,
+    /// Pretrained trunk (safetensors, original names) copied under `backbone.`.
+    pub init_backbone: Option<PathBuf>,
+    /// Continue from `out_dir` when it holds a checkpoint.
+    pub resume: bool,
+    /// Save every this many steps (0: only at the end).
+    pub checkpoint_every: u64,
+    /// Log a line every this many steps (0: silent).
+    pub log_every: u64,
+    pub seed: u64,
+    /// Up to this many patches per sample (a random 1..=N).
+    pub max_patches: usize,
+    pub negative_fraction: f64,
+    pub augment: AugmentConfig,
+    pub loss: LossConfig,
+    /// Batches prepared ahead by the data thread.
+    pub prefetch: usize,
+}
+
+impl TrainConfig {
+    /// Defaults for a preset: lr 1e-4, batch 4, AdamW wd 1e-4, clip 0.1, 5% warmup.
+    pub fn new(preset: &str, data_dir: &Path, out_dir: &Path) -> Self {
+        Self {
+            preset: preset.into(),
+            model: None,
+            data_dir: data_dir.into(),
+            out_dir: out_dir.into(),
+            steps: 1000,
+            batch_size: 4,
+            lr: 1e-4,
+            backbone_lr_mult: 0.1,
+            weight_decay: 1e-4,
+            grad_clip: 0.1,
+            warmup_steps: 50,
+            min_lr_factor: 0.1,
+            init_backbone: None,
+            resume: false,
+            checkpoint_every: 500,
+            log_every: 10,
+            seed: 0,
+            max_patches: 5,
+            negative_fraction: 0.1,
+            augment: AugmentConfig::default(),
+            loss: LossConfig::default(),
+            prefetch: 2,
+        }
+    }
+
+    pub fn model_config(&self) -> Result<ModelConfig> {
+        match &self.model {
+            Some(m) => Ok(m.clone()),
+            None => ModelConfig::preset(&self.preset)
+                .with_context(|| format!("unknown model preset {:?}", self.preset)),
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        ensure!(self.batch_size >= 1, "batch_size must be at least 1");
+        ensure!(self.steps >= 1, "steps must be at least 1");
+        ensure!(self.lr > 0.0 && self.lr.is_finite(), "lr must be positive");
+        ensure!(self.max_patches >= 1, "max_patches must be at least 1");
+        ensure!(
+            (0.0..=1.0).contains(&self.negative_fraction),
+            "negative_fraction must be in [0, 1]"
+        );
+        Ok(())
+    }
+}
+
+/// Loss terms of one step (final decoder layer's parts, weighted total over all layers).
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct LossRecord {
+    pub step: u64,
+    pub total: f32,
+    pub class: f32,
+    pub bbox_l1: f32,
+    pub giou: f32,
+    pub mask: f32,
+    pub grad_norm: f32,
+    pub lr: f32,
+    pub secs: f32,
+}
+
+/// `train_state.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Steps completed.
+    pub step: u64,
+    /// Batch RNG: the stream of step `s` is `data::step_rng(seed, s)`, so `(seed, step)` is its state.
+    pub seed: u64,
+    pub config: TrainConfig,
+    pub history: Vec<LossRecord>,
+}
+
+/// What [`train`] returns.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainSummary {
+    pub start_step: u64,
+    pub final_step: u64,
+    pub steps_run: u64,
+    /// Mean wall time per step, the first (warm-up) step of this session excluded when possible.
+    pub secs_per_step: f64,
+    /// Mean total loss over the first and last `log_every` (at least 1) steps of the history.
+    pub first_loss: f32,
+    pub last_loss: f32,
+    pub trainable_params: usize,
+    pub backbone_tensors_loaded: usize,
+    pub history: Vec<LossRecord>,
+}
+
+/// The network with its variables and optimiser.
+pub struct Trainer {
+    cfg: TrainConfig,
+    model_cfg: ModelConfig,
+    varmap: VarMap,
+    net: SkuPatchNet,
+    opt: AdamW,
+    schedule: LrSchedule,
+    step: u64,
+    history: Vec<LossRecord>,
+    backbone_loaded: usize,
+}
+
+impl Trainer {
+    /// Builds the network; with `cfg.resume` and a checkpoint in `out_dir`, restores weights, moments
+    /// and step, otherwise initialises the trunk from `init_backbone` (when given).
+    pub fn new(cfg: TrainConfig) -> Result<Self> {
+        cfg.validate()?;
+        let device = Device::Cpu;
+        let varmap = VarMap::new();
+        let state_path = cfg.out_dir.join(STATE_FILE);
+        let resuming = cfg.resume && state_path.exists();
+        let (model_cfg, state) = if resuming {
+            let text = std::fs::read_to_string(&state_path)
+                .with_context(|| format!("reading {}", state_path.display()))?;
+            let state: TrainState = serde_json::from_str(&text)
+                .with_context(|| format!("parsing {}", state_path.display()))?;
+            let cfg_path = cfg.out_dir.join(checkpoint::CONFIG_FILE);
+            let model_cfg: ModelConfig = serde_json::from_slice(
+                &std::fs::read(&cfg_path)
+                    .with_context(|| format!("reading {}", cfg_path.display()))?,
+            )?;
+            (model_cfg, Some(state))
+        } else {
+            (cfg.model_config()?, None)
+        };
+        // Weights must be in the VarMap before the network is built: the trunk folds batch norms at
+        // construction, so values set afterwards would never reach it.
+        let mut backbone_loaded = 0;
+        if resuming {
+            let path = cfg.out_dir.join(checkpoint::WEIGHTS_FILE);
+            let n = preload(&varmap, &path, "", &device)?;
+            ensure!(n > 0, "{} holds no tensors", path.display());
+        } else if let Some(p) = &cfg.init_backbone {
+            backbone_loaded = preload(&varmap, p, BACKBONE_PREFIX, &device)?;
+            ensure!(backbone_loaded > 0, "{} holds no tensors", p.display());
+        }
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+        let net = SkuPatchNet::new(&model_cfg, vb).context("building the network")?;
+        let groups = param_groups(&varmap, &model_cfg, cfg.backbone_lr_mult);
+        ensure!(
+            groups.iter().any(|g| !g.vars.is_empty()),
+            "the network has no trainable variables"
+        );
+        let opt_cfg = AdamWConfig {
+            weight_decay: cfg.weight_decay,
+            ..AdamWConfig::default()
+        };
+        let mut opt = AdamW::new(groups, opt_cfg)?;
+        let schedule = LrSchedule {
+            base: cfg.lr,
+            warmup: cfg.warmup_steps,
+            total: cfg.steps,
+            min_factor: cfg.min_lr_factor,
+        };
+        let (step, history) = match state {
+            Some(s) => {
+                let opt_path = cfg.out_dir.join(OPTIMIZER_FILE);
+                if opt_path.exists() {
+                    let moments = candle_core::safetensors::load(&opt_path, &device)
+                        .with_context(|| format!("reading {}", opt_path.display()))?;
+                    opt.load_state(&moments)?;
+                }
+                (s.step, s.history)
+            }
+            None => (0, Vec::new()),
+        };
+        Ok(Self {
+            cfg,
+            model_cfg,
+            varmap,
+            net,
+            opt,
+            schedule,
+            step,
+            history,
+            backbone_loaded,
+        })
+    }
+
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    pub fn model_config(&self) -> &ModelConfig {
+        &self.model_cfg
+    }
+
+    pub fn net(&self) -> &SkuPatchNet {
+        &self.net
+    }
+
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// Steps completed.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    pub fn history(&self) -> &[LossRecord] {
+        &self.history
+    }
+
+    /// Trunk tensors copied from `init_backbone`.
+    pub fn backbone_tensors_loaded(&self) -> usize {
+        self.backbone_loaded
+    }
+
+    /// The optimised variables, by name.
+    pub fn trainable_vars(&self) -> Vec<(String, Var)> {
+        self.opt
+            .vars()
+            .map(|(n, v)| (n.to_string(), v.clone()))
+            .collect()
+    }
+
+    pub fn trainable_params(&self) -> usize {
+        self.opt.num_params()
+    }
+
+    /// Data settings matching this model (canvas, patch size, codec) and the run's sampling options.
+    pub fn data_config(&self) -> DataConfig {
+        DataConfig {
+            canvas: self.model_cfg.canvas,
+            patch_size: self.model_cfg.patch_size,
+            max_patches: self.cfg.max_patches,
+            negative_fraction: self.cfg.negative_fraction,
+            mask: self.model_cfg.mask,
+            augment: self.cfg.augment,
+        }
+    }
+
+    /// Forward pass and loss of a batch.
+    pub fn loss(&self, batch: &Batch) -> Result<LossParts> {
+        // All patches of the batch go through the trunk in one call, then are fused per sample.
+        let counts: Vec<usize> = batch
+            .patches
+            .iter()
+            .map(|p| p.dim(0))
+            .collect::<candle_core::Result<_>>()?;
+        let all = Tensor::cat(&batch.patches, 0)?;
+        let mut each = self.net.embed_each(&all)?.into_iter();
+        let mut fused: Vec<PatchEmbedding> = Vec::with_capacity(counts.len());
+        for n in counts {
+            let mine: Vec<PatchEmbedding> = each.by_ref().take(n).collect();
+            fused.push(self.net.fuse(&mine)?);
+        }
+        let refs: Vec<&PatchEmbedding> = fused.iter().collect();
+        let preds = self.net.forward(&batch.images, &refs)?;
+        let mut layers = vec![LayerPreds {
+            logits: &preds.logits,
+            boxes: &preds.boxes,
+            masks: &preds.masks,
+        }];
+        layers.extend(preds.aux.iter().map(|a| LayerPreds {
+            logits: &a.logits,
+            boxes: &a.boxes,
+            masks: &a.masks,
+        }));
+        criterion(&layers, &batch.targets, &self.cfg.loss)
+    }
+
+    /// Loss and gradients of a batch, without updating anything.
+    pub fn loss_and_grads(&self, batch: &Batch) -> Result<(LossParts, GradStore)> {
+        let parts = self.loss(batch)?;
+        let grads = parts.total.backward()?;
+        Ok((parts, grads))
+    }
+
+    /// One optimisation step on `batch`.
+    pub fn train_step(&mut self, batch: &Batch) -> Result<LossRecord> {
+        let t0 = Instant::now();
+        let (parts, grads) = self.loss_and_grads(batch)?;
+        let total: f32 = parts.total.to_scalar()?;
+        if !total.is_finite() {
+            bail!("loss is {total} at step {}", self.step);
+        }
+        let norm = global_grad_norm(&grads, self.opt.vars().map(|(_, v)| v))?;
+        if !norm.is_finite() {
+            bail!("gradient norm is {norm} at step {}", self.step);
+        }
+        let lr = self.schedule.at(self.step);
+        self.opt
+            .step(&grads, lr, clip_factor(norm, self.cfg.grad_clip))?;
+        self.step += 1;
+        let rec = LossRecord {
+            step: self.step,
+            total,
+            class: parts.class,
+            bbox_l1: parts.bbox_l1,
+            giou: parts.giou,
+            mask: parts.mask,
+            grad_norm: norm as f32,
+            lr: lr as f32,
+            secs: t0.elapsed().as_secs_f32(),
+        };
+        self.history.push(rec);
+        Ok(rec)
+    }
+
+    /// Writes the run directory: f32 checkpoint, optimiser moments, `train_state.json`.
+    pub fn save(&self) -> Result<()> {
+        let dir = &self.cfg.out_dir;
+        checkpoint::save(dir, &self.varmap, &self.model_cfg, DType::F32)?;
+        candle_core::safetensors::save(&self.opt.state()?, dir.join(OPTIMIZER_FILE))
+            .with_context(|| format!("writing optimizer state in {}", dir.display()))?;
+        let state = TrainState {
+            step: self.step,
+            seed: self.cfg.seed,
+            config: self.cfg.clone(),
+            history: self.history.clone(),
+        };
+        // Written last and atomically: a run directory with a state file is complete.
+        let tmp = dir.join(format!("{STATE_FILE}.tmp"));
+        std::fs::write(&tmp, serde_json::to_vec_pretty(&state)?)?;
+        std::fs::rename(&tmp, dir.join(STATE_FILE))?;
+        Ok(())
+    }
+}
+
+/// Inserts every tensor of a safetensors file into `varmap` as a variable named `prefix + name`.
+/// Returns how many were inserted.
+fn preload(varmap: &VarMap, path: &Path, prefix: &str, device: &Device) -> Result<usize> {
+    let tensors = candle_core::safetensors::load(path, device)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let mut data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("var map lock poisoned"))?;
+    let n = tensors.len();
+    for (name, t) in tensors {
+        let t = if t.dtype() == DType::F32 {
+            t
+        } else {
+            t.to_dtype(DType::F32)?
+        };
+        data.insert(format!("{prefix}{name}"), Var::from_tensor(&t)?);
+    }
+    Ok(n)
+}
+
+/// New layers at lr x1; the trunk at `backbone_lr_mult` when the model trains it, else left out.
+fn param_groups(varmap: &VarMap, model: &ModelConfig, backbone_lr_mult: f64) -> Vec<ParamGroup> {
+    let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let mut heads = ParamGroup {
+        name: "new".into(),
+        lr_mult: 1.0,
+        vars: Vec::new(),
+    };
+    let mut trunk = ParamGroup {
+        name: "backbone".into(),
+        lr_mult: backbone_lr_mult,
+        vars: Vec::new(),
+    };
+    for n in names {
+        let v = data[n].clone();
+        if n.starts_with(BACKBONE_PREFIX) {
+            if model.train_backbone {
+                trunk.vars.push((n.clone(), v));
+            }
+        } else {
+            heads.vars.push((n.clone(), v));
+        }
+    }
+    vec![heads, trunk]
+}
+
+/// Runs (or resumes) training per `cfg`: data thread, optimisation, logging, checkpoints.
+pub fn train(cfg: &TrainConfig) -> Result<TrainSummary> {
+    let mut trainer = Trainer::new(cfg.clone())?;
+    std::fs::create_dir_all(&cfg.out_dir)
+        .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
+    let data = Arc::new(TrainData::open(&cfg.data_dir, trainer.data_config())?);
+    let start = trainer.step();
+    if start >= cfg.steps {
+        return Ok(summary(&trainer, start, 0, 0.0));
+    }
+    let prefetch = Prefetcher::spawn(
+        data,
+        cfg.seed,
+        start,
+        cfg.steps,
+        cfg.batch_size,
+        cfg.prefetch,
+    );
+    let mut progress = Progress::new(start, cfg.steps, cfg.log_every);
+    let t0 = Instant::now();
+    let mut warm = None;
+    while trainer.step() < cfg.steps {
+        let (step, batch) = prefetch.next()?;
+        ensure!(
+            step == trainer.step(),
+            "data thread at step {step}, trainer at {}",
+            trainer.step()
+        );
+        let rec = trainer.train_step(&batch)?;
+        if warm.is_none() {
+            warm = Some((Instant::now(), trainer.step()));
+        }
+        progress.update(&rec);
+        let done = trainer.step() == cfg.steps;
+        if done || (cfg.checkpoint_every > 0 && trainer.step() % cfg.checkpoint_every == 0) {
+            trainer.save()?;
+        }
+    }
+    progress.finish();
+    let run = trainer.step() - start;
+    let secs = match warm {
+        Some((t, s)) if trainer.step() > s => {
+            t.elapsed().as_secs_f64() / (trainer.step() - s) as f64
+        }
+        _ => t0.elapsed().as_secs_f64() / run.max(1) as f64,
+    };
+    Ok(summary(&trainer, start, run, secs))
+}
+
+fn summary(t: &Trainer, start: u64, run: u64, secs: f64) -> TrainSummary {
+    let h = t.history();
+    let w = (t.config().log_every.max(1) as usize).min(h.len().max(1));
+    let mean = |s: &[LossRecord]| {
+        if s.is_empty() {
+            f32::NAN
+        } else {
+            s.iter().map(|r| r.total).sum::<f32>() / s.len() as f32
+        }
+    };
+    TrainSummary {
+        start_step: start,
+        final_step: t.step(),
+        steps_run: run,
+        secs_per_step: secs,
+        first_loss: mean(&h[..w.min(h.len())]),
+        last_loss: mean(&h[h.len().saturating_sub(w)..]),
+        trainable_params: t.trainable_params(),
+        backbone_tensors_loaded: t.backbone_tensors_loaded(),
+        history: h.to_vec(),
+    }
+}
+
+/// A progress bar on a terminal, else a plain line every `log_every` steps (on stderr).
+struct Progress {
+    bar: Option<indicatif::ProgressBar>,
+    every: u64,
+    total: u64,
+    start: u64,
+    t0: Instant,
+    window: Vec<LossRecord>,
+}
+
+impl Progress {
+    fn new(start: u64, total: u64, every: u64) -> Self {
+        let bar = (every > 0 && std::io::stderr().is_terminal()).then(|| {
+            let b = indicatif::ProgressBar::new(total);
+            if let Ok(style) = indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} {per_sec} eta {eta} {msg}",
+            ) {
+                b.set_style(style);
+            }
+            b.set_position(start);
+            b
+        });
+        Self {
+            bar,
+            every,
+            total,
+            start,
+            t0: Instant::now(),
+            window: Vec::new(),
+        }
+    }
+
+    fn update(&mut self, r: &LossRecord) {
+        if self.every == 0 {
+            return;
+        }
+        self.window.push(*r);
+        if r.step % self.every != 0 && r.step != self.total {
+            return;
+        }
+        let n = self.window.len() as f32;
+        let avg = |f: fn(&LossRecord) -> f32| self.window.iter().map(f).sum::<f32>() / n;
+        let msg = format!(
+            "loss {:.4} (cls {:.4} l1 {:.4} giou {:.4} mask {:.4}) |g| {:.3} lr {:.2e}",
+            avg(|r| r.total),
+            avg(|r| r.class),
+            avg(|r| r.bbox_l1),
+            avg(|r| r.giou),
+            avg(|r| r.mask),
+            avg(|r| r.grad_norm),
+            r.lr
+        );
+        self.window.clear();
+        match &self.bar {
+            Some(b) => {
+                b.set_position(r.step);
+                b.set_message(msg);
+            }
+            None => {
+                let done = (r.step - self.start) as f64;
+                let el = self.t0.elapsed().as_secs_f64();
+                let rate = done / el.max(1e-9);
+                let eta = (self.total - r.step) as f64 / rate.max(1e-9);
+                eprintln!(
+                    "step {}/{} {msg} {:.3} it/s {:.2} s/it eta {:.0}s",
+                    r.step,
+                    self.total,
+                    rate,
+                    1.0 / rate.max(1e-9),
+                    eta
+                );
+            }
+        }
+    }
+
+    fn finish(&self) {
+        if let Some(b) = &self.bar {
+            b.finish();
+        }
+    }
+}
+
+/// Writes a shippable checkpoint of a run: same config, weights cast to `dtype` (F16 to ship),
+/// optimiser state and history left behind. Returns the exported model id.
+pub fn export(run_dir: &Path, dest_dir: &Path, dtype: DType) -> Result<String> {
+    let cfg_path = run_dir.join(checkpoint::CONFIG_FILE);
+    let model_cfg: ModelConfig = serde_json::from_slice(
+        &std::fs::read(&cfg_path).with_context(|| format!("reading {}", cfg_path.display()))?,
+    )
+    .with_context(|| format!("parsing {}", cfg_path.display()))?;
+    let varmap = VarMap::new();
+    let n = preload(
+        &varmap,
+        &run_dir.join(checkpoint::WEIGHTS_FILE),
+        "",
+        &Device::Cpu,
+    )?;
+    ensure!(n > 0, "{} has no weights", run_dir.display());
+    checkpoint::save(dest_dir, &varmap, &model_cfg, dtype)
+}
+
+/// Names of the variables in `vars` whose gradient is missing, all zero or not finite.
+pub fn vars_without_gradient(vars: &[(String, Var)], grads: &GradStore) -> Result<Vec<String>> {
+    let mut bad = Vec::new();
+    for (name, v) in vars {
+        let ok = match grads.get(v.as_tensor()) {
+            None => false,
+            Some(g) => {
+                let a = g.abs()?.flatten_all()?;
+                let sum: f32 = a.sum_all()?.to_scalar()?;
+                sum.is_finite() && sum > 0.0
+            }
+        };
+        if !ok {
+            bad.push(name.clone());
+        }
+    }
+    Ok(bad)
+}
+
+/// Named tensors of a map, for tests comparing checkpoints.
+pub fn snapshot(varmap: &VarMap) -> HashMap<String, Tensor> {
+    let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
+    data.iter()
+        .map(|(k, v)| {
+            (
+                k.clone(),
+                v.as_tensor()
+                    .copy()
+                    .unwrap_or_else(|_| v.as_tensor().clone()),
+            )
+        })
+        .collect()
+}
