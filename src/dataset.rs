@@ -112,18 +112,22 @@ impl DatasetDir {
 
     /// Patch files of one SKU, sorted by file name so "the first N patches" is reproducible.
     pub fn patch_paths(&self, sku_id: &str) -> Result<Vec<PathBuf>> {
-        let dir = self.root.join("patches").join(sku_id);
-        let mut paths: Vec<PathBuf> = std::fs::read_dir(&dir)
-            .with_context(|| format!("listing patches in {}", dir.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| {
-                matches!(
-                    p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
-                    Some("png" | "jpg" | "jpeg")
-                )
-            })
-            .collect();
-        paths.sort();
-        Ok(paths)
+        list_images(&self.root.join("patches").join(sku_id))
     }
+}
+
+/// PNG/JPEG files directly in `dir`, sorted by name.
+pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("listing images in {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            matches!(
+                p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
+                Some("png" | "jpg" | "jpeg")
+            )
+        })
+        .collect();
+    paths.sort();
+    Ok(paths)
 }

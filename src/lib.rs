@@ -4,14 +4,14 @@
 //! `model` (the network), `postprocess` + `rle` (instances out), `train`/`eval`/`synth` (reproducible
 //! checkpoint).
 
-// pub mod api; (enabled once the model lands)
+pub mod api;
 pub mod batcher;
 pub mod config;
 pub mod dataset;
 pub mod eval;
 pub mod imageio;
 pub mod model;
-// pub mod pipeline; (enabled once the model lands)
+pub mod pipeline;
 pub mod postprocess;
 pub mod rle;
 pub mod store;

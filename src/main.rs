@@ -1,3 +1,289 @@
-fn main() {
-    println!("skupatch");
+//! `skupatch`: serve | segment | synth | train | export | eval.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+use skupatch::config::{LogFormat, ServeConfig, DEFAULT_MODEL_DIR};
+
+#[derive(Parser)]
+#[command(name = "skupatch", version, about = "Patch-guided instance segmentation of unseen SKUs, served over gRPC")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the gRPC service (SkuRegistry, Segmenter, health, reflection).
+    Serve(ServeConfig),
+    /// Segment one image offline: patches of one SKU + a scene -> result.json (+ overlay PNG).
+    Segment(SegmentArgs),
+    /// Write a synthetic auto-store dataset (COCO + patches).
+    Synth(SynthArgs),
+    /// Train the network on a dataset directory.
+    Train(TrainArgs),
+    /// Turn a training run into a shippable checkpoint (f16 safetensors + config).
+    Export(ExportArgs),
+    /// COCO-style evaluation of a checkpoint on a dataset directory.
+    Eval(EvalArgs),
+}
+
+#[derive(clap::Args)]
+struct SegmentArgs {
+    #[arg(long, default_value = DEFAULT_MODEL_DIR)]
+    model: PathBuf,
+    /// Folder of one SKU's patch photos (PNG/JPEG).
+    #[arg(long)]
+    patches: PathBuf,
+    #[arg(long)]
+    image: PathBuf,
+    #[arg(long, default_value = "result.json")]
+    out: PathBuf,
+    #[arg(long)]
+    overlay: Option<PathBuf>,
+    /// The SKU id written into the result.
+    #[arg(long, default_value = "sku")]
+    sku_id: String,
+    #[arg(long, default_value_t = 0.3)]
+    score_threshold: f32,
+    #[arg(long, default_value_t = 100)]
+    max_instances: usize,
+}
+
+#[derive(clap::Args)]
+struct SynthArgs {
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 200)]
+    scenes: usize,
+    #[arg(long, default_value_t = 40)]
+    skus: usize,
+    #[arg(long, default_value_t = 5)]
+    patches_per_sku: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// train or test: disjoint SKUs and texture sources.
+    #[arg(long, default_value = "train")]
+    split: String,
+    #[arg(long, default_value_t = 640)]
+    width: u32,
+    #[arg(long, default_value_t = 480)]
+    height: u32,
+    #[arg(long, default_value_t = 0.5)]
+    hard_fraction: f32,
+    /// Real photos to use as packaging artwork (scripts/fetch_pretrained.sh puts some in pretrained/photos).
+    #[arg(long)]
+    photos: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct TrainArgs {
+    /// Model preset: cpu or swin-t.
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+    #[arg(long)]
+    data: PathBuf,
+    /// Run directory (checkpoints, optimiser state, loss history).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 1000)]
+    steps: u64,
+    #[arg(long, default_value_t = 4)]
+    batch_size: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
+    #[arg(long)]
+    init_backbone: Option<PathBuf>,
+    /// Continue the run in --out.
+    #[arg(long)]
+    resume: bool,
+    #[arg(long, default_value_t = 200)]
+    checkpoint_every: u64,
+    #[arg(long, default_value_t = 10)]
+    log_every: u64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value_t = 5)]
+    max_patches: usize,
+    /// Warm-up steps of the learning rate.
+    #[arg(long)]
+    warmup_steps: Option<u64>,
+}
+
+#[derive(clap::Args)]
+struct ExportArgs {
+    #[arg(long)]
+    run: PathBuf,
+    #[arg(long, default_value = DEFAULT_MODEL_DIR)]
+    out: PathBuf,
+    /// f16 or f32.
+    #[arg(long, default_value = "f16")]
+    dtype: String,
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    #[arg(long, default_value = DEFAULT_MODEL_DIR)]
+    model: PathBuf,
+    #[arg(long)]
+    data: PathBuf,
+    /// Patch counts to evaluate with, e.g. 1,5.
+    #[arg(long, value_delimiter = ',', default_value = "1,5")]
+    patches: Vec<usize>,
+    #[arg(long, default_value = "eval_report.json")]
+    out: PathBuf,
+    /// Evaluate only the first N images.
+    #[arg(long)]
+    limit: Option<usize>,
+}
+
+fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    match format {
+        LogFormat::Json => builder.json().init(),
+        LogFormat::Text => builder.init(),
+    }
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Serve(cfg) => {
+            init_logging(cfg.log_format);
+            serve(cfg)
+        }
+        Command::Segment(a) => {
+            init_logging(LogFormat::Text);
+            segment(a)
+        }
+        Command::Synth(a) => {
+            init_logging(LogFormat::Text);
+            synth(a)
+        }
+        Command::Train(a) => {
+            init_logging(LogFormat::Text);
+            train(a)
+        }
+        Command::Export(a) => {
+            let dtype = match a.dtype.as_str() {
+                "f16" => candle_core::DType::F16,
+                "f32" => candle_core::DType::F32,
+                other => anyhow::bail!("--dtype {other:?}: use f16 or f32"),
+            };
+            let id = skupatch::train::export(&a.run, &a.out, dtype)?;
+            println!("exported {} -> {} (model id {id})", a.run.display(), a.out.display());
+            Ok(())
+        }
+        Command::Eval(a) => {
+            init_logging(LogFormat::Text);
+            eval(a)
+        }
+    }
+}
+
+fn serve(cfg: ServeConfig) -> Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async move {
+        if let Some(addr) = cfg.metrics_listen {
+            skupatch::api::install_metrics(addr)?;
+            tracing::info!(%addr, "metrics on /metrics");
+        }
+        let server = skupatch::api::start(cfg, skupatch::api::shutdown_signal()).await?;
+        server.wait().await
+    })
+}
+
+fn segment(a: SegmentArgs) -> Result<()> {
+    let pipeline = skupatch::pipeline::Pipeline::load(&a.model)?;
+    let ds_patches = skupatch::dataset::list_images(&a.patches)?;
+    anyhow::ensure!(!ds_patches.is_empty(), "no PNG/JPEG patches in {}", a.patches.display());
+    let patches = ds_patches
+        .iter()
+        .map(|p| Ok(image::open(p).with_context(|| format!("reading {}", p.display()))?.to_rgb8()))
+        .collect::<Result<Vec<_>>>()?;
+    let scene = image::open(&a.image).with_context(|| format!("reading {}", a.image.display()))?.to_rgb8();
+    let t = std::time::Instant::now();
+    let emb = pipeline.embed_patches(&patches)?;
+    let pp = skupatch::postprocess::PostprocessConfig {
+        score_threshold: a.score_threshold,
+        max_instances: a.max_instances,
+        mask_threshold: 0.5,
+        nms_iou: Some(0.7),
+    };
+    let instances = pipeline.segment(&scene, &[&emb], &pp)?.remove(0);
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    let json = skupatch::pipeline::response_json(&a.sku_id, &instances, &scene, pipeline.model_id());
+    std::fs::write(&a.out, serde_json::to_string_pretty(&json)?)?;
+    if let Some(path) = &a.overlay {
+        skupatch::pipeline::overlay(&scene, &instances).save(path)?;
+    }
+    println!(
+        "{} instances of {} in {} ({ms:.0} ms) -> {}",
+        instances.len(),
+        a.sku_id,
+        a.image.display(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn synth(a: SynthArgs) -> Result<()> {
+    let cfg = skupatch::synth::SynthConfig {
+        out_dir: a.out,
+        scenes: a.scenes,
+        skus: a.skus,
+        patches_per_sku: a.patches_per_sku,
+        seed: a.seed,
+        split: a.split.parse()?,
+        width: a.width,
+        height: a.height,
+        hard_fraction: a.hard_fraction,
+        photos_dir: a.photos,
+        ..Default::default()
+    };
+    let t = std::time::Instant::now();
+    let s = skupatch::synth::generate(&cfg)?;
+    println!(
+        "wrote {} images, {} annotations, {} SKUs to {} in {:.1} s",
+        s.images,
+        s.annotations,
+        s.skus,
+        cfg.out_dir.display(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn train(a: TrainArgs) -> Result<()> {
+    let mut cfg = skupatch::train::TrainConfig::new(&a.preset, &a.data, &a.out);
+    cfg.steps = a.steps;
+    cfg.batch_size = a.batch_size;
+    cfg.lr = a.lr;
+    cfg.init_backbone = a.init_backbone;
+    cfg.resume = a.resume;
+    cfg.checkpoint_every = a.checkpoint_every;
+    cfg.log_every = a.log_every;
+    cfg.seed = a.seed;
+    cfg.max_patches = a.max_patches;
+    if let Some(w) = a.warmup_steps {
+        cfg.warmup_steps = w;
+    }
+    let summary = skupatch::train::train(&cfg)?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}
+
+fn eval(a: EvalArgs) -> Result<()> {
+    let pipeline = skupatch::pipeline::Pipeline::load(&a.model)?;
+    let report = skupatch::eval::predict::evaluate_model(
+        &pipeline,
+        &skupatch::eval::predict::PredictConfig { data_dir: a.data, patch_counts: a.patches, limit: a.limit },
+    )?;
+    report.save_json(&a.out)?;
+    println!("{}", report.to_json_pretty()?);
+    Ok(())
 }

@@ -64,10 +64,7 @@ impl Pipeline {
     pub fn embed_patches(&self, patches: &[RgbImage]) -> Result<PatchEmbedding> {
         anyhow::ensure!(!patches.is_empty(), "no patches to embed");
         let size = self.config.patch_size as u32;
-        let tensors = patches
-            .iter()
-            .map(|p| preprocess::patch_to_tensor(p, size))
-            .collect::<candle_core::Result<Vec<_>>>()?;
+        let tensors: Vec<Tensor> = patches.iter().map(|p| preprocess::patch_to_tensor(p, size)).collect();
         let batch = Tensor::stack(&tensors, 0)?;
         Ok(self.net.embed_patches(&batch)?)
     }
@@ -81,7 +78,7 @@ impl Pipeline {
     }
 
     pub fn prepare_scene(&self, image: &RgbImage) -> Result<Scene> {
-        let (tensor, letterbox) = preprocess::image_to_canvas(image, self.config.canvas)?;
+        let (tensor, letterbox) = preprocess::image_to_canvas(image, self.config.canvas);
         Ok(Scene { tensor, letterbox })
     }
 
@@ -155,3 +152,60 @@ impl crate::batcher::BatchRunner for SegmentRunner {
     }
 }
 
+
+/// `SegmentResponse` in proto3's JSON mapping (what grpcurl prints), for the offline `segment` command.
+pub fn response_json(sku_id: &str, instances: &[Instance], image: &RgbImage, model_id: &str) -> serde_json::Value {
+    let instances: Vec<serde_json::Value> = instances
+        .iter()
+        .map(|i| {
+            serde_json::json!({
+                "skuId": sku_id,
+                "score": i.score,
+                "box": {"x": i.bbox[0], "y": i.bbox[1], "width": i.bbox[2], "height": i.bbox[3]},
+                "mask": {"height": i.mask.height, "width": i.mask.width, "counts": i.mask.to_compressed(), "area": i.mask.area()},
+                "rotatedBox": {
+                    "centerX": i.rotated_box.center_x, "centerY": i.rotated_box.center_y,
+                    "width": i.rotated_box.width, "height": i.rotated_box.height, "angleDeg": i.rotated_box.angle_deg,
+                },
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "instances": instances,
+        "imageWidth": image.width(),
+        "imageHeight": image.height(),
+        "modelId": model_id,
+    })
+}
+
+/// The scene with each instance's mask tinted in its own colour and its box outlined, for a person to check.
+pub fn overlay(image: &RgbImage, instances: &[Instance]) -> RgbImage {
+    const COLOURS: [[u8; 3]; 8] =
+        [[255, 64, 64], [64, 220, 64], [64, 128, 255], [255, 200, 0], [255, 0, 255], [0, 230, 230], [255, 128, 0], [160, 90, 255]];
+    let mut out = image.clone();
+    let (w, h) = image.dimensions();
+    for (k, inst) in instances.iter().enumerate() {
+        let c = COLOURS[k % COLOURS.len()];
+        let mask = inst.mask.to_mask();
+        for (idx, &m) in mask.iter().enumerate() {
+            if m != 0 {
+                let p = out.get_pixel_mut(idx as u32 % w, idx as u32 / w);
+                for ch in 0..3 {
+                    p.0[ch] = ((p.0[ch] as u16 + c[ch] as u16) / 2) as u8;
+                }
+            }
+        }
+        let [x, y, bw, bh] = inst.bbox;
+        let (x0, y0) = (x.max(0.0) as u32, y.max(0.0) as u32);
+        let (x1, y1) = (((x + bw) as u32).min(w - 1), ((y + bh) as u32).min(h - 1));
+        for xx in x0..=x1 {
+            out.put_pixel(xx, y0.min(h - 1), image::Rgb(c));
+            out.put_pixel(xx, y1, image::Rgb(c));
+        }
+        for yy in y0..=y1 {
+            out.put_pixel(x0.min(w - 1), yy, image::Rgb(c));
+            out.put_pixel(x1, yy, image::Rgb(c));
+        }
+    }
+    out
+}

@@ -7,6 +7,7 @@
 
 mod coco;
 mod iou;
+pub mod predict;
 mod report;
 
 use serde::{Deserialize, Serialize};

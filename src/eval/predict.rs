@@ -1,0 +1,101 @@
+//! Running a checkpoint over a dataset directory to get COCO detections, then the report.
+//!
+//! Protocol: for every image, the model is asked for each SKU that has (non-crowd) instances in it, as a
+//! picking controller asks for SKUs it knows are in the bin; other SKUs in the scene are distractors.
+//! Each SKU is embedded from its first N patch files (sorted by name), for every N asked.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+
+use super::{EvalReport, PatchRun};
+use crate::dataset::{CocoDetection, CocoRle, DatasetDir};
+use crate::model::net::PatchEmbedding;
+use crate::pipeline::Pipeline;
+use crate::postprocess::PostprocessConfig;
+
+pub struct PredictConfig {
+    pub data_dir: PathBuf,
+    /// Patches per SKU to evaluate with, e.g. [1, 5].
+    pub patch_counts: Vec<usize>,
+    /// Only the first N images.
+    pub limit: Option<usize>,
+}
+
+/// Detections kept per image and category, as COCOeval's maxDets.
+pub const MAX_DETS: usize = 100;
+/// Low, so the precision-recall curve is complete.
+pub const EVAL_SCORE_THRESHOLD: f32 = 0.05;
+
+pub fn evaluate_model(pipeline: &Pipeline, cfg: &PredictConfig) -> Result<EvalReport> {
+    let mut ds = DatasetDir::open(&cfg.data_dir)?;
+    if let Some(n) = cfg.limit {
+        ds.coco.images.truncate(n);
+        let keep: BTreeSet<u64> = ds.coco.images.iter().map(|i| i.id).collect();
+        ds.coco.annotations.retain(|a| keep.contains(&a.image_id));
+    }
+    let mut runs = Vec::new();
+    for &n in &cfg.patch_counts {
+        let t = std::time::Instant::now();
+        let detections = predict(pipeline, &ds, n)?;
+        tracing::info!(patches = n, detections = detections.len(), secs = t.elapsed().as_secs_f32(), "predicted");
+        runs.push(PatchRun { num_patches: n, detections });
+    }
+    EvalReport::from_runs(&ds.coco, &runs, MAX_DETS)
+}
+
+/// COCO detections of the model on every image, SKUs embedded from their first `num_patches` patches.
+pub fn predict(pipeline: &Pipeline, ds: &DatasetDir, num_patches: usize) -> Result<Vec<CocoDetection>> {
+    let names: BTreeMap<u64, &str> = ds.coco.categories.iter().map(|c| (c.id, c.name.as_str())).collect();
+    let mut embeddings: BTreeMap<u64, PatchEmbedding> = BTreeMap::new();
+    let by_image = ds.coco.annotations_by_image();
+    let pp = PostprocessConfig {
+        score_threshold: EVAL_SCORE_THRESHOLD,
+        max_instances: MAX_DETS,
+        mask_threshold: 0.5,
+        nms_iou: Some(0.7),
+    };
+    let mut out = Vec::new();
+    for image in &ds.coco.images {
+        let cats: BTreeSet<u64> = by_image
+            .get(&image.id)
+            .map(|anns| anns.iter().filter(|a| a.iscrowd == 0).map(|a| a.category_id).collect())
+            .unwrap_or_default();
+        if cats.is_empty() {
+            continue;
+        }
+        for &c in &cats {
+            if !embeddings.contains_key(&c) {
+                let sku = names.get(&c).with_context(|| format!("annotation category {c} has no category entry"))?;
+                let paths = ds.patch_paths(sku)?;
+                let patches = paths
+                    .iter()
+                    .take(num_patches.max(1))
+                    .map(|p| Ok(image::open(p).with_context(|| format!("reading {}", p.display()))?.to_rgb8()))
+                    .collect::<Result<Vec<_>>>()?;
+                anyhow::ensure!(!patches.is_empty(), "SKU {sku} has no patches");
+                embeddings.insert(c, pipeline.embed_patches(&patches)?);
+            }
+        }
+        let path = ds.image_path(image);
+        let rgb = image::open(&path).with_context(|| format!("reading {}", path.display()))?.to_rgb8();
+        let cat_list: Vec<u64> = cats.into_iter().collect();
+        let embs: Vec<&PatchEmbedding> = cat_list.iter().map(|c| &embeddings[c]).collect();
+        for (chunk_cats, chunk_embs) in cat_list.chunks(8).zip(embs.chunks(8)) {
+            let per_sku = pipeline.segment(&rgb, chunk_embs, &pp)?;
+            for (&c, instances) in chunk_cats.iter().zip(per_sku) {
+                for inst in instances {
+                    out.push(CocoDetection {
+                        image_id: image.id,
+                        category_id: c,
+                        segmentation: CocoRle { size: [inst.mask.height, inst.mask.width], counts: inst.mask.to_compressed() },
+                        bbox: inst.bbox,
+                        score: inst.score,
+                    });
+                }
+            }
+        }
+    }
+    Ok(out)
+}

@@ -1,0 +1,409 @@
+//! The real server on an ephemeral loopback port, a temporary SQLite file, the shipped checkpoint, and a
+//! tonic client: registry lifecycle, segmentation, every bad-input row, restart persistence, batching,
+//! deadlines, cancellation and auth.
+
+use std::io::Cursor;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use image::{ImageFormat, Rgb, RgbImage};
+use skupatch::api::{self, RunningServer};
+use skupatch::config::ServeConfig;
+use skupatch::proto::segmenter_client::SegmenterClient;
+use skupatch::proto::sku_registry_client::SkuRegistryClient;
+use skupatch::proto::*;
+use skupatch::rle::Rle;
+use tonic::transport::Channel;
+use tonic::Code;
+
+fn model_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("models/cpu")
+}
+
+fn config(db: &Path) -> ServeConfig {
+    let mut cfg = ServeConfig::defaults();
+    cfg.listen = "127.0.0.1:0".parse().unwrap();
+    cfg.database = format!("sqlite://{}?mode=rwc", db.display());
+    cfg.model = model_dir();
+    cfg
+}
+
+async fn start(cfg: ServeConfig) -> RunningServer {
+    let server = api::start(cfg, std::future::pending()).await.expect("server starts");
+    server.ready().await.expect("model loads");
+    server
+}
+
+async fn clients(server: &RunningServer) -> (SkuRegistryClient<Channel>, SegmenterClient<Channel>) {
+    let ch = Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.unwrap();
+    (
+        SkuRegistryClient::new(ch.clone()).max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20),
+        SegmenterClient::new(ch).max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20),
+    )
+}
+
+fn png(img: &RgbImage) -> Vec<u8> {
+    let mut out = Vec::new();
+    img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png).unwrap();
+    out
+}
+
+/// A product: a striped rectangle with a dot, on grey.
+fn product(w: u32, h: u32, hue: u8) -> RgbImage {
+    RgbImage::from_fn(w, h, |x, y| {
+        let stripe = (y / 6) % 2 == 0;
+        let (cx, cy) = (w as i32 / 2, h as i32 / 2);
+        let d = (x as i32 - cx).pow(2) + (y as i32 - cy).pow(2);
+        if d < (w.min(h) as i32 / 5).pow(2) {
+            Rgb([250, 250, 250])
+        } else if stripe {
+            Rgb([hue, 40, 255 - hue])
+        } else {
+            Rgb([255 - hue / 2, hue, 60])
+        }
+    })
+}
+
+fn patches(n: usize, hue: u8) -> Vec<Vec<u8>> {
+    (0..n).map(|i| png(&product(96 + 8 * i as u32, 96, hue))).collect()
+}
+
+/// A bin with a few copies of the product.
+fn scene(hue: u8) -> RgbImage {
+    let mut img = RgbImage::from_pixel(640, 480, Rgb([70, 80, 95]));
+    let item = product(120, 90, hue);
+    for (x0, y0) in [(40, 50), (300, 80), (150, 300), (420, 320)] {
+        image::imageops::overlay(&mut img, &item, x0, y0);
+    }
+    img
+}
+
+fn register(sku: &str, n: usize) -> RegisterSkuRequest {
+    RegisterSkuRequest { sku_id: sku.into(), patches: patches(n, 200), display_name: format!("SKU {sku}") }
+}
+
+fn segment_req(image: Vec<u8>, skus: &[&str]) -> SegmentRequest {
+    SegmentRequest {
+        image,
+        sku_ids: skus.iter().map(|s| s.to_string()).collect(),
+        score_threshold: 0.01,
+        max_instances: 0,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn registry_lifecycle_with_pagination() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(config(&dir.path().join("t.db"))).await;
+    let (mut reg, _) = clients(&server).await;
+
+    let sku = reg.register_sku(register("ACME-1", 3)).await.unwrap().into_inner();
+    assert_eq!((sku.sku_id.as_str(), sku.patch_count), ("ACME-1", 3));
+    assert!(!sku.model_id.is_empty(), "registration must cache the embedding");
+    assert!(sku.create_time.is_some());
+
+    // Replace: same id, new patches.
+    let sku = reg.register_sku(register("ACME-1", 2)).await.unwrap().into_inner();
+    assert_eq!(sku.patch_count, 2);
+    let sku = reg
+        .add_patches(AddPatchesRequest { sku_id: "ACME-1".into(), patches: patches(3, 90) })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(sku.patch_count, 5);
+    assert_eq!(reg.get_sku(GetSkuRequest { sku_id: "ACME-1".into() }).await.unwrap().into_inner().patch_count, 5);
+
+    for i in 0..11 {
+        reg.register_sku(register(&format!("bulk-{i:02}"), 1)).await.unwrap();
+    }
+    let mut seen = Vec::new();
+    let mut token = String::new();
+    loop {
+        let page = reg
+            .list_skus(ListSkusRequest { page_size: 4, page_token: token.clone() })
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(page.skus.len() <= 4);
+        seen.extend(page.skus.into_iter().map(|s| s.sku_id));
+        if page.next_page_token.is_empty() {
+            break;
+        }
+        token = page.next_page_token;
+    }
+    let mut expected: Vec<String> = (0..11).map(|i| format!("bulk-{i:02}")).collect();
+    expected.insert(0, "ACME-1".into());
+    assert_eq!(seen, expected, "every SKU exactly once, in sku_id order");
+
+    let del = reg.delete_sku(DeleteSkuRequest { sku_id: "ACME-1".into() }).await.unwrap().into_inner();
+    assert!(del.deleted);
+    let del = reg.delete_sku(DeleteSkuRequest { sku_id: "ACME-1".into() }).await.unwrap().into_inner();
+    assert!(!del.deleted, "deleting twice is idempotent");
+    let err = reg.get_sku(GetSkuRequest { sku_id: "ACME-1".into() }).await.unwrap_err();
+    assert_eq!(err.code(), Code::NotFound);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn segment_returns_decodable_instances() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(config(&dir.path().join("t.db"))).await;
+    let (mut reg, mut seg) = clients(&server).await;
+    reg.register_sku(register("can-1", 5)).await.unwrap();
+    reg.register_sku(RegisterSkuRequest { sku_id: "box-2".into(), patches: patches(2, 30), display_name: String::new() })
+        .await
+        .unwrap();
+    let img = scene(200);
+    let resp = seg.segment(segment_req(png(&img), &["can-1", "box-2"])).await.unwrap().into_inner();
+    assert_eq!((resp.image_width, resp.image_height), (640, 480));
+    assert!(!resp.model_id.is_empty());
+    let timing = resp.timing.unwrap();
+    assert!(timing.inference_ms > 0.0 && timing.batch_size >= 1);
+    assert!(resp.instances.windows(2).all(|w| w[0].score >= w[1].score), "sorted by score");
+    for inst in &resp.instances {
+        assert!(inst.sku_id == "can-1" || inst.sku_id == "box-2");
+        assert!((0.01..=1.0).contains(&inst.score));
+        let m = inst.mask.as_ref().unwrap();
+        assert_eq!((m.width, m.height), (640, 480));
+        let rle = Rle::from_compressed(&m.counts, m.height, m.width).expect("valid counts");
+        assert_eq!(rle.area(), m.area as u64);
+        assert!(m.area > 0);
+        let b = inst.r#box.as_ref().unwrap();
+        assert!(b.x >= 0.0 && b.y >= 0.0 && b.x + b.width <= 640.5 && b.y + b.height <= 480.5, "{b:?}");
+        assert!(inst.rotated_box.is_some());
+    }
+    // JPEG works too.
+    let mut jpg = Vec::new();
+    img.write_to(&mut Cursor::new(&mut jpg), ImageFormat::Jpeg).unwrap();
+    seg.segment(segment_req(jpg, &["can-1"])).await.unwrap();
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_gets_clear_statuses_and_changes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(&dir.path().join("t.db"));
+    cfg.max_image_megapixels = 1.0;
+    cfg.max_message_mb = 2;
+    let server = start(cfg).await;
+    let (mut reg, mut seg) = clients(&server).await;
+    reg.register_sku(register("ok-1", 2)).await.unwrap();
+    let good = png(&scene(200));
+
+    let expect = |r: Result<tonic::Response<SegmentResponse>, tonic::Status>, code: Code, needle: &str| {
+        let s = r.expect_err("must fail");
+        assert_eq!(s.code(), code, "{s:?}");
+        assert!(s.message().contains(needle), "message {:?} lacks {needle:?}", s.message());
+    };
+    expect(seg.segment(segment_req(vec![], &["ok-1"])).await, Code::InvalidArgument, "image");
+    expect(seg.segment(segment_req(b"not an image".to_vec(), &["ok-1"])).await, Code::InvalidArgument, "image");
+    expect(seg.segment(segment_req(b"GIF89a\x01\x00".to_vec(), &["ok-1"])).await, Code::InvalidArgument, "PNG or JPEG");
+    expect(seg.segment(segment_req(good[..good.len() / 3].to_vec(), &["ok-1"])).await, Code::InvalidArgument, "image");
+    let mut jpg = Vec::new();
+    scene(1).write_to(&mut Cursor::new(&mut jpg), ImageFormat::Jpeg).unwrap();
+    expect(seg.segment(segment_req(jpg[..jpg.len() / 2].to_vec(), &["ok-1"])).await, Code::InvalidArgument, "image");
+    // 2000 x 1000 = 2 MP over the 1 MP limit (and a bomb claims far more in its header).
+    let big = png(&RgbImage::from_pixel(2000, 1000, Rgb([1, 2, 3])));
+    expect(seg.segment(segment_req(big, &["ok-1"])).await, Code::InvalidArgument, "over the limit");
+    let mut bomb = png(&RgbImage::from_pixel(16, 16, Rgb([0, 0, 0])));
+    bomb[16..20].copy_from_slice(&60_000u32.to_be_bytes());
+    bomb[20..24].copy_from_slice(&60_000u32.to_be_bytes());
+    expect(seg.segment(segment_req(bomb, &["ok-1"])).await, Code::InvalidArgument, "image");
+
+    expect(seg.segment(segment_req(good.clone(), &[])).await, Code::InvalidArgument, "sku_ids");
+    let many: Vec<String> = (0..17).map(|i| format!("s{i}")).collect();
+    let many: Vec<&str> = many.iter().map(|s| s.as_str()).collect();
+    expect(seg.segment(segment_req(good.clone(), &many)).await, Code::InvalidArgument, "at most 16");
+    expect(seg.segment(segment_req(good.clone(), &["ok-1", "ok-1"])).await, Code::InvalidArgument, "duplicate");
+    expect(seg.segment(segment_req(good.clone(), &[""])).await, Code::InvalidArgument, "empty");
+    let long = "x".repeat(129);
+    expect(seg.segment(segment_req(good.clone(), &[&long])).await, Code::InvalidArgument, "128");
+    expect(seg.segment(segment_req(good.clone(), &["bad id!"])).await, Code::InvalidArgument, "allowed characters");
+    expect(seg.segment(segment_req(good.clone(), &["ok-1", "ghost-7"])).await, Code::NotFound, "ghost-7");
+    for t in [-0.5f32, 1.5, f32::NAN] {
+        let mut r = segment_req(good.clone(), &["ok-1"]);
+        r.score_threshold = t;
+        expect(seg.segment(r).await, Code::InvalidArgument, "score_threshold");
+    }
+    // Over the 2 MiB receive limit: tonic's own RESOURCE_EXHAUSTED.
+    let huge = vec![0u8; 3 << 20];
+    expect(seg.segment(segment_req(huge, &["ok-1"])).await, Code::ResourceExhausted, "");
+
+    let reg_err = |r: Result<tonic::Response<Sku>, tonic::Status>, needle: &str| {
+        let s = r.expect_err("must fail");
+        assert_eq!(s.code(), Code::InvalidArgument, "{s:?}");
+        assert!(s.message().contains(needle), "message {:?} lacks {needle:?}", s.message());
+    };
+    reg_err(reg.register_sku(register("ok-1", 0)).await, "patches");
+    reg_err(reg.register_sku(register("ok-1", 33)).await, "at most 32");
+    let mut tiny = register("ok-1", 1);
+    tiny.patches.push(png(&RgbImage::from_pixel(7, 7, Rgb([9, 9, 9]))));
+    reg_err(reg.register_sku(tiny).await, "patches[1]");
+    let mut junk = register("ok-1", 1);
+    junk.patches.push(b"junk".to_vec());
+    reg_err(reg.register_sku(junk).await, "patches[1]");
+    reg_err(reg.register_sku(register("no spaces", 1)).await, "allowed characters");
+    let full = AddPatchesRequest { sku_id: "ok-1".into(), patches: patches(31, 5) };
+    let s = reg.add_patches(full).await.unwrap_err();
+    assert_eq!(s.code(), Code::InvalidArgument);
+    let s = reg.add_patches(AddPatchesRequest { sku_id: "ghost".into(), patches: patches(1, 5) }).await.unwrap_err();
+    assert_eq!(s.code(), Code::NotFound);
+
+    // Nothing above changed the stored SKU.
+    let sku = reg.get_sku(GetSkuRequest { sku_id: "ok-1".into() }).await.unwrap().into_inner();
+    assert_eq!(sku.patch_count, 2);
+    let listed = reg.list_skus(ListSkusRequest::default()).await.unwrap().into_inner();
+    assert_eq!(listed.skus.len(), 1);
+    // And the server still serves.
+    seg.segment(segment_req(good, &["ok-1"])).await.unwrap();
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn restart_keeps_everything() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("t.db");
+    let server = start(config(&db)).await;
+    let (mut reg, mut seg) = clients(&server).await;
+    reg.register_sku(register("keep-1", 4)).await.unwrap();
+    let before = seg.segment(segment_req(png(&scene(200)), &["keep-1"])).await.unwrap().into_inner();
+    server.shutdown().await.unwrap();
+
+    let server = start(config(&db)).await;
+    let (mut reg, mut seg) = clients(&server).await;
+    let sku = reg.get_sku(GetSkuRequest { sku_id: "keep-1".into() }).await.unwrap().into_inner();
+    assert_eq!(sku.patch_count, 4);
+    assert_eq!(sku.display_name, "SKU keep-1");
+    let after = seg.segment(segment_req(png(&scene(200)), &["keep-1"])).await.unwrap().into_inner();
+    assert_eq!(before.instances.len(), after.instances.len());
+    for (a, b) in before.instances.iter().zip(&after.instances) {
+        assert_eq!(a.mask.as_ref().unwrap().counts, b.mask.as_ref().unwrap().counts);
+    }
+    server.shutdown().await.unwrap();
+}
+
+/// Concurrent calls form real batches, and batched answers equal one-at-a-time answers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_calls_batch_and_match_single_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("t.db");
+    let mut cfg = config(&db);
+    cfg.max_batch_size = 1;
+    let server = start(cfg).await;
+    let (mut reg, mut seg) = clients(&server).await;
+    for (i, hue) in [200u8, 30, 120, 60].iter().enumerate() {
+        let req = RegisterSkuRequest { sku_id: format!("c-{i}"), patches: patches(2, *hue), display_name: String::new() };
+        reg.register_sku(req).await.unwrap();
+    }
+    let scenes: Vec<Vec<u8>> = [200u8, 30, 120, 60].iter().map(|h| png(&scene(*h))).collect();
+    let mut single = Vec::new();
+    for (i, s) in scenes.iter().enumerate() {
+        let sku = format!("c-{i}");
+        single.push(seg.segment(segment_req(s.clone(), &[&sku])).await.unwrap().into_inner());
+    }
+    server.shutdown().await.unwrap();
+
+    let mut cfg = config(&db);
+    cfg.max_batch_size = 8;
+    cfg.max_wait_ms = 300;
+    let server = start(cfg).await;
+    let (_, seg) = clients(&server).await;
+    let calls = scenes.iter().enumerate().map(|(i, s)| {
+        let mut seg = seg.clone();
+        let req = segment_req(s.clone(), &[&format!("c-{i}")]);
+        tokio::spawn(async move { seg.segment(req).await.unwrap().into_inner() })
+    });
+    let batched: Vec<SegmentResponse> = futures_join(calls.collect()).await;
+    let max_batch = batched.iter().map(|r| r.timing.unwrap().batch_size).max().unwrap();
+    assert!(max_batch > 1, "concurrent calls did not batch (max batch {max_batch})");
+    for (a, b) in single.iter().zip(&batched) {
+        assert_eq!(a.instances.len(), b.instances.len());
+        for (x, y) in a.instances.iter().zip(&b.instances) {
+            assert!((x.score - y.score).abs() < 1e-3, "{} vs {}", x.score, y.score);
+            let (mx, my) = (x.mask.as_ref().unwrap(), y.mask.as_ref().unwrap());
+            let (rx, ry) = (
+                Rle::from_compressed(&mx.counts, mx.height, mx.width).unwrap(),
+                Rle::from_compressed(&my.counts, my.height, my.width).unwrap(),
+            );
+            assert!(skupatch::rle::iou(&rx, &ry, false) > 0.98);
+        }
+    }
+    server.shutdown().await.unwrap();
+}
+
+async fn futures_join<T>(handles: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {
+    let mut out = Vec::new();
+    for h in handles {
+        out.push(h.await.unwrap());
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn deadlines_cancellation_and_queue_limits() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(&dir.path().join("t.db"));
+    cfg.max_batch_size = 1;
+    cfg.max_wait_ms = 0;
+    cfg.max_queue = 4;
+    let server = start(cfg).await;
+    let (mut reg, seg) = clients(&server).await;
+    let skus: Vec<String> = (0..4).map(|i| format!("q-{i}")).collect();
+    for s in &skus {
+        reg.register_sku(register(s, 1)).await.unwrap();
+    }
+    let img = png(&scene(200));
+    let sku_refs: Vec<&str> = skus.iter().map(|s| s.as_str()).collect();
+
+    // Fill the worker with a 4-item call, then a call with a deadline shorter than that work.
+    let mut busy_client = seg.clone();
+    let busy_req = segment_req(img.clone(), &sku_refs);
+    let busy = tokio::spawn(async move { busy_client.segment(busy_req).await });
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    // Queue is now (nearly) full: 4 more items are refused at once.
+    let mut full_client = seg.clone();
+    let full = full_client.segment(segment_req(img.clone(), &sku_refs)).await;
+    assert_eq!(full.unwrap_err().code(), Code::ResourceExhausted);
+
+    busy.await.unwrap().unwrap();
+    let mut late_client = seg.clone();
+    let busy_req = segment_req(img.clone(), &sku_refs[..3]);
+    let mut busy_client = seg.clone();
+    let busy = tokio::spawn(async move { busy_client.segment(busy_req).await });
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    let mut late = tonic::Request::new(segment_req(img.clone(), &["q-0"]));
+    late.set_timeout(Duration::from_millis(5));
+    let err = late_client.segment(late).await.unwrap_err();
+    assert_eq!(err.code(), Code::DeadlineExceeded, "{err:?}");
+    busy.await.unwrap().unwrap();
+
+    // A cancelled call (client gives up) does not break the server.
+    let mut cancel_client = seg.clone();
+    let req = segment_req(img.clone(), &sku_refs);
+    let h = tokio::spawn(async move { cancel_client.segment(req).await });
+    tokio::time::sleep(Duration::from_millis(5)).await;
+    h.abort();
+    let mut after = seg.clone();
+    after.segment(segment_req(img, &["q-1"])).await.unwrap();
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bearer_auth_guards_the_services() {
+    let dir = tempfile::tempdir().unwrap();
+    let token = dir.path().join("token");
+    std::fs::write(&token, "wms-secret\n").unwrap();
+    let mut cfg = config(&dir.path().join("t.db"));
+    cfg.auth_token_file = Some(token);
+    let server = start(cfg).await;
+    let (mut reg, _) = clients(&server).await;
+    let err = reg.list_skus(ListSkusRequest::default()).await.unwrap_err();
+    assert_eq!(err.code(), Code::Unauthenticated);
+    let mut bad = tonic::Request::new(ListSkusRequest::default());
+    bad.metadata_mut().insert("authorization", "Bearer nope".parse().unwrap());
+    assert_eq!(reg.list_skus(bad).await.unwrap_err().code(), Code::Unauthenticated);
+    let mut ok = tonic::Request::new(ListSkusRequest::default());
+    ok.metadata_mut().insert("authorization", "Bearer wms-secret".parse().unwrap());
+    reg.list_skus(ok).await.unwrap();
+    server.shutdown().await.unwrap();
+}
