@@ -11,6 +11,9 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use lru::LruCache;
 
 type Key = (String, String);
+/// The patches_version the bytes were computed for, and the bytes.
+type Entry = (i64, Arc<Vec<u8>>);
+type Lru = LruCache<Key, Entry>;
 
 /// Hits and misses since the store was opened (the same events as the Prometheus counters).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -21,7 +24,7 @@ pub struct CacheStats {
 
 pub(crate) struct EmbeddingCache {
     /// `None` when the configured capacity is 0 (cache disabled).
-    lru: Option<Mutex<LruCache<Key, (i64, Arc<Vec<u8>>)>>>,
+    lru: Option<Mutex<Lru>>,
     hits: AtomicU64,
     misses: AtomicU64,
 }
@@ -35,7 +38,7 @@ impl EmbeddingCache {
         }
     }
 
-    fn lock(&self) -> Option<MutexGuard<'_, LruCache<Key, (i64, Arc<Vec<u8>>)>>> {
+    fn lock(&self) -> Option<MutexGuard<'_, Lru>> {
         // A panic while holding the lock cannot leave the LRU logically broken: recover it.
         self.lru
             .as_ref()
