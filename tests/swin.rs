@@ -3,10 +3,11 @@
 
 use std::time::Instant;
 
+use candle_core::Var;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
 use skupatch::model::backbone::Backbone;
-use skupatch::model::swin::{SwinConfig, SwinT, WindowBlock, WindowBlockConfig};
+use skupatch::model::swin::{gelu, SwinConfig, SwinT, WindowBlock, WindowBlockConfig};
 
 /// The variables as plain tensors: a model built from these runs the inference path (fused LayerNorm and
 /// softmax), as one loaded from a checkpoint does; one built on the VarMap runs the differentiable path.
@@ -316,6 +317,40 @@ fn shifted_mask_blocks_attention_across_the_wrap_around() {
 }
 
 #[test]
+fn fast_gelu_matches_candle_tanh_gelu_and_its_gradient() {
+    let mut v: Vec<f32> = Tensor::randn(0f32, 3.0, 5000, &Device::Cpu)
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    v.extend([-1e4f32, -100.0, -20.0, -1e-8, 0.0, 1e-8, 20.0, 100.0, 1e4]);
+    let x = Var::from_vec(v, 5009, &Device::Cpu).unwrap();
+    let ours = gelu(x.as_tensor()).unwrap();
+    let theirs = x.as_tensor().gelu().unwrap();
+    let d = max_abs_diff(&ours, &theirs);
+    assert!(d < 1e-4, "forward differs by {d}");
+    let w = Tensor::randn(0f32, 1.0, 5009, &Device::Cpu).unwrap();
+    let g_ours = (ours * &w).unwrap().sum_all().unwrap().backward().unwrap();
+    let g_theirs = (theirs * &w)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let (a, b) = (g_ours.get(&x).unwrap(), g_theirs.get(&x).unwrap());
+    let d = max_abs_diff(a, b);
+    assert!(d < 1e-4, "gradient differs by {d}");
+    assert!(a.to_vec1::<f32>().unwrap().iter().all(|f| f.is_finite()));
+    // Multi-dimensional, non-contiguous input keeps its shape.
+    let t = Tensor::randn(0f32, 1.0, (3, 4, 5), &Device::Cpu)
+        .unwrap()
+        .transpose(0, 2)
+        .unwrap();
+    let y = gelu(&t).unwrap();
+    assert_eq!(y.dims(), &[5, 4, 3]);
+    assert!(max_abs_diff(&y, &t.gelu().unwrap()) < 1e-5);
+}
+
+#[test]
 fn swin_tiny_shapes() {
     let vb = VarBuilder::zeros(DType::F32, &Device::Cpu);
     let net = SwinT::new(vb, &SwinConfig::tiny()).unwrap();
@@ -448,7 +483,10 @@ fn latency() {
     let add = median_ms(|| drop((&g + &g).unwrap()), 9);
     let tanh = median_ms(|| drop(g.gelu().unwrap()), 9);
     let erf = median_ms(|| drop(g.gelu_erf().unwrap()), 9);
-    println!("1.18M elems: add {add:.2} ms, gelu(tanh) {tanh:.2} ms, gelu_erf {erf:.2} ms (max diff {d:.1e})");
+    let fast = median_ms(|| drop(gelu(&g).unwrap()), 9);
+    println!(
+        "1.18M elems: add {add:.2} ms, candle gelu(tanh) {tanh:.2} ms, gelu_erf {erf:.2} ms, swin::gelu {fast:.2} ms (tanh vs erf max diff {d:.1e})"
+    );
 
     for shift in [false, true] {
         let (_vm, b) = block(WindowBlockConfig {

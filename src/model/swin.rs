@@ -12,7 +12,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{Activation, Conv2dConfig, Linear, VarBuilder};
+use candle_nn::{Conv2dConfig, Linear, VarBuilder};
 
 use crate::model::backbone::Backbone;
 
@@ -24,9 +24,117 @@ const LN_EPS: f32 = 1e-5;
 const IMAGENET_MEAN: [f32; 3] = [0.485 * 255.0, 0.456 * 255.0, 0.406 * 255.0];
 const IMAGENET_STD: [f32; 3] = [0.229 * 255.0, 0.224 * 255.0, 0.225 * 255.0];
 
-/// GELU of the MLPs. The tanh form is the fastest exact-enough GELU candle has on CPU (see
-/// `tests/swin.rs::gelu_forms_agree_and_timing`); it differs from erf-GELU by < 1e-3.
-const MLP_ACT: Activation = Activation::GeluPytorchTanh;
+/// The tanh-form GELU (`Activation::GeluPytorchTanh`, what Swin checkpoints are used with) computed as
+/// `x * sigmoid(2u)`, `u = sqrt(2/pi) (x + 0.044715 x^3)`: the same function, but one `expf` per element
+/// instead of candle's scalar `tanhf`, and split over the cores. On this 2-core CPU candle's `gelu` costs
+/// ~35x an add (47 ms for 1.2 M values), this one a few ms (`tests/swin.rs::latency` prints both).
+/// Non-f32 or non-CPU tensors fall back to candle's `gelu`.
+pub fn gelu(xs: &Tensor) -> Result<Tensor> {
+    if xs.dtype() == DType::F32 && xs.device().is_cpu() {
+        xs.contiguous()?.apply_op1(FastGelu)
+    } else {
+        xs.gelu()
+    }
+}
+
+const GELU_K0: f32 = 0.797_884_6; // sqrt(2/pi)
+const GELU_K1: f32 = 0.044_715;
+/// Elements per parallel task: large enough to amortise rayon, small enough to balance two cores.
+const GELU_CHUNK: usize = 1 << 14;
+
+fn gelu_scalar(x: f32) -> f32 {
+    let u2 = 2.0 * GELU_K0 * (x + GELU_K1 * x * x * x);
+    // For very negative x, exp overflows to inf and the result is -0, the right limit; no NaN.
+    x / (1.0 + (-u2).exp())
+}
+
+/// d gelu / dx = s + x s (1 - s) 2 u'(x), with s = sigmoid(2u).
+fn gelu_grad_scalar(x: f32) -> f32 {
+    let u2 = 2.0 * GELU_K0 * (x + GELU_K1 * x * x * x);
+    let s = 1.0 / (1.0 + (-u2).exp());
+    let du2 = 2.0 * GELU_K0 * (1.0 + 3.0 * GELU_K1 * x * x);
+    s + x * s * (1.0 - s) * du2
+}
+
+fn contiguous_f32<'a>(
+    storage: &'a candle_core::CpuStorage,
+    layout: &candle_core::Layout,
+) -> Result<&'a [f32]> {
+    let data = storage.as_slice::<f32>()?;
+    match layout.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("fast gelu: input must be contiguous"),
+    }
+}
+
+struct FastGelu;
+
+impl candle_core::CustomOp1 for FastGelu {
+    fn name(&self) -> &'static str {
+        "swin-fast-gelu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let src = contiguous_f32(storage, layout)?;
+        let mut out = vec![0f32; src.len()];
+        out.par_chunks_mut(GELU_CHUNK)
+            .zip(src.par_chunks(GELU_CHUNK))
+            .for_each(|(o, i)| {
+                for (o, &x) in o.iter_mut().zip(i) {
+                    *o = gelu_scalar(x);
+                }
+            });
+        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(arg.contiguous()?.apply_op2_no_bwd(
+            &grad_res.contiguous()?,
+            &FastGeluGrad,
+        )?))
+    }
+}
+
+/// `grad * gelu'(x)` in one pass (first-order gradients only).
+struct FastGeluGrad;
+
+impl candle_core::CustomOp2 for FastGeluGrad {
+    fn name(&self) -> &'static str {
+        "swin-fast-gelu-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let (x, g) = (contiguous_f32(s1, l1)?, contiguous_f32(s2, l2)?);
+        if x.len() != g.len() {
+            candle_core::bail!(
+                "fast gelu grad: {} values but {} gradients",
+                x.len(),
+                g.len()
+            )
+        }
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(GELU_CHUNK)
+            .zip(x.par_chunks(GELU_CHUNK).zip(g.par_chunks(GELU_CHUNK)))
+            .for_each(|(o, (x, g))| {
+                for ((o, &x), &g) in o.iter_mut().zip(x).zip(g) {
+                    *o = g * gelu_grad_scalar(x);
+                }
+            });
+        Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
 
 /// LayerNorm over the last dim. candle's fused `ops::layer_norm` has no backward pass, so it is used only
 /// when no gradient can flow through `x` (inference); training takes the composed, differentiable form.
@@ -202,7 +310,7 @@ impl WindowBlock {
         let x = (x + y)?;
 
         let y = self.norm2.forward(&x)?;
-        let y = linear_last(&self.fc1, &y)?.apply(&MLP_ACT)?;
+        let y = gelu(&linear_last(&self.fc1, &y)?)?;
         let y = linear_last(&self.fc2, &y)?;
         x + y
     }
