@@ -1,16 +1,19 @@
-//! Fast CPU kernels for the frozen EfficientNet trunk: depthwise 2-D convolution (groups == channels)
-//! with fused bias + activation, and 1x1 ("pointwise") convolution as a matmul.
+//! Fast CPU convolution kernels for the frozen EfficientNet trunk: depthwise 2-D convolution
+//! (groups == channels), 1x1 ("pointwise") convolution as a tiled matmul, and a dense k x k convolution
+//! (the stem) as im2col + the same matmul; each with bias, residual and activation fused.
 //!
 //! candle's grouped `conv2d` runs one im2col + matmul per group, which for depthwise layers (hundreds of
 //! groups of one channel) is very slow. Here each `[H, W]` plane is convolved directly: rayon over the
-//! `B * C` planes, and per output row a contiguous multiply-add over the row for every kernel tap
-//! (stride > 1 first de-interleaves the input columns by phase so the inner loop stays contiguous).
+//! `B * C` planes, each padded and split into polyphase components so that all k * k taps are
+//! unit-stride reads and the whole plane is one AVX2 multiply-add loop (see [`PlaneGeometry`]).
 //!
 //! Forward only, f32 on CPU: the CPU preset's trunk is frozen, so `bwd` returns an explicit error
 //! instead of a silently wrong gradient.
 
 use candle_core::backend::BackendStorage;
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
+};
 use rayon::prelude::*;
 
 /// Zero padding on each side of a feature map (TF "same" padding is asymmetric).
@@ -63,11 +66,10 @@ pub enum Activation {
 
 impl Activation {
     #[inline]
-    fn apply_slice(self, xs: &mut [f32]) {
-        if self == Activation::Relu6 {
-            for x in xs {
-                *x = x.clamp(0.0, 6.0);
-            }
+    fn apply(self, x: f32) -> f32 {
+        match self {
+            Activation::Identity => x,
+            Activation::Relu6 => x.clamp(0.0, 6.0),
         }
     }
 }
@@ -89,40 +91,89 @@ pub fn depthwise_conv2d(
     bias: Option<&Tensor>,
     cfg: &DepthwiseConfig,
 ) -> Result<Tensor> {
-    let (_, c, _, _) = x.dims4()?;
-    let bias = match bias {
-        Some(b) => b.contiguous()?,
-        None => Tensor::zeros(c, DType::F32, x.device())?,
+    let op = DepthwiseOp {
+        cfg: *cfg,
+        simd: simd_available(),
     };
-    x.contiguous()?
-        .apply_op3_no_bwd(&weight.contiguous()?, &bias, &DepthwiseOp { cfg: *cfg })
+    op.apply(x, weight, bias)
 }
 
-/// 1x1 convolution as a matmul: `x` `[B, Cin, H, W]`, `weight` `[Cout, Cin, 1, 1]` (or `[Cout, Cin]`),
-/// optional `bias` `[Cout]`, fused activation. Much faster than `conv2d` for 1x1 kernels.
+/// 1x1 convolution as a matmul with a fused epilogue: `act(W x + bias + residual)`.
+/// `x` `[B, Cin, H, W]`, `weight` `[Cout, Cin, 1, 1]` (or `[Cout, Cin]`), `bias` `[Cout]`, `residual`
+/// `[B, Cout, H, W]`. The matmul runs in cache-sized output tiles (gemm, one tile per rayon task) and
+/// each tile gets its bias/residual/activation while still in cache.
 pub fn pointwise_conv2d(
     x: &Tensor,
     weight: &Tensor,
     bias: Option<&Tensor>,
+    residual: Option<&Tensor>,
     activation: Activation,
 ) -> Result<Tensor> {
     let (b, cin, h, w) = x.dims4()?;
     let cout = weight.dim(0)?;
-    let weight = weight.reshape((cout, cin))?;
-    let x = x.contiguous()?.reshape((b, cin, h * w))?;
-    let y = if b == 1 {
-        weight.matmul(&x.squeeze(0)?)?.unsqueeze(0)?
-    } else {
-        weight.broadcast_left(b)?.matmul(&x)?
+    if weight.elem_count() != cout * cin {
+        candle_core::bail!(
+            "pointwise weight {:?} does not match {cin} input channels",
+            weight.dims()
+        );
+    }
+    let weight = weight.reshape((cout, cin))?.contiguous()?;
+    let bias = match bias {
+        Some(t) => {
+            let v = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+            if v.len() != cout {
+                candle_core::bail!("pointwise bias has {} values, expected {cout}", v.len());
+            }
+            Some(v)
+        }
+        None => None,
     };
-    let y = y.reshape((b, cout, h, w))?;
-    match (bias, activation) {
-        (None, Activation::Identity) => Ok(y),
-        (bias, activation) => bias_activation(&y, bias, activation),
+    let op = PointwiseOp {
+        bias,
+        activation,
+        simd: simd_available(),
+    };
+    let x = x.contiguous()?;
+    match residual {
+        Some(r) => {
+            if r.dims() != [b, cout, h, w] {
+                candle_core::bail!(
+                    "pointwise residual {:?} must be [{b}, {cout}, {h}, {w}]",
+                    r.dims()
+                );
+            }
+            x.apply_op3_no_bwd(&weight, &r.contiguous()?, &op)
+        }
+        None => x.apply_op2_no_bwd(&weight, &op),
     }
 }
 
-/// `act(x + bias[c])` over `[B, C, ...]` in one pass.
+/// Dense k x k convolution (groups = 1, e.g. the stem) as im2col + [`pointwise_conv2d`]: the im2col
+/// rows are contiguous copies of (phase-de-interleaved) input rows. `weight` `[Cout, Cin, k, k]`.
+pub fn dense_conv2d(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    cfg: &DepthwiseConfig,
+) -> Result<Tensor> {
+    let (cout, cin, kh, kw) = weight.dims4()?;
+    if kh != kw || x.dim(1)? != cin {
+        candle_core::bail!(
+            "dense_conv2d: weight {:?} for input {:?}",
+            weight.dims(),
+            x.dims()
+        );
+    }
+    let cols = x.contiguous()?.apply_op1_no_bwd(&Im2colOp {
+        k: kh,
+        stride: cfg.stride,
+        pad: cfg.padding,
+    })?;
+    let w2 = weight.reshape((cout, cin * kh * kw))?;
+    pointwise_conv2d(&cols, &w2, bias, None, cfg.activation)
+}
+
+/// `act(x + bias[c])` over `[B, C, H, W]` in one pass.
 pub fn bias_activation(
     x: &Tensor,
     bias: Option<&Tensor>,
@@ -133,8 +184,25 @@ pub fn bias_activation(
         Some(b) => b.contiguous()?,
         None => Tensor::zeros(c, DType::F32, x.device())?,
     };
-    x.contiguous()?
-        .apply_op2_no_bwd(&bias, &BiasActOp { activation })
+    x.contiguous()?.apply_op2_no_bwd(
+        &bias,
+        &BiasActOp {
+            activation,
+            simd: simd_available(),
+        },
+    )
+}
+
+/// AVX2 + FMA at run time (the std macro caches the CPUID answer).
+fn simd_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
 
 fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -148,8 +216,356 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]>
     }
 }
 
+/// A raw output pointer shared by rayon tasks that write disjoint tiles.
+#[derive(Clone, Copy)]
+struct SharedMut(*mut f32);
+// SAFETY: every task writes a distinct region of the buffer, which outlives the parallel loop.
+unsafe impl Send for SharedMut {}
+unsafe impl Sync for SharedMut {}
+impl SharedMut {
+    /// A method (not field access) so closures capture the whole Sync wrapper.
+    fn ptr(self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// `o = act(o + bias + residual)`.
+fn epilogue(o: &mut [f32], bias: f32, residual: Option<&[f32]>, act: Activation, simd: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: AVX2/FMA presence checked by the caller (`simd_available`).
+        unsafe { avx::epilogue(o, bias, residual, act == Activation::Relu6) };
+        return;
+    }
+    let _ = simd;
+    match residual {
+        Some(r) => o
+            .iter_mut()
+            .zip(r)
+            .for_each(|(o, &r)| *o = act.apply(*o + bias + r)),
+        None => o.iter_mut().for_each(|o| *o = act.apply(*o + bias)),
+    }
+}
+
+struct PointwiseOp {
+    bias: Option<Vec<f32>>,
+    activation: Activation,
+    simd: bool,
+}
+
+/// Output tile budget in floats (256 KiB): stays in L2 for the epilogue.
+const TILE_ELEMS: usize = 64 * 1024;
+const TILE_MAX_COLS: usize = 1024;
+
+impl PointwiseOp {
+    fn run(
+        &self,
+        (s1, l1): (&CpuStorage, &Layout),
+        (s2, l2): (&CpuStorage, &Layout),
+        residual: Option<(&CpuStorage, &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "pointwise input")?;
+        let wt = f32_slice(s2, l2, "pointwise weight")?;
+        let res = residual
+            .map(|(s, l)| f32_slice(s, l, "pointwise residual"))
+            .transpose()?;
+        let (b, cin, h, w) = l1.shape().dims4()?;
+        let (cout, wcin) = l2.shape().dims2()?;
+        if wcin != cin {
+            candle_core::bail!("pointwise weight [{cout}, {wcin}] for {cin} input channels");
+        }
+        let hw = h * w;
+        let total = b * cout * hw;
+        if res.is_some_and(|r| r.len() != total) {
+            candle_core::bail!("pointwise residual has the wrong size");
+        }
+        let mut out = vec![0f32; total];
+        if total > 0 {
+            let nt = hw.min(TILE_MAX_COLS);
+            let mut mt = (TILE_ELEMS / nt).clamp(8, cout.max(8)).min(cout);
+            let n_chunks = hw.div_ceil(nt);
+            // Keep both cores busy on small maps (late stages): split the channels instead.
+            if b * n_chunks * cout.div_ceil(mt) < 2 * rayon::current_num_threads() {
+                let want = (2 * rayon::current_num_threads()).div_ceil(b * n_chunks);
+                mt = cout.div_ceil(want).max(8).min(cout);
+            }
+            let m_chunks = cout.div_ceil(mt);
+            let dst = SharedMut(out.as_mut_ptr());
+            (0..b * m_chunks * n_chunks).into_par_iter().for_each(|t| {
+                let bi = t / (m_chunks * n_chunks);
+                let mi = (t / n_chunks) % m_chunks;
+                let ni = t % n_chunks;
+                let (m0, n0) = (mi * mt, ni * nt);
+                let (m, n) = (mt.min(cout - m0), nt.min(hw - n0));
+                let tile = bi * cout * hw + m0 * hw + n0;
+                // SAFETY: tiles are disjoint and in bounds (m0 + m <= cout, n0 + n <= hw); strides
+                // describe row-major [m, n] views with row stride hw (dst, rhs) and cin (lhs).
+                unsafe {
+                    let d = dst.ptr().add(tile);
+                    if cin == 0 {
+                        // empty sum: the buffer is already zero
+                    } else {
+                        gemm::gemm(
+                            m,
+                            n,
+                            cin,
+                            d,
+                            1,
+                            hw as isize,
+                            false,
+                            wt.as_ptr().add(m0 * cin),
+                            1,
+                            cin as isize,
+                            x.as_ptr().add(bi * cin * hw + n0),
+                            1,
+                            hw as isize,
+                            0.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            gemm::Parallelism::None,
+                        );
+                    }
+                    for row in 0..m {
+                        let o = std::slice::from_raw_parts_mut(d.add(row * hw), n);
+                        let bias = self.bias.as_ref().map_or(0.0, |v| v[m0 + row]);
+                        let r = res.map(|r| &r[tile + row * hw..tile + row * hw + n]);
+                        epilogue(o, bias, r, self.activation, self.simd);
+                    }
+                }
+            });
+        }
+        Ok((CpuStorage::F32(out), Shape::from((b, cout, h, w))))
+    }
+}
+
+impl CustomOp2 for PointwiseOp {
+    fn name(&self) -> &'static str {
+        "pointwise-conv2d"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.run((s1, l1), (s2, l2), None)
+    }
+
+    fn bwd(
+        &self,
+        _: &Tensor,
+        _: &Tensor,
+        _: &Tensor,
+        _: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        candle_core::bail!("pointwise_conv2d has no backward pass: the CPU trunk is frozen")
+    }
+}
+
+impl CustomOp3 for PointwiseOp {
+    fn name(&self) -> &'static str {
+        "pointwise-conv2d-residual"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.run((s1, l1), (s2, l2), Some((s3, l3)))
+    }
+
+    fn bwd(
+        &self,
+        _: &Tensor,
+        _: &Tensor,
+        _: &Tensor,
+        _: &Tensor,
+        _: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        candle_core::bail!("pointwise_conv2d has no backward pass: the CPU trunk is frozen")
+    }
+}
+
+/// Geometry of one plane's convolution, shared by all planes of an op.
+///
+/// The padded plane is split into `stride * stride` polyphase components (component `(py, px)` holds
+/// padded pixels `(s*i + py, s*j + px)`), all `[hc, wc]`. Then every tap `(ky, kx)` of a strided
+/// convolution is a unit-stride read of one component, at a fixed offset, and with the rows laid end
+/// to end a whole plane is one long vector loop: output `(oy, ox)` sits at `oy * wc + ox` of a
+/// `[oh, wc]` scratch row set (the `wc - ow` extra columns per row are computed and dropped). No edge
+/// cases remain, which matters for the small late-stage planes (12 x 12 at 384 px input).
+struct PlaneGeometry {
+    w: usize,
+    stride: usize,
+    pad: Padding,
+    oh: usize,
+    ow: usize,
+    hc: usize,
+    wc: usize,
+    /// Per tap `ky * k + kx`: offset of its first read in the component buffer.
+    tap_offsets: Vec<usize>,
+}
+
+impl PlaneGeometry {
+    fn new(h: usize, w: usize, k: usize, stride: usize, pad: Padding) -> Result<Self> {
+        if stride == 0 || k == 0 {
+            candle_core::bail!("convolution stride and kernel must be positive");
+        }
+        let (hp, wp) = (h + pad.top + pad.bottom, w + pad.left + pad.right);
+        if hp < k || wp < k {
+            candle_core::bail!("padded input {hp}x{wp} smaller than kernel {k}");
+        }
+        let s = stride;
+        let (oh, ow) = ((hp - k) / s + 1, (wp - k) / s + 1);
+        let (hc, wc) = (hp.div_ceil(s), wp.div_ceil(s));
+        let tap_offsets = (0..k * k)
+            .map(|t| {
+                let (ky, kx) = (t / k, t % k);
+                ((ky % s) * s + kx % s) * hc * wc + (ky / s) * wc + kx / s
+            })
+            .collect();
+        Ok(Self {
+            w,
+            stride,
+            pad,
+            oh,
+            ow,
+            hc,
+            wc,
+            tap_offsets,
+        })
+    }
+
+    /// Floats in the polyphase buffer of one plane.
+    fn components_len(&self) -> usize {
+        self.stride * self.stride * self.hc * self.wc
+    }
+
+    /// Fills `buf` with the zero-padded plane split into polyphase components.
+    fn components(&self, plane: &[f32], buf: &mut Vec<f32>, simd: bool) {
+        let (s, w, hc, wc) = (self.stride, self.w, self.hc, self.wc);
+        buf.clear();
+        buf.resize(self.components_len(), 0.0);
+        for (y, row) in plane.chunks_exact(w).enumerate() {
+            let yp = y + self.pad.top;
+            let (py, i) = (yp % s, yp / s);
+            let xp0 = self.pad.left;
+            if s == 1 {
+                buf[i * wc + xp0..i * wc + xp0 + w].copy_from_slice(row);
+                continue;
+            }
+            // Column phases of this padded row: pixel x lands in component px = (x + left) % s.
+            let comp = |px: usize| (py * s + px) * hc * wc + i * wc;
+            #[cfg(target_arch = "x86_64")]
+            if simd && s == 2 {
+                // Even padded columns are the input columns with parity of `left`.
+                let (e_off, o_off) = (comp(xp0 % 2) + xp0 / 2, comp((xp0 + 1) % 2) + (xp0 + 1) / 2);
+                let (n_even, n_odd) = (w.div_ceil(2), w / 2);
+                let (lo, hi) = buf.split_at_mut(e_off.max(o_off));
+                let (even, odd) = if e_off < o_off {
+                    (&mut lo[e_off..e_off + n_even], &mut hi[..n_odd])
+                } else {
+                    (&mut hi[..n_even], &mut lo[o_off..o_off + n_odd])
+                };
+                // SAFETY: AVX2 checked by the caller; even/odd hold ceil(w/2) / floor(w/2) floats.
+                unsafe { avx::deinterleave2(row, even, odd) };
+                continue;
+            }
+            let _ = simd;
+            for (x, &v) in row.iter().enumerate() {
+                let xp = x + xp0;
+                buf[comp(xp % s) + xp / s] = v;
+            }
+        }
+    }
+
+    /// Depthwise: one plane's polyphase buffer into one `[oh, ow]` plane (`lin` is scratch).
+    fn depthwise(
+        &self,
+        comps: &[f32],
+        wk: &[f32],
+        bias: f32,
+        (act, simd): (Activation, bool),
+        lin: &mut Vec<f32>,
+        out: &mut [f32],
+    ) {
+        let (wc, ow) = (self.wc, self.ow);
+        let n = (self.oh - 1) * wc + ow;
+        lin.clear();
+        lin.resize(n, 0.0);
+        let ptrs: Vec<*const f32> = self
+            .tap_offsets
+            .iter()
+            .map(|&o| comps[o..].as_ptr())
+            .collect();
+        dw_interior(lin, &ptrs, wk, bias, act, simd);
+        for (oy, orow) in out.chunks_exact_mut(ow).enumerate() {
+            orow.copy_from_slice(&lin[oy * wc..oy * wc + ow]);
+        }
+    }
+
+    /// im2col: `k * k` rows of `[oh, ow]` for one plane's polyphase buffer.
+    fn im2col(&self, comps: &[f32], out: &mut [f32]) {
+        let (wc, ow, n) = (self.wc, self.ow, self.oh * self.ow);
+        for (t, &off) in self.tap_offsets.iter().enumerate() {
+            let dst = &mut out[t * n..(t + 1) * n];
+            for (oy, drow) in dst.chunks_exact_mut(ow).enumerate() {
+                drow.copy_from_slice(&comps[off + oy * wc..off + oy * wc + ow]);
+            }
+        }
+    }
+}
+
+/// `o[j] = act(bias + sum_t w[t] * ptrs[t][j])`; every `ptrs[t]` must be valid for `o.len()` reads.
+fn dw_interior(
+    o: &mut [f32],
+    ptrs: &[*const f32],
+    wts: &[f32],
+    bias: f32,
+    act: Activation,
+    simd: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if simd {
+        // SAFETY: AVX2/FMA checked by the caller; pointer validity is this function's contract.
+        unsafe { avx::dw_interior(o, ptrs, wts, bias, act == Activation::Relu6) };
+        return;
+    }
+    let _ = simd;
+    for (j, oj) in o.iter_mut().enumerate() {
+        let mut acc = bias;
+        for (p, &w) in ptrs.iter().zip(wts) {
+            // SAFETY: see the function contract.
+            acc += w * unsafe { *p.add(j) };
+        }
+        *oj = act.apply(acc);
+    }
+}
+
 struct DepthwiseOp {
     cfg: DepthwiseConfig,
+    simd: bool,
+}
+
+impl DepthwiseOp {
+    fn apply(&self, x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+        let (_, c, _, _) = x.dims4()?;
+        let bias = match bias {
+            Some(b) => b.contiguous()?,
+            None => Tensor::zeros(c, DType::F32, x.device())?,
+        };
+        x.contiguous()?
+            .apply_op3_no_bwd(&weight.contiguous()?, &bias, self)
+    }
 }
 
 impl CustomOp3 for DepthwiseOp {
@@ -182,36 +598,20 @@ impl CustomOp3 for DepthwiseOp {
         if bias.len() != c {
             candle_core::bail!("depthwise bias must have {c} values, got {}", bias.len());
         }
-        let DepthwiseConfig {
-            stride,
-            padding: p,
-            activation,
-        } = self.cfg;
-        if stride == 0 {
-            candle_core::bail!("depthwise stride must be positive");
-        }
-        let (hp, wp) = (h + p.top + p.bottom, w + p.left + p.right);
-        if hp < k || wp < k {
-            candle_core::bail!("depthwise: padded input {hp}x{wp} smaller than kernel {k}");
-        }
-        let (oh, ow) = ((hp - k) / stride + 1, (wp - k) / stride + 1);
+        let geo = PlaneGeometry::new(h, w, k, self.cfg.stride, self.cfg.padding)?;
+        let (oh, ow) = (geo.oh, geo.ow);
         let mut out = vec![0f32; b * c * oh * ow];
-        if !out.is_empty() {
-            let geo = PlaneGeometry {
-                h,
-                w,
-                k,
-                stride,
-                pad: p,
-                oh,
-                ow,
-            };
-            out.par_chunks_mut(oh * ow).enumerate().for_each(|(n, o)| {
-                let ch = n % c;
-                let plane = &x[n * h * w..(n + 1) * h * w];
-                geo.convolve(plane, &wt[ch * k * k..(ch + 1) * k * k], bias[ch], o);
-                activation.apply_slice(o);
-            });
+        if !out.is_empty() && h * w > 0 {
+            let (act, simd) = (self.cfg.activation, self.simd);
+            out.par_chunks_mut(oh * ow).enumerate().for_each_init(
+                || (Vec::new(), Vec::new()),
+                |(comps, lin), (n, o)| {
+                    let ch = n % c;
+                    geo.components(&x[n * h * w..(n + 1) * h * w], comps, simd);
+                    let wk = &wt[ch * k * k..(ch + 1) * k * k];
+                    geo.depthwise(comps, wk, bias[ch], (act, simd), lin, o);
+                },
+            );
         }
         Ok((CpuStorage::F32(out), Shape::from((b, c, oh, ow))))
     }
@@ -230,94 +630,46 @@ impl CustomOp3 for DepthwiseOp {
     }
 }
 
-struct PlaneGeometry {
-    h: usize,
-    w: usize,
+struct Im2colOp {
     k: usize,
     stride: usize,
     pad: Padding,
-    oh: usize,
-    ow: usize,
 }
 
-impl PlaneGeometry {
-    /// One `[H, W]` plane into one `[oh, ow]` plane (`out` starts as the bias).
-    fn convolve(&self, plane: &[f32], wk: &[f32], bias: f32, out: &mut [f32]) {
-        let &Self {
-            h,
-            w,
-            k,
-            stride: s,
-            pad,
-            oh,
-            ow,
-        } = self;
-        out.fill(bias);
-        // Column phases: for stride s, input column ix lives at phase ix % s, index ix / s, so the
-        // inputs of consecutive output columns are contiguous within one phase.
-        let phase_len: Vec<usize> = (0..s).map(|p| w.saturating_sub(p).div_ceil(s)).collect();
-        let phase_start: Vec<usize> = phase_len
-            .iter()
-            .scan(0, |acc, &n| {
-                let start = *acc;
-                *acc += n;
-                Some(start)
-            })
-            .collect();
-        let deinterleaved;
-        let src: &[f32] = if s == 1 {
-            plane
-        } else {
-            let mut buf = vec![0f32; h * w];
-            for (row_in, row_out) in plane.chunks_exact(w).zip(buf.chunks_exact_mut(w)) {
-                for (ix, &v) in row_in.iter().enumerate() {
-                    row_out[phase_start[ix % s] + ix / s] = v;
-                }
-            }
-            deinterleaved = buf;
-            &deinterleaved
-        };
-        // Valid output-column range and source offset for each kernel column.
-        let taps: Vec<(usize, usize, usize)> = (0..k)
-            .map(|kx| {
-                let t = kx as isize - pad.left as isize; // ix = ox * s + t
-                let lo = if t >= 0 {
-                    0
-                } else {
-                    ((-t) as usize).div_ceil(s)
-                };
-                let hi = if (w as isize - 1 - t) < 0 {
-                    0
-                } else {
-                    (((w as isize - 1 - t) as usize) / s + 1).min(ow)
-                };
-                let phase = t.rem_euclid(s as isize) as usize;
-                let first_ix = lo as isize * s as isize + t; // >= 0 when lo < hi
-                let src_off = phase_start[phase] + (first_ix.max(0) as usize) / s;
-                (lo, hi.max(lo), src_off)
-            })
-            .collect();
-        for (oy, orow) in out.chunks_exact_mut(ow).enumerate().take(oh) {
-            for ky in 0..k {
-                let iy = (oy * s + ky) as isize - pad.top as isize;
-                if iy < 0 || iy >= h as isize {
-                    continue;
-                }
-                let irow = &src[iy as usize * w..(iy as usize + 1) * w];
-                for (kx, &(lo, hi, off)) in taps.iter().enumerate() {
-                    let wv = wk[ky * k + kx];
-                    let n = hi - lo;
-                    for (o, &i) in orow[lo..hi].iter_mut().zip(&irow[off..off + n]) {
-                        *o += wv * i;
-                    }
-                }
-            }
+impl CustomOp1 for Im2colOp {
+    fn name(&self) -> &'static str {
+        "im2col"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l, "im2col input")?;
+        let (b, c, h, w) = l.shape().dims4()?;
+        let geo = PlaneGeometry::new(h, w, self.k, self.stride, self.pad)?;
+        let (kk, n) = (self.k * self.k, geo.oh * geo.ow);
+        let mut out = vec![0f32; b * c * kk * n];
+        if !out.is_empty() && h * w > 0 {
+            let simd = simd_available();
+            out.par_chunks_mut(kk * n)
+                .enumerate()
+                .for_each_init(Vec::new, |comps, (p, o)| {
+                    geo.components(&x[p * h * w..(p + 1) * h * w], comps, simd);
+                    geo.im2col(comps, o);
+                });
         }
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((b, c * kk, geo.oh, geo.ow)),
+        ))
+    }
+
+    fn bwd(&self, _: &Tensor, _: &Tensor, _: &Tensor) -> Result<Option<Tensor>> {
+        candle_core::bail!("dense_conv2d has no backward pass: the CPU trunk is frozen")
     }
 }
 
 struct BiasActOp {
     activation: Activation,
+    simd: bool,
 }
 
 impl CustomOp2 for BiasActOp {
@@ -340,22 +692,12 @@ impl CustomOp2 for BiasActOp {
         }
         let c = dims[1];
         let plane: usize = dims[2..].iter().product();
-        let mut out = vec![0f32; x.len()];
+        let mut out = x.to_vec();
         if plane > 0 {
-            let act = self.activation;
+            let (act, simd) = (self.activation, self.simd);
             out.par_chunks_mut(plane)
-                .zip(x.par_chunks(plane))
                 .enumerate()
-                .for_each(|(n, (o, i))| {
-                    let b = bias[n % c];
-                    match act {
-                        Activation::Identity => o.iter_mut().zip(i).for_each(|(o, &v)| *o = v + b),
-                        Activation::Relu6 => o
-                            .iter_mut()
-                            .zip(i)
-                            .for_each(|(o, &v)| *o = (v + b).clamp(0.0, 6.0)),
-                    }
-                });
+                .for_each(|(n, o)| epilogue(o, bias[n % c], None, act, simd));
         }
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
@@ -368,6 +710,147 @@ impl CustomOp2 for BiasActOp {
         _: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         candle_core::bail!("bias_activation has no backward pass: the CPU trunk is frozen")
+    }
+}
+
+/// AVX2 + FMA inner loops. Explicit intrinsics because our crate builds at opt-level 1 in dev, where
+/// LLVM does not auto-vectorise; intrinsics give the same code at any opt level.
+#[cfg(target_arch = "x86_64")]
+mod avx {
+    use std::arch::x86_64::*;
+
+    #[inline(always)]
+    unsafe fn act(v: __m256, relu6: bool) -> __m256 {
+        if relu6 {
+            _mm256_min_ps(_mm256_max_ps(v, _mm256_setzero_ps()), _mm256_set1_ps(6.0))
+        } else {
+            v
+        }
+    }
+
+    #[inline(always)]
+    fn act1(v: f32, relu6: bool) -> f32 {
+        if relu6 {
+            v.clamp(0.0, 6.0)
+        } else {
+            v
+        }
+    }
+
+    /// Caller guarantees AVX2/FMA and that every `ptrs[t]` is valid for `o.len()` reads.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn dw_interior(
+        o: &mut [f32],
+        ptrs: &[*const f32],
+        wts: &[f32],
+        bias: f32,
+        relu6: bool,
+    ) {
+        let n = o.len();
+        let op = o.as_mut_ptr();
+        let taps = ptrs.len().min(wts.len());
+        let b = _mm256_set1_ps(bias);
+        let mut j = 0;
+        // Four independent accumulators hide the FMA latency.
+        while j + 32 <= n {
+            let (mut a0, mut a1, mut a2, mut a3) = (b, b, b, b);
+            for t in 0..taps {
+                let wv = _mm256_set1_ps(*wts.get_unchecked(t));
+                let p = ptrs.get_unchecked(t).add(j);
+                a0 = _mm256_fmadd_ps(wv, _mm256_loadu_ps(p), a0);
+                a1 = _mm256_fmadd_ps(wv, _mm256_loadu_ps(p.add(8)), a1);
+                a2 = _mm256_fmadd_ps(wv, _mm256_loadu_ps(p.add(16)), a2);
+                a3 = _mm256_fmadd_ps(wv, _mm256_loadu_ps(p.add(24)), a3);
+            }
+            _mm256_storeu_ps(op.add(j), act(a0, relu6));
+            _mm256_storeu_ps(op.add(j + 8), act(a1, relu6));
+            _mm256_storeu_ps(op.add(j + 16), act(a2, relu6));
+            _mm256_storeu_ps(op.add(j + 24), act(a3, relu6));
+            j += 32;
+        }
+        while j + 8 <= n {
+            let mut a = b;
+            for t in 0..taps {
+                let wv = _mm256_set1_ps(*wts.get_unchecked(t));
+                a = _mm256_fmadd_ps(wv, _mm256_loadu_ps(ptrs.get_unchecked(t).add(j)), a);
+            }
+            _mm256_storeu_ps(op.add(j), act(a, relu6));
+            j += 8;
+        }
+        while j < n {
+            let mut a = bias;
+            for t in 0..taps {
+                a += *wts.get_unchecked(t) * *ptrs.get_unchecked(t).add(j);
+            }
+            *op.add(j) = act1(a, relu6);
+            j += 1;
+        }
+    }
+
+    /// `o = act(o + bias + residual)`; caller guarantees AVX2.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn epilogue(o: &mut [f32], bias: f32, residual: Option<&[f32]>, relu6: bool) {
+        let n = o.len();
+        let op = o.as_mut_ptr();
+        let b = _mm256_set1_ps(bias);
+        let mut j = 0;
+        match residual {
+            Some(r) => {
+                let n = n.min(r.len());
+                let rp = r.as_ptr();
+                while j + 8 <= n {
+                    let v = _mm256_add_ps(
+                        _mm256_add_ps(_mm256_loadu_ps(op.add(j)), b),
+                        _mm256_loadu_ps(rp.add(j)),
+                    );
+                    _mm256_storeu_ps(op.add(j), act(v, relu6));
+                    j += 8;
+                }
+                while j < n {
+                    *op.add(j) = act1(*op.add(j) + bias + *rp.add(j), relu6);
+                    j += 1;
+                }
+            }
+            None => {
+                while j + 8 <= n {
+                    let v = _mm256_add_ps(_mm256_loadu_ps(op.add(j)), b);
+                    _mm256_storeu_ps(op.add(j), act(v, relu6));
+                    j += 8;
+                }
+                while j < n {
+                    *op.add(j) = act1(*op.add(j) + bias, relu6);
+                    j += 1;
+                }
+            }
+        }
+    }
+
+    /// Splits a row into even and odd columns; caller guarantees AVX2,
+    /// `even.len() >= ceil(w / 2)` and `odd.len() >= w / 2`.
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn deinterleave2(src: &[f32], even: &mut [f32], odd: &mut [f32]) {
+        let w = src.len();
+        let (sp, ep, opp) = (src.as_ptr(), even.as_mut_ptr(), odd.as_mut_ptr());
+        let mut i = 0; // output index; input index 2 * i
+        while 2 * i + 16 <= w {
+            let a = _mm256_loadu_ps(sp.add(2 * i));
+            let b = _mm256_loadu_ps(sp.add(2 * i + 8));
+            // Per 128-bit lane: (a0 a2 b0 b2); then reorder 64-bit pairs [0, 2, 1, 3].
+            let e = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+            let od = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
+            let e = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(e)));
+            let od = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(od)));
+            _mm256_storeu_ps(ep.add(i), e);
+            _mm256_storeu_ps(opp.add(i), od);
+            i += 8;
+        }
+        for ix in 2 * i..w {
+            if ix % 2 == 0 {
+                *ep.add(ix / 2) = *sp.add(ix);
+            } else {
+                *opp.add(ix / 2) = *sp.add(ix);
+            }
+        }
     }
 }
 
@@ -389,84 +872,154 @@ mod tests {
             .unwrap()
     }
 
-    /// candle's grouped conv2d, with asymmetric padding done by explicit zero padding.
-    fn reference(x: &Tensor, w: &Tensor, b: &Tensor, cfg: &DepthwiseConfig) -> Tensor {
-        let c = x.dim(1).unwrap();
-        let p = cfg.padding;
-        let xp = x
-            .pad_with_zeros(2, p.top, p.bottom)
+    fn pad(x: &Tensor, p: Padding) -> Tensor {
+        x.pad_with_zeros(2, p.top, p.bottom)
             .unwrap()
             .pad_with_zeros(3, p.left, p.right)
-            .unwrap();
-        let y = xp.conv2d(w, 0, cfg.stride, 1, c).unwrap();
-        let y = y.broadcast_add(&b.reshape((1, c, 1, 1)).unwrap()).unwrap();
-        match cfg.activation {
+            .unwrap()
+    }
+
+    fn activate(y: Tensor, act: Activation) -> Tensor {
+        match act {
             Activation::Identity => y,
             Activation::Relu6 => y.clamp(0f32, 6f32).unwrap(),
         }
     }
 
-    #[test]
-    fn depthwise_matches_grouped_conv2d() {
-        let dev = Device::Cpu;
-        let pads = [
-            Padding::default(),
-            Padding::symmetric(1),
-            Padding::symmetric(2),
-            Padding {
-                top: 0,
-                bottom: 1,
-                left: 0,
-                right: 1,
-            },
-            Padding {
-                top: 1,
-                bottom: 2,
-                left: 2,
-                right: 1,
-            },
-            Padding {
-                top: 3,
-                bottom: 0,
-                left: 0,
-                right: 3,
-            },
-        ];
-        let mut cases = 0;
-        for &(b, c, h, w) in &[
-            (2usize, 5usize, 13usize, 11usize),
-            (1, 3, 8, 9),
-            (1, 4, 5, 5),
-        ] {
-            let x = Tensor::randn(0f32, 1., (b, c, h, w), &dev).unwrap();
-            for k in [3usize, 5] {
-                let wt = Tensor::randn(0f32, 1., (c, 1, k, k), &dev).unwrap();
-                let bias = Tensor::randn(0f32, 1., c, &dev).unwrap();
-                for stride in [1usize, 2] {
-                    for padding in pads {
-                        if h + padding.top + padding.bottom < k
-                            || w + padding.left + padding.right < k
-                        {
-                            continue;
-                        }
-                        for activation in [Activation::Identity, Activation::Relu6] {
-                            let cfg = DepthwiseConfig {
+    /// candle's (grouped) conv2d, with asymmetric padding done by explicit zero padding.
+    fn reference(
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        groups: usize,
+        cfg: &DepthwiseConfig,
+    ) -> Tensor {
+        let y = pad(x, cfg.padding)
+            .conv2d(w, 0, cfg.stride, 1, groups)
+            .unwrap();
+        let c = y.dim(1).unwrap();
+        activate(
+            y.broadcast_add(&b.reshape((1, c, 1, 1)).unwrap()).unwrap(),
+            cfg.activation,
+        )
+    }
+
+    const PADS: [Padding; 6] = [
+        Padding {
+            top: 0,
+            bottom: 0,
+            left: 0,
+            right: 0,
+        },
+        Padding {
+            top: 1,
+            bottom: 1,
+            left: 1,
+            right: 1,
+        },
+        Padding {
+            top: 2,
+            bottom: 2,
+            left: 2,
+            right: 2,
+        },
+        Padding {
+            top: 0,
+            bottom: 1,
+            left: 0,
+            right: 1,
+        },
+        Padding {
+            top: 1,
+            bottom: 2,
+            left: 2,
+            right: 1,
+        },
+        Padding {
+            top: 3,
+            bottom: 0,
+            left: 0,
+            right: 3,
+        },
+    ];
+
+    /// Runs `check` for every (k, stride, padding, activation) that fits the input.
+    fn for_each_case(h: usize, w: usize, mut check: impl FnMut(usize, DepthwiseConfig)) -> usize {
+        let mut n = 0;
+        for k in [3usize, 5] {
+            for stride in [1usize, 2] {
+                for padding in PADS {
+                    if h + padding.top + padding.bottom < k || w + padding.left + padding.right < k
+                    {
+                        continue;
+                    }
+                    for activation in [Activation::Identity, Activation::Relu6] {
+                        check(
+                            k,
+                            DepthwiseConfig {
                                 stride,
                                 padding,
                                 activation,
-                            };
-                            let got = depthwise_conv2d(&x, &wt, Some(&bias), &cfg).unwrap();
-                            let want = reference(&x, &wt, &bias, &cfg);
-                            assert_eq!(got.dims(), want.dims(), "{cfg:?} k={k}");
-                            let d = max_abs_diff(&got, &want);
-                            assert!(d <= 1e-4, "{cfg:?} k={k} shape {:?}: diff {d}", x.dims());
-                            cases += 1;
-                        }
+                            },
+                        );
+                        n += 1;
                     }
                 }
             }
         }
-        assert!(cases > 100, "only {cases} cases ran");
+        n
+    }
+
+    #[test]
+    fn depthwise_matches_grouped_conv2d() {
+        let dev = Device::Cpu;
+        let mut cases = 0;
+        // Small planes (edge code only) and wide ones (the 32- and 8-wide vector loops + remainder).
+        for &(b, c, h, w) in &[
+            (2usize, 5usize, 13usize, 11usize),
+            (1, 3, 8, 9),
+            (1, 4, 5, 5),
+            (2, 3, 9, 87),
+        ] {
+            let x = Tensor::randn(0f32, 1., (b, c, h, w), &dev).unwrap();
+            let bias = Tensor::randn(0f32, 1., c, &dev).unwrap();
+            cases += for_each_case(h, w, |k, cfg| {
+                let wt = Tensor::randn(0f32, 1., (c, 1, k, k), &dev).unwrap();
+                let want = reference(&x, &wt, &bias, c, &cfg);
+                for simd in [simd_available(), false] {
+                    let got = DepthwiseOp { cfg, simd }
+                        .apply(&x, &wt, Some(&bias))
+                        .unwrap();
+                    assert_eq!(got.dims(), want.dims(), "{cfg:?} k={k}");
+                    let d = max_abs_diff(&got, &want);
+                    assert!(
+                        d <= 1e-4,
+                        "{cfg:?} k={k} simd={simd} shape {:?}: diff {d}",
+                        x.dims()
+                    );
+                }
+            });
+        }
+        assert!(cases > 150, "only {cases} cases ran");
+    }
+
+    #[test]
+    fn dense_conv_matches_conv2d() {
+        let dev = Device::Cpu;
+        let mut cases = 0;
+        for &(b, cin, h, w) in &[(2usize, 3usize, 11usize, 40usize), (1, 2, 6, 7)] {
+            let x = Tensor::randn(0f32, 1., (b, cin, h, w), &dev).unwrap();
+            let bias = Tensor::randn(0f32, 1., 4, &dev).unwrap();
+            cases += for_each_case(h, w, |k, cfg| {
+                let wt = Tensor::randn(0f32, 1., (4, cin, k, k), &dev).unwrap();
+                let got = dense_conv2d(&x, &wt, Some(&bias), &cfg).unwrap();
+                let want = reference(&x, &wt, &bias, 1, &cfg);
+                assert_eq!(got.dims(), want.dims(), "{cfg:?} k={k}");
+                let d = max_abs_diff(&got, &want);
+                assert!(d <= 1e-4, "{cfg:?} k={k}: diff {d}");
+            });
+        }
+        assert!(cases > 50);
     }
 
     #[test]
@@ -498,20 +1051,30 @@ mod tests {
     #[test]
     fn pointwise_matches_conv2d() {
         let dev = Device::Cpu;
-        for b in [1usize, 3] {
-            let x = Tensor::randn(0f32, 1., (b, 7, 6, 5), &dev).unwrap();
-            let wt = Tensor::randn(0f32, 1., (4, 7, 1, 1), &dev).unwrap();
-            let bias = Tensor::randn(0f32, 1., 4, &dev).unwrap();
-            let want = x
-                .conv2d(&wt, 0, 1, 1, 1)
-                .unwrap()
-                .broadcast_add(&bias.reshape((1, 4, 1, 1)).unwrap())
+        // 1x1 and 37x41 maps: one tile, and several column tiles with a ragged last one.
+        for &(b, cin, cout, h, w) in &[
+            (1usize, 7usize, 4usize, 6usize, 5usize),
+            (3, 7, 4, 1, 1),
+            (2, 24, 40, 37, 41),
+        ] {
+            let x = Tensor::randn(0f32, 1., (b, cin, h, w), &dev).unwrap();
+            let wt = Tensor::randn(0f32, 1., (cout, cin, 1, 1), &dev).unwrap();
+            let bias = Tensor::randn(0f32, 1., cout, &dev).unwrap();
+            let res = Tensor::randn(0f32, 1., (b, cout, h, w), &dev).unwrap();
+            let conv = x.conv2d(&wt, 0, 1, 1, 1).unwrap();
+            let biased = conv
+                .broadcast_add(&bias.reshape((1, cout, 1, 1)).unwrap())
                 .unwrap();
-            let got = pointwise_conv2d(&x, &wt, Some(&bias), Activation::Identity).unwrap();
-            assert!(max_abs_diff(&got, &want) <= 1e-4);
-            let got6 = pointwise_conv2d(&x, &wt, Some(&bias), Activation::Relu6).unwrap();
-            let want6 = want.clamp(0f32, 6f32).unwrap();
-            assert!(max_abs_diff(&got6, &want6) <= 1e-4);
+            for act in [Activation::Identity, Activation::Relu6] {
+                let got = pointwise_conv2d(&x, &wt, Some(&bias), None, act).unwrap();
+                assert!(max_abs_diff(&got, &activate(biased.clone(), act)) <= 1e-4);
+                let got = pointwise_conv2d(&x, &wt, Some(&bias), Some(&res), act).unwrap();
+                assert!(max_abs_diff(&got, &activate((&biased + &res).unwrap(), act)) <= 1e-4);
+            }
+            let plain = pointwise_conv2d(&x, &wt, None, None, Activation::Identity).unwrap();
+            assert!(max_abs_diff(&plain, &conv) <= 1e-4);
+            let ba = bias_activation(&conv, Some(&bias), Activation::Relu6).unwrap();
+            assert!(max_abs_diff(&ba, &activate(biased.clone(), Activation::Relu6)) <= 1e-5);
         }
     }
 
@@ -531,5 +1094,18 @@ mod tests {
         let f64x = x.to_dtype(DType::F64).unwrap();
         let w = Tensor::zeros((3, 1, 3, 3), DType::F64, &dev).unwrap();
         assert!(depthwise_conv2d(&f64x, &w, None, &cfg).is_err());
+        let pw = Tensor::zeros((5, 2, 1, 1), DType::F32, &dev).unwrap();
+        assert!(pointwise_conv2d(&x, &pw, None, None, Activation::Identity).is_err());
+        let pw = Tensor::zeros((5, 3, 1, 1), DType::F32, &dev).unwrap();
+        let bad_res = Tensor::zeros((1, 4, 4, 4), DType::F32, &dev).unwrap();
+        assert!(pointwise_conv2d(&x, &pw, None, Some(&bad_res), Activation::Identity).is_err());
+        let zero_stride = DepthwiseConfig { stride: 0, ..cfg };
+        assert!(depthwise_conv2d(
+            &x,
+            &Tensor::zeros((3, 1, 3, 3), DType::F32, &dev).unwrap(),
+            None,
+            &zero_stride
+        )
+        .is_err());
     }
 }

@@ -12,7 +12,7 @@ use candle_nn::VarBuilder;
 
 use crate::model::backbone::Backbone;
 use crate::model::depthwise::{
-    bias_activation, depthwise_conv2d, pointwise_conv2d, Activation, DepthwiseConfig, Padding,
+    dense_conv2d, depthwise_conv2d, pointwise_conv2d, Activation, DepthwiseConfig, Padding,
 };
 
 const BN_EPS: f64 = 1e-3;
@@ -74,8 +74,8 @@ impl FoldedConv {
         })
     }
 
-    fn pointwise(&self, x: &Tensor, act: Activation) -> Result<Tensor> {
-        pointwise_conv2d(x, &self.weight, Some(&self.bias), act)
+    fn pointwise(&self, x: &Tensor, residual: Option<&Tensor>, act: Activation) -> Result<Tensor> {
+        pointwise_conv2d(x, &self.weight, Some(&self.bias), residual, act)
     }
 
     fn depthwise(&self, x: &Tensor, stride: usize) -> Result<Tensor> {
@@ -93,12 +93,12 @@ impl FoldedConv {
     fn dense(&self, x: &Tensor, stride: usize, act: Activation) -> Result<Tensor> {
         let (_, _, h, w) = x.dims4()?;
         let k = self.weight.dim(3)?;
-        let p = Padding::same_tf(h, w, k, stride);
-        let x = x
-            .pad_with_zeros(2, p.top, p.bottom)?
-            .pad_with_zeros(3, p.left, p.right)?;
-        let y = x.conv2d(&self.weight, 0, stride, 1, 1)?;
-        bias_activation(&y, Some(&self.bias), act)
+        let cfg = DepthwiseConfig {
+            stride,
+            padding: Padding::same_tf(h, w, k, stride),
+            activation: act,
+        };
+        dense_conv2d(x, &self.weight, Some(&self.bias), &cfg)
     }
 }
 
@@ -143,16 +143,13 @@ impl MbConv {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let h = match &self.expand {
-            Some(e) => e.pointwise(x, Activation::Relu6)?,
+            Some(e) => e.pointwise(x, None, Activation::Relu6)?,
             None => x.clone(),
         };
         let h = self.depthwise.depthwise(&h, self.stride)?;
-        let h = self.project.pointwise(&h, Activation::Identity)?;
-        if self.residual {
-            h + x
-        } else {
-            Ok(h)
-        }
+        // The skip connection is added inside the projection's epilogue.
+        let skip = self.residual.then_some(x);
+        self.project.pointwise(&h, skip, Activation::Identity)
     }
 }
 
@@ -241,7 +238,7 @@ impl EfficientNetLite0 {
         let last = outs
             .last()
             .ok_or_else(|| candle_core::Error::Msg("no stages".into()))?;
-        let h = head.conv.pointwise(last, Activation::Relu6)?;
+        let h = head.conv.pointwise(last, None, Activation::Relu6)?;
         let pooled = h.flatten_from(2)?.mean(D::Minus1)?;
         head.fc.forward(&pooled)
     }
@@ -348,7 +345,7 @@ mod tests {
                 .unwrap()
         };
         let want = bn(x.conv2d(&w, 0, 1, 1, 1).unwrap());
-        let got = folded.pointwise(&x, Activation::Identity).unwrap();
+        let got = folded.pointwise(&x, None, Activation::Identity).unwrap();
         let d = (want - got)
             .unwrap()
             .abs()
