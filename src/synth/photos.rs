@@ -79,4 +79,26 @@ mod tests {
         assert!((30..=90).contains(&test), "{test} of 200 in test");
         assert_eq!(split_of("photo_3.jpg"), split_of("photo_3.jpg"));
     }
+
+    #[test]
+    fn load_takes_each_readable_photo_into_exactly_one_split() {
+        let dir = tempfile::tempdir().unwrap();
+        for i in 0..12 {
+            let img = image::RgbImage::from_fn(500, 40 + i, |x, y| {
+                image::Rgb([x as u8, y as u8, i as u8])
+            });
+            img.save(dir.path().join(format!("p{i}.png"))).unwrap();
+        }
+        std::fs::write(dir.path().join("broken.jpg"), b"not a jpeg").unwrap();
+        std::fs::write(dir.path().join("notes.txt"), b"ignored").unwrap();
+        let train = load(dir.path(), Split::Train).unwrap();
+        let test = load(dir.path(), Split::Test).unwrap();
+        assert_eq!(train.len() + test.len(), 12);
+        // Downscaled to the long-side limit, aspect kept.
+        assert!(train
+            .iter()
+            .chain(&test)
+            .all(|t| t.w == MAX_SIDE as usize && t.h < 40));
+        assert!(load(&dir.path().join("missing"), Split::Train).is_err());
+    }
 }

@@ -30,6 +30,8 @@ pub struct Sku {
     /// Height above the floor in the same pixels (perspective lean and shadow length).
     pub height: f32,
     pub face: Texture,
+    /// `face` at halved resolutions (see [`Texture::mip_chain`]).
+    pub face_mips: Vec<Texture>,
     /// Material colour of what is not printed: metal rims, bottle plastic, box board.
     pub material: Rgb,
     /// Cap colour of bottles and jars.
@@ -164,6 +166,7 @@ fn new_sku<R: Rng>(name: String, rng: &mut R, art: &ArtSources) -> Sku {
         half,
         height,
         face,
+        face_mips: Vec::new(),
         material,
         accent: color::packaging(rng),
         gloss,
@@ -171,6 +174,20 @@ fn new_sku<R: Rng>(name: String, rng: &mut R, art: &ArtSources) -> Sku {
         roundness: rng.random_range(2.2..4.5),
         wobble,
         variant_of: None,
+    }
+}
+
+impl Sku {
+    /// The artwork level to sample when the face spans `pixels` along its long axis.
+    pub fn face_for(&self, pixels: f32) -> &Texture {
+        let mut t = &self.face;
+        for m in &self.face_mips {
+            if (m.w as f32) < pixels * 1.5 {
+                break;
+            }
+            t = m;
+        }
+        t
     }
 }
 

@@ -6,6 +6,7 @@
 use super::color::{self, Rgb};
 use super::noise::Fbm;
 use super::product::{Shape, Sku};
+use super::texture::Texture;
 
 pub const NO_OWNER: u16 = u16::MAX;
 
@@ -176,6 +177,9 @@ fn lying_radius(u: f32, hw: f32, hh: f32, bottle: bool) -> f32 {
 
 struct Shader<'a> {
     sku: &'a Sku,
+    face: &'a Texture,
+    /// Mean artwork colour (tints plain metal lids).
+    face_mean: Rgb,
     g: Geom,
     brightness: f32,
     wrinkles: Fbm,
@@ -240,10 +244,10 @@ impl Shader<'_> {
         match sku.shape {
             Shape::Box => {
                 let (nu, nv) = (u / g.hw, v / g.hh);
-                let tex = sku.face.sample(0.5 + 0.5 * nu, 0.5 + 0.5 * nv);
+                let tex = self.face.sample(0.5 + 0.5 * nu, 0.5 + 0.5 * nv);
                 if top > 0.0 {
                     // A visible side: the print near that edge, darker, lit by its facing.
-                    let edge = sku.face.sample(
+                    let edge = self.face.sample(
                         (0.5 + 0.5 * nu).clamp(0.0, 1.0),
                         (0.5 + 0.5 * nv).clamp(0.0, 1.0),
                     );
@@ -273,25 +277,30 @@ impl Shader<'_> {
                 let r = u.hypot(v) / g.hw;
                 if top > 0.0 {
                     let phi = v.atan2(u);
-                    let tex = sku.face.sample(0.5 + phi / std::f32::consts::TAU, 0.5);
+                    let tex = self.face.sample(0.5 + phi / std::f32::consts::TAU, 0.5);
                     return color::scale(tex, b * 0.6);
                 }
                 let lit = (u * light[0] + v * light[1]) / (g.hw * r.max(1e-3));
-                if r > 0.86 {
+                if r > 0.93 {
                     // The rim: bright where it faces the light.
-                    let rim = 0.75 + 0.35 * lit;
+                    let rim = 0.8 + 0.35 * lit;
+                    let c = if printed_lid {
+                        sku.accent
+                    } else {
+                        sku.material
+                    };
+                    color::scale(color::mix(c, sku.material, 0.3), b * rim)
+                } else if r > 0.9 {
                     color::scale(
                         if printed_lid {
                             sku.accent
                         } else {
                             sku.material
                         },
-                        b * rim,
+                        b * 0.7,
                     )
-                } else if r > 0.8 {
-                    color::scale(sku.material, b * 0.55)
                 } else if printed_lid {
-                    let tex = sku.face.sample(0.5 + 0.5 * u / g.hw, 0.5 + 0.5 * v / g.hw);
+                    let tex = self.face.sample(0.5 + 0.5 * u / g.hw, 0.5 + 0.5 * v / g.hw);
                     let spec =
                         self.highlight(u / g.hw - 0.3 * light[0], v / g.hw - 0.3 * light[1], 0.3);
                     color::mix(color::scale(tex, b), [1.0; 3], spec * 0.35)
@@ -303,7 +312,7 @@ impl Shader<'_> {
                     } else {
                         1.0
                     };
-                    let tint = color::mix(sku.material, sku.face.mean(), 0.25);
+                    let tint = color::mix(sku.material, self.face_mean, 0.25);
                     color::scale(
                         tint,
                         b * ring * tab * (0.9 + 0.15 * (u * light[0] + v * light[1]) / g.hw),
@@ -322,7 +331,7 @@ impl Shader<'_> {
                     sku.accent
                 } else if x < label_end && (!bottle || x > -0.92) && (bottle || x > -0.92) {
                     let tu = (x + 1.0) / (label_end + 1.0);
-                    sku.face.sample(tu, 0.5 + n.asin() / std::f32::consts::PI)
+                    self.face.sample(tu, 0.5 + n.asin() / std::f32::consts::PI)
                 } else {
                     sku.material
                 };
@@ -332,7 +341,7 @@ impl Shader<'_> {
                 let s = self.scale.max(0.3);
                 let wr = self.wrinkles.at(u / s, v / s);
                 let warp = 0.03 * (wr - 0.5);
-                let tex = sku
+                let tex = self
                     .face
                     .sample(0.5 + 0.5 * u / g.hw + warp, 0.5 + 0.5 * v / g.hh + warp);
                 let inside = (-top).max(0.0);
@@ -371,6 +380,8 @@ pub fn draw_item(canvas: &mut Canvas, item: &Item, light: &Lighting, owner: u16)
     let g = Geom::new(item, light);
     let shader = Shader {
         sku: item.sku,
+        face: item.sku.face_for(2.0 * g.hw),
+        face_mean: item.sku.face_mips.last().unwrap_or(&item.sku.face).mean(),
         brightness: item.brightness,
         wrinkles: Fbm {
             seed: item.seed,
