@@ -215,7 +215,11 @@ impl Trainer {
             ensure!(backbone_loaded > 0, "{} holds no tensors", p.display());
         }
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
-        let net = SkuPatchNet::new(&model_cfg, vb).context("building the network")?;
+        let mut net = SkuPatchNet::new(&model_cfg, vb.clone()).context("building the network")?;
+        if !resuming && cfg.init_backbone.is_none() && init_random_trunk(&varmap)? > 0 {
+            // The trunk folded its (zero) weights at construction: rebuild it on the random ones.
+            net = SkuPatchNet::new(&model_cfg, vb).context("building the network")?;
+        }
         let groups = param_groups(&varmap, &model_cfg, cfg.backbone_lr_mult);
         ensure!(
             groups.iter().any(|g| !g.vars.is_empty()),
@@ -416,6 +420,53 @@ fn preload(varmap: &VarMap, path: &Path, prefix: &str, device: &Device) -> Resul
             t.to_dtype(DType::F32)?
         };
         data.insert(format!("{prefix}{name}"), Var::from_tensor(&t)?);
+    }
+    Ok(n)
+}
+
+/// Makes a trunk built without pretrained weights usable: the VarMap gives every tensor its default
+/// (zeros), which would feed the network all-zero features. Convolutions get He-normal weights and
+/// every batch norm becomes identity (mean 0, variance 1, scale 1, shift 0), as PyTorch initialises
+/// them. Returns how many tensors it set.
+fn init_random_trunk(varmap: &VarMap) -> Result<usize> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("var map lock poisoned"))?;
+    let mut n = 0;
+    let norms: Vec<String> = data
+        .keys()
+        .filter(|k| k.starts_with(BACKBONE_PREFIX))
+        .filter_map(|k| k.strip_suffix(".running_var"))
+        .map(str::to_string)
+        .collect();
+    for bn in &norms {
+        for (suffix, value) in [
+            ("running_var", 1.0),
+            ("running_mean", 0.0),
+            ("weight", 1.0),
+            ("bias", 0.0),
+        ] {
+            if let Some(v) = data.get(&format!("{bn}.{suffix}")) {
+                v.set(&(v.as_tensor().zeros_like()? + value)?)?;
+                n += 1;
+            }
+        }
+    }
+    for (name, v) in data.iter() {
+        let t = v.as_tensor();
+        if !name.starts_with(BACKBONE_PREFIX) || t.rank() != 4 {
+            continue;
+        }
+        let dims = t.dims();
+        let fan_in = (dims[1] * dims[2] * dims[3]).max(1) as f64;
+        v.set(&Tensor::randn(
+            0f32,
+            (2.0 / fan_in).sqrt() as f32,
+            t.shape(),
+            t.device(),
+        )?)?;
+        n += 1;
     }
     Ok(n)
 }

@@ -1,0 +1,482 @@
+//! Training: matcher against brute force, data targets, one step reaching every trainable variable,
+//! overfitting one sample, checkpoint + resume continuing exactly, f16 export. Uses a tiny synthetic
+//! dataset written here (coloured, striped rectangles on a noisy background) and the `tiny` config.
+
+use std::path::Path;
+
+use anyhow::Result;
+use candle_core::{DType, Device};
+use image::{Rgb, RgbImage};
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+
+use skupatch::dataset::{CocoAnnotation, CocoCategory, CocoDataset, CocoImage, CocoRle};
+use skupatch::model::checkpoint;
+use skupatch::model::config::ModelConfig;
+use skupatch::rle::Rle;
+use skupatch::train::data::{AugmentConfig, Batch, Pair, TrainData};
+use skupatch::train::matcher::hungarian;
+use skupatch::train::{export, train, vars_without_gradient, TrainConfig, Trainer};
+
+const COLOURS: [[u8; 3]; 3] = [[220, 40, 40], [40, 200, 60], [50, 70, 230]];
+
+fn sku_pixel(sku: usize, x: u32, y: u32) -> Rgb<u8> {
+    // Stripes in a SKU-specific direction, so SKUs differ in texture as well as colour.
+    let on = match sku {
+        0 => (x / 3) % 2 == 0,
+        1 => (y / 3) % 2 == 0,
+        _ => ((x + y) / 3) % 2 == 0,
+    };
+    let c = COLOURS[sku];
+    if on {
+        Rgb(c)
+    } else {
+        Rgb(c.map(|v| v / 2))
+    }
+}
+
+/// 5 scenes 96x72 with 1-3 SKU rectangles each (occlusion-correct masks), one crowd region, and
+/// 3 patches per SKU.
+fn write_dataset(root: &Path) -> Result<()> {
+    std::fs::create_dir_all(root.join("images"))?;
+    let mut rng = SmallRng::seed_from_u64(11);
+    let (w, h) = (96u32, 72u32);
+    let mut coco = CocoDataset::default();
+    for (i, _) in COLOURS.iter().enumerate() {
+        let name = format!("sku-{i}");
+        coco.categories.push(CocoCategory {
+            id: i as u64 + 1,
+            name: name.clone(),
+            supercategory: None,
+        });
+        let dir = root.join("patches").join(&name);
+        std::fs::create_dir_all(&dir)?;
+        for p in 0..3u32 {
+            let (pw, ph) = (30 + 4 * p, 24 + 3 * p);
+            let img = RgbImage::from_fn(pw, ph, |x, y| {
+                if x < 3 || y < 3 || x >= pw - 3 || y >= ph - 3 {
+                    Rgb([128, 128, 128])
+                } else {
+                    sku_pixel(i, x, y)
+                }
+            });
+            img.save(dir.join(format!("p{p}.png")))?;
+        }
+    }
+    let mut ann_id = 1;
+    for s in 0..5u64 {
+        let mut img = RgbImage::from_fn(w, h, |_, _| {
+            let v = rng.random_range(90..140u8);
+            Rgb([v, v, v])
+        });
+        // Label map: painting order gives occlusion.
+        let mut labels = vec![0usize; (w * h) as usize];
+        let n = 1 + (s as usize % 3);
+        let mut placed = Vec::new();
+        for k in 0..n {
+            let sku = (s as usize + k) % 3;
+            let (rw, rh) = (rng.random_range(18..36u32), rng.random_range(14..30u32));
+            let (x0, y0) = (rng.random_range(0..w - rw), rng.random_range(0..h - rh));
+            let inst = placed.len() + 1;
+            for y in y0..y0 + rh {
+                for x in x0..x0 + rw {
+                    img.put_pixel(x, y, sku_pixel(sku, x, y));
+                    labels[(y * w + x) as usize] = inst;
+                }
+            }
+            placed.push(sku);
+        }
+        for (k, &sku) in placed.iter().enumerate() {
+            let mask: Vec<u8> = labels.iter().map(|&l| u8::from(l == k + 1)).collect();
+            let rle = Rle::from_mask(&mask, h, w);
+            if rle.area() == 0 {
+                continue;
+            }
+            coco.annotations.push(CocoAnnotation {
+                id: ann_id,
+                image_id: s,
+                category_id: sku as u64 + 1,
+                segmentation: CocoRle {
+                    size: [h, w],
+                    counts: rle.to_compressed(),
+                },
+                bbox: rle.bbox(),
+                area: rle.area() as f32,
+                // Scene 4's second object is a crowd region.
+                iscrowd: u8::from(s == 4 && k == 1),
+            });
+            ann_id += 1;
+        }
+        let file_name = format!("scene{s}.png");
+        img.save(root.join("images").join(&file_name))?;
+        coco.images.push(CocoImage {
+            id: s,
+            file_name,
+            width: w,
+            height: h,
+            difficulty: None,
+        });
+    }
+    coco.save_json(&root.join("annotations.json"))
+}
+
+/// `tiny`, sized so every attention sees at least 2 keys (a softmax over one key gives its query and
+/// key projections no gradient): canvas 128x128 (levels 16x16 .. 2x2), patches 96 px pooled to 3x3.
+/// Square: candle's conv2d backward pads both axes by the height's remainder, so a stride-2 extra
+/// level on a map of unequal parities (e.g. 4x3) fails to back-propagate.
+fn test_model() -> ModelConfig {
+    ModelConfig {
+        canvas: [128, 128],
+        patch_size: 96,
+        patch_tokens: 9,
+        ..ModelConfig::tiny()
+    }
+}
+
+fn tiny_config(data: &Path, out: &Path) -> TrainConfig {
+    let mut cfg = TrainConfig::new("tiny", data, out);
+    cfg.model = Some(test_model());
+    cfg.batch_size = 2;
+    cfg.max_patches = 2;
+    cfg.log_every = 0;
+    cfg.warmup_steps = 0;
+    cfg.seed = 3;
+    cfg
+}
+
+/// Brute force over all injective assignments of the smaller side.
+fn brute_force(cost: &[f64], rows: usize, cols: usize) -> f64 {
+    fn rec(
+        cost: &[f64],
+        rows: usize,
+        cols: usize,
+        r: usize,
+        used: &mut Vec<bool>,
+        acc: f64,
+        best: &mut f64,
+    ) {
+        if r == rows {
+            *best = best.min(acc);
+            return;
+        }
+        for c in 0..cols {
+            if !used[c] {
+                used[c] = true;
+                rec(
+                    cost,
+                    rows,
+                    cols,
+                    r + 1,
+                    used,
+                    acc + cost[r * cols + c],
+                    best,
+                );
+                used[c] = false;
+            }
+        }
+    }
+    let (t, rr, cc) = if rows <= cols {
+        (cost.to_vec(), rows, cols)
+    } else {
+        let mut t = vec![0.0; cost.len()];
+        for r in 0..rows {
+            for c in 0..cols {
+                t[c * rows + r] = cost[r * cols + c];
+            }
+        }
+        (t, cols, rows)
+    };
+    let mut best = f64::INFINITY;
+    rec(&t, rr, cc, 0, &mut vec![false; cc], 0.0, &mut best);
+    best
+}
+
+#[test]
+fn hungarian_matches_brute_force() -> Result<()> {
+    let mut rng = SmallRng::seed_from_u64(5);
+    for trial in 0..300 {
+        let rows = rng.random_range(1..=6);
+        let cols = rng.random_range(1..=6);
+        // Some trials with ties (small integers), some with continuous costs, some negative.
+        let cost: Vec<f64> = (0..rows * cols)
+            .map(|_| {
+                if trial % 3 == 0 {
+                    rng.random_range(0..4) as f64
+                } else {
+                    rng.random_range(-5.0..5.0)
+                }
+            })
+            .collect();
+        let pairs = hungarian(&cost, rows, cols)?;
+        assert_eq!(pairs.len(), rows.min(cols));
+        let mut rs: Vec<usize> = pairs.iter().map(|p| p.0).collect();
+        let mut cs: Vec<usize> = pairs.iter().map(|p| p.1).collect();
+        rs.dedup();
+        cs.sort_unstable();
+        cs.dedup();
+        assert_eq!(
+            (rs.len(), cs.len()),
+            (pairs.len(), pairs.len()),
+            "not one-to-one: {pairs:?}"
+        );
+        let got: f64 = pairs.iter().map(|&(r, c)| cost[r * cols + c]).sum();
+        let want = brute_force(&cost, rows, cols);
+        assert!(
+            (got - want).abs() < 1e-9,
+            "{rows}x{cols}: {got} vs optimum {want}"
+        );
+    }
+    Ok(())
+}
+
+#[test]
+fn samples_have_letterboxed_targets_negatives_and_crowds() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    write_dataset(dir.path())?;
+    let trainer_cfg = tiny_config(dir.path(), &dir.path().join("run"));
+    let model = test_model();
+    let mut dcfg = skupatch::train::data::DataConfig {
+        canvas: model.canvas,
+        patch_size: model.patch_size,
+        max_patches: 3,
+        negative_fraction: 0.0,
+        mask: model.mask,
+        augment: AugmentConfig::none(),
+    };
+    let data = TrainData::open(dir.path(), dcfg.clone())?;
+    let coco = CocoDataset::load_json(&dir.path().join("annotations.json"))?;
+    let mut rng = SmallRng::seed_from_u64(1);
+    // Scene 0 holds one instance of SKU 1: its target box is the annotation box scaled by the letterbox
+    // (96x72 onto 128x128: scale 4/3, top-left, padded below).
+    let s = data.make_sample(
+        Pair {
+            image: 0,
+            category_id: 1,
+        },
+        &mut rng,
+    )?;
+    let a = coco.annotations.iter().find(|a| a.image_id == 0).unwrap();
+    let [x, y, w, h] = a.bbox.map(|v| v * 4.0 / 3.0);
+    let want = [
+        (x + w / 2.0) / 128.0,
+        (y + h / 2.0) / 128.0,
+        w / 128.0,
+        h / 128.0,
+    ];
+    assert_eq!(s.target.boxes.len(), 1);
+    for i in 0..4 {
+        assert!(
+            (s.target.boxes[0][i] - want[i]).abs() < 1e-4,
+            "{:?} vs {want:?}",
+            s.target.boxes[0]
+        );
+    }
+    assert_eq!(s.target.masks[0].len(), model.mask.coefficients);
+    assert_eq!(s.image.dims(), &[3, 128, 128]);
+    let n = s.patches.dim(0)?;
+    assert!((1..=3).contains(&n));
+    assert_eq!(&s.patches.dims()[1..], &[3, 96, 96]);
+    // Scene 4: the crowd instance becomes an ignore region, not a GT box.
+    let crowd = coco.annotations.iter().find(|a| a.iscrowd == 1).unwrap();
+    let s = data.make_sample(
+        Pair {
+            image: 4,
+            category_id: crowd.category_id,
+        },
+        &mut rng,
+    )?;
+    assert_eq!(s.target.ignore.len(), 1);
+    // Augmented samples keep the instance count (rectangles stay inside the scene).
+    dcfg.augment = AugmentConfig::default();
+    dcfg.negative_fraction = 1.0;
+    let aug = TrainData::open(dir.path(), dcfg)?;
+    for seed in 0..8 {
+        let mut rng = SmallRng::seed_from_u64(seed);
+        let s = aug.make_sample(
+            Pair {
+                image: 0,
+                category_id: 1,
+            },
+            &mut rng,
+        )?;
+        assert_eq!(s.target.boxes.len(), 1);
+        assert!(s.target.boxes[0].iter().all(|v| (0.0..=1.0).contains(v)));
+        // With negative_fraction 1 every drawn pair is a SKU absent from its scene.
+        let p = aug.draw_pair(&mut rng);
+        let present = coco
+            .annotations
+            .iter()
+            .any(|a| a.image_id == p.image as u64 && a.category_id == p.category_id);
+        assert!(!present, "{p:?} is not a negative");
+    }
+    // The same step gives the same batch.
+    let b1 = data.batch_for_step(trainer_cfg.seed, 7, 2)?;
+    let b2 = data.batch_for_step(trainer_cfg.seed, 7, 2)?;
+    assert_eq!(b1.targets, b2.targets);
+    Ok(())
+}
+
+#[test]
+fn one_step_reaches_every_trainable_variable() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    write_dataset(dir.path())?;
+    let mut cfg = tiny_config(dir.path(), &dir.path().join("run"));
+    cfg.max_patches = 3;
+    let mut trainer = Trainer::new(cfg.clone())?;
+    let data = TrainData::open(dir.path(), trainer.data_config())?;
+    // Two positives with at least 2 patches each, so the N-to-1 fusion has something to fuse.
+    let mut rng = SmallRng::seed_from_u64(9);
+    let mut samples = Vec::new();
+    for pair in [
+        Pair {
+            image: 2,
+            category_id: 3,
+        },
+        Pair {
+            image: 1,
+            category_id: 2,
+        },
+    ] {
+        let s = loop {
+            let s = data.make_sample(pair, &mut rng)?;
+            if s.patches.dim(0)? >= 2 {
+                break s;
+            }
+        };
+        samples.push(s);
+    }
+    let batch = Batch::from_samples(samples)?;
+    // Zero-initialised last head layers give the layers below them no gradient on the very first
+    // step; after one update every variable must get one.
+    let first = trainer.train_step(&batch)?;
+    assert!(
+        first.total.is_finite() && first.total > 0.0,
+        "loss {}",
+        first.total
+    );
+    let (parts, grads) = trainer.loss_and_grads(&batch)?;
+    let total: f32 = parts.total.to_scalar()?;
+    assert!(total.is_finite() && total > 0.0, "loss {total}");
+    let vars = trainer.trainable_vars();
+    // The frozen trunk is not optimised; every other part of the network is.
+    assert!(vars.iter().all(|(n, _)| !n.starts_with("backbone.")));
+    let mut groups: Vec<&str> = vars
+        .iter()
+        .map(|(n, _)| n.split('.').next().unwrap_or(""))
+        .collect();
+    groups.dedup();
+    eprintln!(
+        "trainable groups: {groups:?}, {} tensors, {} params",
+        vars.len(),
+        trainer.trainable_params()
+    );
+    for g in ["encoder", "decoder", "n_to_1", "input_proj"] {
+        assert!(
+            groups.contains(&g),
+            "no trainable {g} variables in {groups:?}"
+        );
+    }
+    assert!(
+        vars.iter().any(|(n, _)| n.contains("heads")),
+        "no head variables"
+    );
+    let bad = vars_without_gradient(&vars, &grads)?;
+    assert!(
+        bad.is_empty(),
+        "no (or zero/non-finite) gradient for {bad:?}"
+    );
+    Ok(())
+}
+
+#[test]
+fn overfits_one_repeated_sample() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    write_dataset(dir.path())?;
+    let mut cfg = tiny_config(dir.path(), &dir.path().join("run"));
+    cfg.lr = 1e-3;
+    cfg.steps = 30;
+    cfg.grad_clip = 1.0;
+    cfg.augment = AugmentConfig::none();
+    let mut trainer = Trainer::new(cfg)?;
+    let data = TrainData::open(dir.path(), trainer.data_config())?;
+    let mut rng = SmallRng::seed_from_u64(2);
+    // Scene 2 holds three instances (SKUs 2, 0, 1); train on SKU 2's.
+    let sample = data.make_sample(
+        Pair {
+            image: 2,
+            category_id: 3,
+        },
+        &mut rng,
+    )?;
+    assert!(!sample.target.boxes.is_empty());
+    let batch = Batch::from_samples(vec![sample])?;
+    let mut losses = Vec::new();
+    for _ in 0..30 {
+        losses.push(trainer.train_step(&batch)?.total);
+    }
+    let (first, last) = (losses[0], *losses.last().unwrap());
+    eprintln!("overfit losses: {losses:?}");
+    assert!(last < 0.5 * first, "loss went from {first} to {last}");
+    Ok(())
+}
+
+#[test]
+fn checkpoint_resume_continues_exactly_and_exports_f16() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    write_dataset(dir.path())?;
+    // Both runs start from one step-0 checkpoint (candle's CPU init is not seedable). Constant lr,
+    // so stopping at step 2 leaves the schedule of the remaining steps unchanged.
+    let mut cfg = tiny_config(dir.path(), &dir.path().join("full"));
+    cfg.min_lr_factor = 1.0;
+    cfg.resume = true;
+    cfg.checkpoint_every = 0;
+    Trainer::new(cfg.clone())?.save()?;
+    let part_dir = dir.path().join("part");
+    std::fs::create_dir_all(&part_dir)?;
+    for f in [
+        "config.json",
+        "model.safetensors",
+        "optimizer.safetensors",
+        "train_state.json",
+    ] {
+        std::fs::copy(dir.path().join("full").join(f), part_dir.join(f))?;
+    }
+    // Reference: 4 steps in one go.
+    cfg.steps = 4;
+    let a = train(&cfg)?;
+    assert_eq!((a.start_step, a.final_step, a.steps_run), (0, 4, 4));
+    // Same run stopped after 2 steps, then resumed to 4.
+    let mut part = cfg.clone();
+    part.out_dir = part_dir.clone();
+    part.steps = 2;
+    train(&part)?;
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(part_dir.join("train_state.json"))?)?;
+    assert_eq!(state["step"], 2);
+    part.steps = 4;
+    let b = train(&part)?;
+    assert_eq!((b.start_step, b.final_step, b.steps_run), (2, 4, 2));
+    assert_eq!(b.history.len(), 4);
+    for (x, y) in a.history.iter().zip(&b.history) {
+        assert!(
+            (x.total - y.total).abs() <= 1e-4 * x.total.abs().max(1.0),
+            "step {}: {} uninterrupted vs {} resumed",
+            x.step,
+            x.total,
+            y.total
+        );
+    }
+    // Resuming a finished run does nothing.
+    assert_eq!(train(&part)?.steps_run, 0);
+    // Export to f16: loadable, about half the bytes.
+    let dest = dir.path().join("ship");
+    let id = export(&part_dir, &dest, DType::F16)?;
+    let loaded = checkpoint::load(&dest, &Device::Cpu)?;
+    assert_eq!(loaded.model_id, id);
+    let t = candle_core::safetensors::load(dest.join("model.safetensors"), &Device::Cpu)?;
+    assert!(t.values().all(|t| t.dtype() == DType::F16));
+    let s32 = std::fs::metadata(part_dir.join("model.safetensors"))?.len();
+    let s16 = std::fs::metadata(dest.join("model.safetensors"))?.len();
+    assert!(s16 * 10 < s32 * 6, "f16 {s16} vs f32 {s32} bytes");
+    Ok(())
+}
