@@ -243,6 +243,47 @@ fn build(s: &Scenario) -> Problem {
     Problem { gt, dets, subset }
 }
 
+/// What a scenario exercises, so the comparison provably covers the tricky paths.
+#[derive(Debug, Default)]
+struct Coverage {
+    crowd_gt: usize,
+    /// Detections whose mask covers a crowd region of their category (IoU over det area >= 0.5).
+    dets_on_crowd: usize,
+    /// Images without ground truth that have detections.
+    dets_on_empty_images: usize,
+    /// (image, category) cells with more than 100 detections.
+    over_max_dets: usize,
+    /// Pairs of detections with equal scores.
+    score_ties: usize,
+}
+
+fn coverage(p: &Problem) -> Coverage {
+    let decode = |r: &CocoRle| Rle::from_compressed(&r.counts, r.size[0], r.size[1]).unwrap();
+    let mut c = Coverage {
+        crowd_gt: p.gt.annotations.iter().filter(|a| a.iscrowd != 0).count(),
+        ..Default::default()
+    };
+    let mut cells = std::collections::BTreeMap::new();
+    let mut scores = std::collections::BTreeMap::new();
+    let with_gt: std::collections::BTreeSet<u64> =
+        p.gt.annotations.iter().map(|a| a.image_id).collect();
+    for d in &p.dets {
+        *cells.entry((d.image_id, d.category_id)).or_insert(0usize) += 1;
+        *scores.entry(d.score.to_bits()).or_insert(0usize) += 1;
+        c.dets_on_empty_images += !with_gt.contains(&d.image_id) as usize;
+        let dm = decode(&d.segmentation);
+        c.dets_on_crowd += p.gt.annotations.iter().any(|a| {
+            a.iscrowd != 0
+                && a.image_id == d.image_id
+                && a.category_id == d.category_id
+                && skupatch::rle::iou(&dm, &decode(&a.segmentation), true) >= 0.5
+        }) as usize;
+    }
+    c.over_max_dets = cells.values().filter(|&&n| n > 100).count();
+    c.score_ties = scores.values().map(|&n| n * (n - 1) / 2).sum();
+    c
+}
+
 fn python() -> String {
     std::env::var("PYTHON").unwrap_or_else(|_| "python3".into())
 }
@@ -348,8 +389,16 @@ fn scenarios() -> Vec<Scenario> {
 fn matches_pycocotools_cocoeval() {
     let mut worst = 0.0f64;
     let mut compared = 0;
+    let mut total = Coverage::default();
     for s in scenarios() {
         let p = build(&s);
+        let c = coverage(&p);
+        eprintln!("seed {}: {c:?}", s.seed);
+        total.crowd_gt += c.crowd_gt;
+        total.dets_on_crowd += c.dets_on_crowd;
+        total.dets_on_empty_images += c.dets_on_empty_images;
+        total.over_max_dets += c.over_max_dets;
+        total.score_ties += c.score_ties;
         let dir = tempfile::tempdir().unwrap();
         p.gt.save_json(&dir.path().join("gt.json")).unwrap();
         std::fs::write(
@@ -391,5 +440,13 @@ fn matches_pycocotools_cocoeval() {
             }
         }
     }
-    eprintln!("{compared} comparisons, largest difference {worst:.3e}");
+    eprintln!("{compared} comparisons, largest difference {worst:.3e}; {total:?}");
+    assert!(
+        total.dets_on_crowd >= 5 && total.crowd_gt >= 5,
+        "too few crowd cases: {total:?}"
+    );
+    assert!(
+        total.dets_on_empty_images > 0 && total.over_max_dets > 0 && total.score_ties > 20,
+        "{total:?}"
+    );
 }
