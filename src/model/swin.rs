@@ -228,7 +228,7 @@ pub struct WindowBlock {
 
 impl WindowBlock {
     pub fn new(vb: VarBuilder, cfg: WindowBlockConfig) -> Result<Self> {
-        if cfg.dim == 0 || cfg.heads == 0 || cfg.dim % cfg.heads != 0 {
+        if cfg.dim == 0 || cfg.heads == 0 || !cfg.dim.is_multiple_of(cfg.heads) {
             candle_core::bail!(
                 "swin block: dim {} must be a positive multiple of heads {}",
                 cfg.dim,
@@ -650,14 +650,14 @@ mod tests {
         assert_eq!(mask.dims(), &[1, 16, 16]);
         let v = mask.squeeze(0).unwrap().to_vec2::<f32>().unwrap();
         let region = |t: usize| (t / 4 / 2) * 2 + (t % 4) / 2;
-        for i in 0..16 {
-            for j in 0..16 {
+        for (i, row) in v.iter().enumerate() {
+            for (j, &got) in row.iter().enumerate() {
                 let want = if region(i) == region(j) {
                     0.0
                 } else {
                     MASK_VALUE
                 };
-                assert_eq!(v[i][j], want, "pair ({i}, {j})");
+                assert_eq!(got, want, "pair ({i}, {j})");
             }
         }
     }
