@@ -197,6 +197,38 @@ fn bad_config_is_an_error_not_a_panic() {
     }
 }
 
+#[test]
+fn photos_feed_the_artwork() {
+    let (photos, a, b) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    for i in 0..8u32 {
+        let img = image::RgbImage::from_fn(200, 150, |x, y| {
+            image::Rgb([(x * 3 + i * 20) as u8, (y * 2) as u8, (x ^ y) as u8])
+        });
+        img.save(photos.path().join(format!("photo{i}.png")))
+            .unwrap();
+    }
+    let mut cfg = small(a.path(), Split::Train, 5);
+    cfg.scenes = 2;
+    generate(&cfg).unwrap();
+    let with = SynthConfig {
+        out_dir: b.path().to_path_buf(),
+        photos_dir: Some(photos.path().to_path_buf()),
+        ..cfg.clone()
+    };
+    let s = generate(&with).unwrap();
+    assert_eq!(s.images, 2);
+    // Some artwork now comes from the photos, so the renders change.
+    let differ = (0..6).any(|k| {
+        let f = format!("patches/train-{k:04}/0.png");
+        std::fs::read(a.path().join(&f)).unwrap() != std::fs::read(b.path().join(&f)).unwrap()
+    });
+    assert!(differ, "photos changed no artwork");
+}
+
 /// Writes example scenes and patches to /tmp/synth_preview for a human to look at.
 #[test]
 #[ignore]

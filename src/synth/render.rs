@@ -329,7 +329,7 @@ impl Shader<'_> {
                 let label_end = if bottle { 0.45 } else { 0.92 };
                 let base = if x > 0.86 && bottle {
                     sku.accent
-                } else if x < label_end && (!bottle || x > -0.92) && (bottle || x > -0.92) {
+                } else if x < label_end && x > -0.92 {
                     let tu = (x + 1.0) / (label_end + 1.0);
                     self.face.sample(tu, 0.5 + n.asin() / std::f32::consts::PI)
                 } else {
