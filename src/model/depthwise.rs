@@ -468,7 +468,10 @@ impl PlaneGeometry {
             #[cfg(target_arch = "x86_64")]
             if simd && s == 2 {
                 // Even padded columns are the input columns with parity of `left`.
-                let (e_off, o_off) = (comp(xp0 % 2) + xp0 / 2, comp((xp0 + 1) % 2) + (xp0 + 1) / 2);
+                let (e_off, o_off) = (
+                    comp(xp0 % 2) + xp0 / 2,
+                    comp((xp0 + 1) % 2) + xp0.div_ceil(2),
+                );
                 let (n_even, n_odd) = (w.div_ceil(2), w / 2);
                 let (lo, hi) = buf.split_at_mut(e_off.max(o_off));
                 let (even, odd) = if e_off < o_off {
