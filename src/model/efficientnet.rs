@@ -269,22 +269,25 @@ mod tests {
     use candle_core::Device;
     use candle_nn::VarMap;
 
-    /// Random weights through a VarMap: checks names, shapes and feature geometry without the
-    /// pretrained file (the ImageNet test in `tests/backbone_imagenet.rs` checks the numbers).
-    fn random_model(with_head: bool) -> EfficientNetLite0 {
+    /// Zero-initialised weights through a VarMap (which has no `_conv_head` yet, so no head): checks
+    /// shapes and feature geometry without the pretrained file (`tests/backbone_imagenet.rs` checks
+    /// the numbers against real photos).
+    fn zero_model() -> EfficientNetLite0 {
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-        let mut model = EfficientNetLite0::new(vb.clone()).unwrap();
-        if !with_head {
-            model.head = None;
-        }
-        // Variances from the VarMap initialiser can be negative; the shapes are what matter here.
-        model
+        EfficientNetLite0::new(vb).unwrap()
+    }
+
+    #[test]
+    fn missing_weights_are_an_error() {
+        let vb = VarBuilder::from_tensors(Default::default(), DType::F32, &Device::Cpu);
+        let err = EfficientNetLite0::new(vb).unwrap_err().to_string();
+        assert!(err.contains("_conv_stem.weight"), "{err}");
     }
 
     #[test]
     fn feature_shapes_strides_and_channels() {
-        let model = random_model(false);
+        let model = zero_model();
         assert_eq!(model.out_channels(), vec![40, 112, 320]);
         assert_eq!(model.strides(), vec![8, 16, 32]);
         assert_eq!(model.stages.iter().map(|s| s.len()).sum::<usize>(), 16);
@@ -305,7 +308,7 @@ mod tests {
 
     #[test]
     fn normalize_maps_0_255_to_lite_range() {
-        let model = random_model(false);
+        let model = zero_model();
         let rgb = Tensor::new(&[0f32, 127., 255.], &Device::Cpu).unwrap();
         let v: Vec<f32> = model.normalize(&rgb).unwrap().to_vec1().unwrap();
         assert!(
@@ -315,37 +318,49 @@ mod tests {
 
     #[test]
     fn batch_norm_is_folded_exactly() {
-        // conv(x, w) followed by BN must equal conv(x, folded w) + folded bias.
+        // conv(x, w) followed by BN (running stats, eps 1e-3) must equal conv(x, folded w) + folded bias.
         let dev = Device::Cpu;
-        let vm = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
-        let w = vb.get((4, 3, 1, 1), "c.weight").unwrap();
-        let g = vb.get(4, "b.weight").unwrap();
-        let be = vb.get(4, "b.bias").unwrap();
-        let m = vb.get(4, "b.running_mean").unwrap();
-        let v = vb.get(4, "b.running_var").unwrap().abs().unwrap();
-        vm.data()
-            .lock()
-            .unwrap()
-            .get("b.running_var")
-            .unwrap()
-            .set(&v)
-            .unwrap();
+        let randn = |shape: &[usize]| Tensor::randn(0f32, 1., shape, &dev).unwrap();
+        let w = randn(&[4, 3, 1, 1]);
+        let (g, be, m) = (randn(&[4]), randn(&[4]), randn(&[4]));
+        let v = Tensor::rand(0.2f32, 2.0, 4, &dev).unwrap();
+        let tensors: std::collections::HashMap<String, Tensor> = [
+            ("c.weight", &w),
+            ("b.weight", &g),
+            ("b.bias", &be),
+            ("b.running_mean", &m),
+            ("b.running_var", &v),
+        ]
+        .into_iter()
+        .map(|(k, t)| (k.to_string(), t.clone()))
+        .collect();
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, &dev);
         let folded = FoldedConv::load(&vb, "c", "b", (4, 3, 1, 1)).unwrap();
-        let x = Tensor::randn(0f32, 1., (1, 3, 5, 5), &dev).unwrap();
-        let bn = |t: Tensor| {
-            let r = |t: &Tensor| t.reshape((1, 4, 1, 1)).unwrap();
-            t.broadcast_sub(&r(&m))
-                .unwrap()
-                .broadcast_div(&r(&(&v + BN_EPS).unwrap().sqrt().unwrap()))
-                .unwrap()
-                .broadcast_mul(&r(&g))
-                .unwrap()
-                .broadcast_add(&r(&be))
-                .unwrap()
-        };
-        let want = bn(x.conv2d(&w, 0, 1, 1, 1).unwrap());
+        let x = randn(&[1, 3, 5, 5]);
+        let r = |t: &Tensor| t.reshape((1, 4, 1, 1)).unwrap();
+        let std = (&v + BN_EPS).unwrap().sqrt().unwrap();
+        let want = x
+            .conv2d(&w, 0, 1, 1, 1)
+            .unwrap()
+            .broadcast_sub(&r(&m))
+            .unwrap()
+            .broadcast_div(&r(&std))
+            .unwrap()
+            .broadcast_mul(&r(&g))
+            .unwrap()
+            .broadcast_add(&r(&be))
+            .unwrap();
         let got = folded.pointwise(&x, None, Activation::Identity).unwrap();
+        let scale: f32 = want
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(scale > 0.1, "degenerate test data");
         let d = (want - got)
             .unwrap()
             .abs()
