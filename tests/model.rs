@@ -135,13 +135,10 @@ fn batched_forward_equals_per_item() {
     }
     println!("batched vs single max abs diff {worst:e}");
     assert!(worst <= 1e-4, "batched vs single differ by {worst}");
-    // Different SKUs on one scene give different answers (the patch matters).
-    assert!(
-        max_abs_diff(
-            &batched.logits.get(0).unwrap(),
-            &batched.logits.get(1).unwrap()
-        ) > 1e-6
-    );
+    // Different SKUs on one scene give different answers (the patch matters). Logits start constant
+    // (zero-initialised last class layer), masks do not.
+    let m0 = batched.masks.get(0).unwrap();
+    assert!(max_abs_diff(&m0, &batched.masks.get(1).unwrap()) > 1e-6);
 }
 
 #[test]
@@ -406,8 +403,21 @@ fn checkpoint_round_trip_identical_outputs() {
     // The real EfficientNet-Lite0 trunk (random weights) at the tiny sizes.
     let cfg = ModelConfig::tiny();
     let vm = VarMap::new();
-    let net =
-        SkuPatchNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    SkuPatchNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    // The same weights as plain tensors: the inference path, like a loaded checkpoint (Vars take the
+    // differentiable kernels, which round differently).
+    let tensors = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    let net = SkuPatchNet::new(
+        &cfg,
+        VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
     let p = cfg.patch_size as usize;
     let patches = rand_images(2, p, p, 15.0);
     let [w, h] = cfg.canvas;
@@ -424,9 +434,18 @@ fn checkpoint_round_trip_identical_outputs() {
     assert_eq!(loaded.model_id, id);
     let emb2 = loaded.net.embed_patches(&patches).unwrap();
     let after = loaded.net.forward(&images, &[&emb2]).unwrap();
-    assert_eq!(max_abs_diff(&before.logits, &after.logits), 0.0);
-    assert_eq!(max_abs_diff(&before.boxes, &after.boxes), 0.0);
-    assert_eq!(max_abs_diff(&before.masks, &after.masks), 0.0);
+    // Same weights bit for bit; outputs agree to rounding (SIMD kernels round by buffer alignment:
+    // one net is deterministic run to run, two copies differ in the last bits).
+    let diff = [
+        (&before.logits, &after.logits),
+        (&before.boxes, &after.boxes),
+        (&before.masks, &after.masks),
+    ]
+    .iter()
+    .map(|(a, b)| max_abs_diff(a, b))
+    .fold(0.0, f32::max);
+    println!("checkpoint round trip: max output diff {diff:e}");
+    assert!(diff <= 1e-5, "round trip changed outputs by {diff}");
     // f16 checkpoints load (cast to f32) and stay close; their id differs.
     let dir16 = tempfile::tempdir().unwrap();
     let id16 = checkpoint::save(dir16.path(), &vm, &cfg, DType::F16).unwrap();

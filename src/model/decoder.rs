@@ -45,7 +45,8 @@ impl Bottleneck {
         let c = y.dim(2)?;
         let y = y.transpose(1, 2)?.reshape((b, c, h, w))?;
         let y = self.conv.forward(&y)?.relu()?;
-        let y = y.reshape((b, c, n))?.transpose(1, 2)?;
+        // contiguous: candle's batched matmul mis-reads a transposed lhs.
+        let y = y.reshape((b, c, n))?.transpose(1, 2)?.contiguous()?;
         let y = self.expand.forward(&y)?;
         (x + y)?.relu()
     }

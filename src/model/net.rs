@@ -298,7 +298,8 @@ impl SkuPatchNet {
                 LevelProjection::Trunk { proj, norm } => {
                     let f = &feats[self.trunk_start + l];
                     let (b, c, h, w) = f.dims4()?;
-                    let t = f.reshape((b, c, h * w))?.transpose(1, 2)?;
+                    // contiguous: candle's batched matmul mis-reads a transposed lhs.
+                    let t = f.reshape((b, c, h * w))?.transpose(1, 2)?.contiguous()?;
                     let t = norm.forward(&proj.forward(&t)?)?;
                     t.transpose(1, 2)?.reshape((b, self.cfg.d_model, h, w))?
                 }
