@@ -420,7 +420,7 @@ async fn pagination_visits_each_sku_once_in_order_while_inserting() {
         };
         let k: u32 = last.sku_id[2..].parse().unwrap();
         // Concurrent writers: one SKU behind the cursor (must not show up), one ahead (must).
-        if k > 0 && k % 2 == 0 && !inserted_ahead.contains(&name(k - 1)) {
+        if k > 0 && k.is_multiple_of(2) && !inserted_ahead.contains(&name(k - 1)) {
             register(&store, &name(k - 1), &patches("y", 1), None).await;
             inserted_behind.insert(name(k - 1));
         }
