@@ -393,7 +393,8 @@ fn overfits_one_repeated_sample() -> Result<()> {
     let dir = tempfile::tempdir()?;
     write_dataset(dir.path())?;
     let mut cfg = tiny_config(dir.path(), &dir.path().join("run"));
-    cfg.lr = 1e-3;
+    cfg.lr = 3e-3;
+    cfg.min_lr_factor = 1.0;
     cfg.steps = 30;
     cfg.grad_clip = 1.0;
     cfg.augment = AugmentConfig::none();
@@ -410,13 +411,32 @@ fn overfits_one_repeated_sample() -> Result<()> {
     )?;
     assert!(!sample.target.boxes.is_empty());
     let batch = Batch::from_samples(vec![sample])?;
-    let mut losses = Vec::new();
+    let mut recs = Vec::new();
     for _ in 0..30 {
-        losses.push(trainer.train_step(&batch)?.total);
+        recs.push(trainer.train_step(&batch)?);
     }
-    let (first, last) = (losses[0], *losses.last().unwrap());
+    let losses: Vec<f32> = recs.iter().map(|r| r.total).collect();
     eprintln!("overfit losses: {losses:?}");
-    assert!(last < 0.5 * first, "loss went from {first} to {last}");
+    let (first, last) = (recs[0], recs[29]);
+    assert!(
+        last.total < 0.5 * first.total,
+        "loss went from {} to {}",
+        first.total,
+        last.total
+    );
+    // Class and box terms of the final layer fall too (not only the weighted total).
+    assert!(
+        last.class < 0.5 * first.class,
+        "class {} -> {}",
+        first.class,
+        last.class
+    );
+    assert!(
+        last.giou < 0.6 * first.giou,
+        "giou {} -> {}",
+        first.giou,
+        last.giou
+    );
     Ok(())
 }
 

@@ -533,7 +533,8 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainSummary> {
         }
         progress.update(&rec);
         let done = trainer.step() == cfg.steps;
-        if done || (cfg.checkpoint_every > 0 && trainer.step() % cfg.checkpoint_every == 0) {
+        if done || (cfg.checkpoint_every > 0 && trainer.step().is_multiple_of(cfg.checkpoint_every))
+        {
             trainer.save()?;
         }
     }
@@ -608,7 +609,7 @@ impl Progress {
             return;
         }
         self.window.push(*r);
-        if r.step % self.every != 0 && r.step != self.total {
+        if !r.step.is_multiple_of(self.every) && r.step != self.total {
             return;
         }
         let n = self.window.len() as f32;
