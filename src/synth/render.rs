@@ -52,7 +52,7 @@ pub struct Item<'a> {
     pub lift: f32,
     /// Where the camera looks from, for the perspective lean of tall items.
     pub camera: [f32; 2],
-    /// Camera height in reference pixels: lean = offset from the camera * item height / camera height.
+    /// Camera height in image pixels: lean = offset from the camera * item height / camera height.
     pub camera_height: f32,
     pub brightness: f32,
     /// Seed of per-instance detail (bag wrinkles).
@@ -83,7 +83,7 @@ impl Geom {
             Shape::Box | Shape::Upright { .. } => item.sku.height,
             _ => 0.0,
         };
-        let k = (tall + item.lift) / item.camera_height;
+        let k = (tall + item.lift) * item.scale / item.camera_height;
         // The top face sits farther from the image centre than the base: base = top - lean.
         let lean = [
             (item.cx - item.camera[0]) * k,

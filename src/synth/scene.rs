@@ -262,7 +262,8 @@ pub fn render<R: Rng>(spec: &SceneSpec, rng: &mut R) -> Result<Scene> {
             cx: p.cx,
             cy: p.cy,
             angle: p.angle,
-            scale: p.scale,
+            // Stacked items are nearer the camera, so they look bigger.
+            scale: p.scale * (1.0 + p.lift * p.scale / camera_height),
             lift: p.lift,
             camera,
             camera_height,

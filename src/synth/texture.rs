@@ -186,6 +186,9 @@ pub fn packaging<R: Rng>(rng: &mut R, w: usize, h: usize, src: &ArtSources) -> T
     if rng.random_bool(0.25) {
         stripes(rng, &mut t);
     }
+    if rng.random_bool(0.15) {
+        dots(rng, &mut t);
+    }
     // A "product photo" window: a photo crop or a noisy blob of colour, as on most retail packs.
     if rng.random_bool(0.35) {
         let (cx, cy) = (
@@ -229,6 +232,9 @@ pub fn packaging<R: Rng>(rng: &mut R, w: usize, h: usize, src: &ArtSources) -> T
     }
     for _ in 0..rng.random_range(1..=2) {
         logo(rng, &mut t);
+    }
+    if rng.random_bool(0.5) {
+        brand_name(rng, &mut t);
     }
     text_lines(rng, &mut t);
     if rng.random_bool(0.3) {
@@ -343,6 +349,89 @@ fn logo<R: Rng>(rng: &mut R, t: &mut Texture) {
                 let rr = r * (0.6 + 0.4 * (a * k + phase).cos());
                 dx * dx + dy * dy < rr * rr
             })
+        }
+    }
+}
+
+/// A dot or checker pattern over one panel.
+fn dots<R: Rng>(rng: &mut R, t: &mut Texture) {
+    let c = color::packaging(rng);
+    let p = rng.random_range(8.0..20.0f32);
+    let r = p * rng.random_range(0.2..0.4);
+    let checker = rng.random_bool(0.4);
+    let (x0, y0) = (
+        rng.random_range(0.0..0.5) * t.w as f32,
+        rng.random_range(0.0..0.5) * t.h as f32,
+    );
+    let bbox = [
+        x0,
+        y0,
+        x0 + rng.random_range(0.3..1.0) * t.w as f32,
+        y0 + rng.random_range(0.3..1.0) * t.h as f32,
+    ];
+    t.fill_where(bbox, c, |x, y| {
+        let (i, j) = ((x / p).floor() as i32, (y / p).floor() as i32);
+        if checker {
+            (i + j).rem_euclid(2) == 0
+        } else {
+            let (dx, dy) = (x - (i as f32 + 0.5) * p, y - (j as f32 + 0.5) * p);
+            dx * dx + dy * dy < r * r
+        }
+    });
+}
+
+/// A large brand name: a row of letter-like glyphs, each two or three strokes.
+fn brand_name<R: Rng>(rng: &mut R, t: &mut Texture) {
+    let (wf, hf) = (t.w as f32, t.h as f32);
+    let n = rng.random_range(3..=7);
+    let gh = rng.random_range(0.1..0.22) * hf;
+    let gw = (gh * rng.random_range(0.55..0.8)).min(0.85 * wf / n as f32);
+    let stroke = gw * rng.random_range(0.18..0.3);
+    let x0 = rng.random_range(0.05..0.95) * (wf - n as f32 * gw * 1.15).max(0.0);
+    let y0 = rng.random_range(0.05..0.95) * (hf - gh);
+    let bg = t.sample((x0 + gw) / wf, (y0 + gh / 2.0) / hf);
+    let c = color::contrasting(rng, bg);
+    for g in 0..n {
+        let gx = x0 + g as f32 * gw * 1.15;
+        for _ in 0..rng.random_range(2..=3) {
+            match rng.random_range(0..4) {
+                // Vertical stem at the left, middle or right.
+                0 => {
+                    let x = gx + rng.random_range(0..3) as f32 * (gw - stroke) / 2.0;
+                    t.fill_rect(x, y0, x + stroke, y0 + gh, c, 1.0);
+                }
+                // Horizontal bar at the top, middle or bottom.
+                1 => {
+                    let y = y0 + rng.random_range(0..3) as f32 * (gh - stroke) / 2.0;
+                    t.fill_rect(gx, y, gx + gw, y + stroke, c, 1.0);
+                }
+                // A bowl (ring) in the upper or lower half, or the whole height.
+                2 => {
+                    let (cx, cy) = (
+                        gx + gw / 2.0,
+                        y0 + gh * [0.3, 0.7, 0.5][rng.random_range(0..3)],
+                    );
+                    let ro = gw / 2.0;
+                    let ri = ro - stroke;
+                    t.fill_where([gx, y0, gx + gw, y0 + gh], c, |x, y| {
+                        let d = (x - cx).powi(2) + ((y - cy) * gw / gh.max(1.0) * 1.4).powi(2);
+                        d < ro * ro && d > ri * ri
+                    });
+                }
+                // A diagonal.
+                _ => {
+                    let flip = rng.random_bool(0.5);
+                    t.fill_where([gx, y0, gx + gw, y0 + gh], c, |x, y| {
+                        let fy = (y - y0) / gh;
+                        let xc = if flip {
+                            gx + fy * (gw - stroke)
+                        } else {
+                            gx + (1.0 - fy) * (gw - stroke)
+                        };
+                        x >= xc && x < xc + stroke * 1.2
+                    });
+                }
+            }
         }
     }
 }
