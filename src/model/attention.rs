@@ -103,7 +103,7 @@ pub struct MultiHeadAttention {
 
 impl MultiHeadAttention {
     pub fn new(vb: VarBuilder, dim: usize, heads: usize) -> Result<Self> {
-        if heads == 0 || dim % heads != 0 {
+        if heads == 0 || !dim.is_multiple_of(heads) {
             candle_core::bail!("attention dim {dim} is not a multiple of heads {heads}");
         }
         Ok(Self {
@@ -202,7 +202,7 @@ impl Module for FeedForward {
 /// DETR's 2-D sine position encoding of an `h` x `w` grid, `[h*w, dim]` (row-major): the first half
 /// encodes y, the second x, each as interleaved sin/cos of normalised coordinates times 2π.
 pub fn sine_position_encoding(h: usize, w: usize, dim: usize, device: &Device) -> Result<Tensor> {
-    if dim % 4 != 0 {
+    if !dim.is_multiple_of(4) {
         candle_core::bail!("sine position encoding needs dim % 4 == 0, got {dim}");
     }
     let half = dim / 2;

@@ -126,20 +126,20 @@ impl ModelConfig {
     /// Checks the numbers fit together; `SkuPatchNet::new` calls it.
     pub fn validate(&self) -> Result<(), String> {
         let d = self.d_model;
-        if self.heads == 0 || d % self.heads != 0 {
+        if self.heads == 0 || !d.is_multiple_of(self.heads) {
             return Err(format!(
                 "d_model {d} is not a multiple of heads {}",
                 self.heads
             ));
         }
-        if d % 4 != 0 {
+        if !d.is_multiple_of(4) {
             return Err(format!(
                 "d_model {d} must be a multiple of 4 (2-D sine encoding)"
             ));
         }
         if self.num_levels == 0
             || self.decoder_layers == 0
-            || self.decoder_layers % self.num_levels != 0
+            || !self.decoder_layers.is_multiple_of(self.num_levels)
         {
             return Err(format!(
                 "decoder_layers {} must be a positive multiple of num_levels {}",

@@ -141,7 +141,7 @@ pub struct Decoder {
 
 impl Decoder {
     pub fn new(vb: VarBuilder, cfg: DecoderConfig) -> Result<Self> {
-        if cfg.levels == 0 || cfg.layers % cfg.levels != 0 {
+        if cfg.levels == 0 || !cfg.layers.is_multiple_of(cfg.levels) {
             candle_core::bail!(
                 "decoder: {} layers is not a multiple of {} levels",
                 cfg.layers,

@@ -38,7 +38,7 @@ pub struct DeformableInput<'a> {
 
 impl DeformableAttention {
     pub fn new(vb: VarBuilder, dim: usize, heads: usize, points: usize) -> Result<Self> {
-        if heads == 0 || dim % heads != 0 {
+        if heads == 0 || !dim.is_multiple_of(heads) {
             candle_core::bail!("deformable attention: dim {dim} not a multiple of heads {heads}");
         }
         let mut base = Vec::with_capacity(heads * points * 2);
