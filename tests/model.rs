@@ -120,9 +120,9 @@ fn batched_forward_equals_per_item() {
     let embs = [&e1, &e2, &e1];
     let batched = net.forward(&images, &embs).unwrap();
     let mut worst = 0f32;
-    for i in 0..3 {
+    for (i, emb) in embs.iter().enumerate() {
         let single = net
-            .forward(&images.narrow(0, i, 1).unwrap(), &[embs[i]])
+            .forward(&images.narrow(0, i, 1).unwrap(), &[*emb])
             .unwrap();
         for (a, b) in [
             (&batched.logits, &single.logits),
