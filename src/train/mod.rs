@@ -137,7 +137,12 @@ pub struct LossRecord {
     pub mask: f32,
     pub grad_norm: f32,
     pub lr: f32,
+    /// Wall time of the step, and of its forward pass + loss and its backward pass.
     pub secs: f32,
+    #[serde(default)]
+    pub forward_secs: f32,
+    #[serde(default)]
+    pub backward_secs: f32,
 }
 
 /// `train_state.json`.
@@ -355,7 +360,10 @@ impl Trainer {
     /// One optimisation step on `batch`.
     pub fn train_step(&mut self, batch: &Batch) -> Result<LossRecord> {
         let t0 = Instant::now();
-        let (parts, grads) = self.loss_and_grads(batch)?;
+        let parts = self.loss(batch)?;
+        let forward_secs = t0.elapsed().as_secs_f32();
+        let grads = parts.total.backward()?;
+        let backward_secs = t0.elapsed().as_secs_f32() - forward_secs;
         let total: f32 = parts.total.to_scalar()?;
         if !total.is_finite() {
             bail!("loss is {total} at step {}", self.step);
@@ -378,6 +386,8 @@ impl Trainer {
             grad_norm: norm as f32,
             lr: lr as f32,
             secs: t0.elapsed().as_secs_f32(),
+            forward_secs,
+            backward_secs,
         };
         self.history.push(rec);
         Ok(rec)
@@ -615,14 +625,16 @@ impl Progress {
         let n = self.window.len() as f32;
         let avg = |f: fn(&LossRecord) -> f32| self.window.iter().map(f).sum::<f32>() / n;
         let msg = format!(
-            "loss {:.4} (cls {:.4} l1 {:.4} giou {:.4} mask {:.4}) |g| {:.3} lr {:.2e}",
+            "loss {:.4} (cls {:.4} l1 {:.4} giou {:.4} mask {:.4}) |g| {:.3} lr {:.2e} fwd {:.2}s bwd {:.2}s",
             avg(|r| r.total),
             avg(|r| r.class),
             avg(|r| r.bbox_l1),
             avg(|r| r.giou),
             avg(|r| r.mask),
             avg(|r| r.grad_norm),
-            r.lr
+            r.lr,
+            avg(|r| r.forward_secs),
+            avg(|r| r.backward_secs)
         );
         self.window.clear();
         match &self.bar {
