@@ -7,6 +7,11 @@ use clap::{Parser, Subcommand};
 
 use skupatch::config::{LogFormat, ServeConfig, DEFAULT_MODEL_DIR};
 
+// Large activations are allocated and freed every step; glibc returns each >= 32 MiB block to the OS
+// and page-faults it back (a third of a training step in `perf`). mimalloc keeps and reuses them.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(name = "skupatch", version, about = "Patch-guided instance segmentation of unseen SKUs, served over gRPC")]
 struct Cli {
@@ -110,6 +115,9 @@ struct TrainArgs {
     /// Warm-up steps of the learning rate.
     #[arg(long)]
     warmup_steps: Option<u64>,
+    /// A ModelConfig JSON file to train instead of the preset (experiments).
+    #[arg(long)]
+    model_config: Option<PathBuf>,
 }
 
 #[derive(clap::Args)]
@@ -271,6 +279,10 @@ fn train(a: TrainArgs) -> Result<()> {
     cfg.max_patches = a.max_patches;
     if let Some(w) = a.warmup_steps {
         cfg.warmup_steps = w;
+    }
+    if let Some(path) = &a.model_config {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        cfg.model = Some(serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?);
     }
     let summary = skupatch::train::train(&cfg)?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
