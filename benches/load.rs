@@ -25,7 +25,12 @@ struct Args {
 }
 
 fn args() -> Args {
-    let mut a = Args { clients: 8, seconds: 20.0, model: PathBuf::from("models/cpu"), skus_per_call: 1 };
+    let mut a = Args {
+        clients: 8,
+        seconds: 20.0,
+        model: PathBuf::from("models/cpu"),
+        skus_per_call: 1,
+    };
     let argv: Vec<String> = std::env::args().collect();
     let mut i = 1;
     while i < argv.len() {
@@ -47,14 +52,21 @@ fn args() -> Args {
 
 fn png(img: &RgbImage) -> Vec<u8> {
     let mut out = Vec::new();
-    img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png).unwrap();
+    img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png)
+        .unwrap();
     out
 }
 
 /// A 640x480 bin scene and product patches from the synthetic generator's look (kept simple here).
 fn scene_and_patches(seed: u8) -> (Vec<u8>, Vec<Vec<u8>>) {
     let product = |w: u32, h: u32| {
-        RgbImage::from_fn(w, h, |x, y| if (x / 9 + y / 9) % 2 == 0 { Rgb([200, seed, 40]) } else { Rgb([20, 90, 220]) })
+        RgbImage::from_fn(w, h, |x, y| {
+            if (x / 9 + y / 9) % 2 == 0 {
+                Rgb([200, seed, 40])
+            } else {
+                Rgb([20, 90, 220])
+            }
+        })
     };
     let mut img = RgbImage::from_pixel(640, 480, Rgb([60, 70, 85]));
     for (x, y) in [(30, 40), (250, 60), (420, 200), (100, 300), (300, 330)] {
@@ -96,28 +108,48 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
     let dir = tempfile::tempdir().unwrap();
     let mut cfg = ServeConfig::defaults();
     cfg.listen = "127.0.0.1:0".parse().unwrap();
-    cfg.database = format!("sqlite://{}?mode=rwc", dir.path().join("bench.db").display());
+    cfg.database = format!(
+        "sqlite://{}?mode=rwc",
+        dir.path().join("bench.db").display()
+    );
     cfg.model = a.model.clone();
     cfg.max_batch_size = max_batch;
     cfg.max_queue = 1024;
-    let server = api::start(cfg, std::future::pending()).await.expect("server");
+    let server = api::start(cfg, std::future::pending())
+        .await
+        .expect("server");
     server.ready().await.expect("model");
-    let ch = Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.unwrap();
+    let ch = Channel::from_shared(format!("http://{}", server.addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
     let mut reg = SkuRegistryClient::new(ch.clone());
     let (scene, patches) = scene_and_patches(200);
     let mut register_ms = Vec::new();
-    let skus: Vec<String> = (0..a.skus_per_call.max(1) * 2).map(|i| format!("bench-{i}")).collect();
+    let skus: Vec<String> = (0..a.skus_per_call.max(1) * 2)
+        .map(|i| format!("bench-{i}"))
+        .collect();
     for s in &skus {
         let t = Instant::now();
-        reg.register_sku(RegisterSkuRequest { sku_id: s.clone(), patches: patches.clone(), display_name: String::new() })
-            .await
-            .unwrap();
+        reg.register_sku(RegisterSkuRequest {
+            sku_id: s.clone(),
+            patches: patches.clone(),
+            display_name: String::new(),
+        })
+        .await
+        .unwrap();
         register_ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
     // Warm-up calls, not measured.
     let mut seg = SegmenterClient::new(ch.clone()).max_decoding_message_size(64 << 20);
     for _ in 0..3 {
-        let req = SegmentRequest { image: scene.clone(), sku_ids: vec![skus[0].clone()], score_threshold: 0.3, max_instances: 0 };
+        let req = SegmentRequest {
+            image: scene.clone(),
+            sku_ids: vec![skus[0].clone()],
+            score_threshold: 0.3,
+            max_instances: 0,
+        };
         seg.segment(req).await.unwrap();
     }
     let deadline = Instant::now() + Duration::from_secs_f64(a.seconds);
@@ -126,16 +158,28 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
     for c in 0..a.clients {
         let mut seg = SegmenterClient::new(ch.clone()).max_decoding_message_size(64 << 20);
         let scene = scene.clone();
-        let ids: Vec<String> = (0..a.skus_per_call).map(|k| skus[(c + k) % skus.len()].clone()).collect();
+        let ids: Vec<String> = (0..a.skus_per_call)
+            .map(|k| skus[(c + k) % skus.len()].clone())
+            .collect();
         tasks.push(tokio::spawn(async move {
             let mut out = Vec::new();
             while Instant::now() < deadline {
                 let t = Instant::now();
-                let req = SegmentRequest { image: scene.clone(), sku_ids: ids.clone(), score_threshold: 0.3, max_instances: 0 };
+                let req = SegmentRequest {
+                    image: scene.clone(),
+                    sku_ids: ids.clone(),
+                    score_threshold: 0.3,
+                    max_instances: 0,
+                };
                 let resp = seg.segment(req).await.expect("segment").into_inner();
                 let total = t.elapsed().as_secs_f64() * 1e3;
                 let timing = resp.timing.unwrap_or_default();
-                out.push((total, timing.queue_ms as f64, timing.inference_ms as f64, timing.batch_size as f64));
+                out.push((
+                    total,
+                    timing.queue_ms as f64,
+                    timing.inference_ms as f64,
+                    timing.batch_size as f64,
+                ));
             }
             out
         }));
@@ -149,7 +193,10 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
     let mut lat: Vec<f64> = samples.iter().map(|s| s.0).collect();
     lat.sort_by(f64::total_cmp);
     // Outside the model: what a call costs beyond queueing and the forward pass it shared.
-    let mut outside: Vec<f64> = samples.iter().map(|s| ((s.0 - s.1 - s.2) / s.0).max(0.0)).collect();
+    let mut outside: Vec<f64> = samples
+        .iter()
+        .map(|s| ((s.0 - s.1 - s.2) / s.0).max(0.0))
+        .collect();
     outside.sort_by(f64::total_cmp);
     let mean_batch = samples.iter().map(|s| s.3).sum::<f64>() / samples.len().max(1) as f64;
     register_ms.sort_by(f64::total_cmp);
@@ -166,7 +213,11 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
 
 fn main() {
     let a = args();
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
     let results: Vec<RunResult> = rt.block_on(async { vec![run(&a, 8).await, run(&a, 1).await] });
     println!(
         "\nload: {} clients x {:.0} s, {} SKU(s) per call, 640x480 PNG scene, model {}",
@@ -177,7 +228,15 @@ fn main() {
     );
     println!(
         "| {:<16} | {:>6} | {:>8} | {:>8} | {:>8} | {:>8} | {:>10} | {:>13} | {:>14} |",
-        "run", "calls", "calls/s", "p50 ms", "p95 ms", "p99 ms", "mean batch", "outside model", "register p50 ms"
+        "run",
+        "calls",
+        "calls/s",
+        "p50 ms",
+        "p95 ms",
+        "p99 ms",
+        "mean batch",
+        "outside model",
+        "register p50 ms"
     );
     println!("|{}|", ["-"; 9].map(|_| "---------").join("|"));
     for r in &results {
@@ -197,5 +256,8 @@ fn main() {
     let on = results[0].calls as f64 / results[0].secs;
     let off = results[1].calls as f64 / results[1].secs;
     println!("\nthroughput batching on / off: {:.2}x", on / off);
-    println!("peak RSS (server + clients, one process): {:.0} MB", peak_rss_mb());
+    println!(
+        "peak RSS (server + clients, one process): {:.0} MB",
+        peak_rss_mb()
+    );
 }

@@ -36,7 +36,11 @@ struct Row {
 
 fn main() -> anyhow::Result<()> {
     let argv: Vec<String> = std::env::args().collect();
-    let arg = |k: &str| argv.iter().position(|a| a == k).and_then(|i| argv.get(i + 1).cloned());
+    let arg = |k: &str| {
+        argv.iter()
+            .position(|a| a == k)
+            .and_then(|i| argv.get(i + 1).cloned())
+    };
     let model_dir = PathBuf::from(arg("--model").unwrap_or_else(|| "models/cpu".into()));
     let iters: usize = arg("--iters").and_then(|s| s.parse().ok()).unwrap_or(7);
     let dev = Device::Cpu;
@@ -61,14 +65,27 @@ fn main() -> anyhow::Result<()> {
         a.matmul(&b).unwrap();
     });
     let mm_gflops = 2.0 * 1024f64.powi(3) / (mm * 1e-3) / 1e9;
-    rows.push(Row { name: "matmul 1024^3 (reference)".into(), ms: mm, gflop: Some(2.0 * 1024f64.powi(3) / 1e9) });
+    rows.push(Row {
+        name: "matmul 1024^3 (reference)".into(),
+        ms: mm,
+        gflop: Some(2.0 * 1024f64.powi(3) / 1e9),
+    });
 
-    let patches = Tensor::rand(0f32, 255.0, (5, 3, cfg.patch_size as usize, cfg.patch_size as usize), &dev)?;
+    let patches = Tensor::rand(
+        0f32,
+        255.0,
+        (5, 3, cfg.patch_size as usize, cfg.patch_size as usize),
+        &dev,
+    )?;
     let emb = net.embed_patches(&patches)?;
     let embed_ms = median_ms(iters, || {
         net.embed_patches(&patches).unwrap();
     });
-    rows.push(Row { name: "embed_patches (5 patches)".into(), ms: embed_ms, gflop: None });
+    rows.push(Row {
+        name: "embed_patches (5 patches)".into(),
+        ms: embed_ms,
+        gflop: None,
+    });
 
     let mut fwd = Vec::new();
     for bsz in [1usize, 2, 4, 8] {
@@ -78,7 +95,11 @@ fn main() -> anyhow::Result<()> {
             net.forward(&images, &embs).unwrap();
         });
         fwd.push((bsz, ms));
-        rows.push(Row { name: format!("forward batch {bsz}"), ms, gflop: None });
+        rows.push(Row {
+            name: format!("forward batch {bsz}"),
+            ms,
+            gflop: None,
+        });
     }
 
     // Components at batch 1.
@@ -87,14 +108,24 @@ fn main() -> anyhow::Result<()> {
     let trunk_ms = median_ms(iters, || {
         net.backbone().forward(&x).unwrap();
     });
-    rows.push(Row { name: "  trunk (EfficientNet-Lite0)".into(), ms: trunk_ms, gflop: Some(lite0_gflop(ch, cw)) });
+    rows.push(Row {
+        name: "  trunk (EfficientNet-Lite0)".into(),
+        ms: trunk_ms,
+        gflop: Some(lite0_gflop(ch, cw)),
+    });
 
     let d = cfg.d_model;
     let (h8, w8) = (ch / 8, cw / 8);
     let vm = VarMap::new();
     let wb = WindowBlock::new(
         VarBuilder::from_varmap(&vm, DType::F32, &dev),
-        WindowBlockConfig { dim: d, heads: cfg.heads, window: cfg.window, shift: true, mlp_ratio: cfg.mlp_ratio },
+        WindowBlockConfig {
+            dim: d,
+            heads: cfg.heads,
+            window: cfg.window,
+            shift: true,
+            mlp_ratio: cfg.mlp_ratio,
+        },
     )?;
     let tokens = Tensor::randn(0f32, 1.0, (1, h8, w8, d), &dev)?;
     let wb_ms = median_ms(iters, || {
@@ -103,8 +134,13 @@ fn main() -> anyhow::Result<()> {
     let n = (h8 * w8) as f64;
     let win = (cfg.window * cfg.window) as f64;
     let hidden = d as f64 * cfg.mlp_ratio as f64;
-    let wb_flop = 2.0 * n * (4.0 * (d * d) as f64 + 2.0 * win * d as f64 + 2.0 * d as f64 * hidden) / 1e9;
-    rows.push(Row { name: format!("  window block {h8}x{w8}x{d} (stride 8)"), ms: wb_ms, gflop: Some(wb_flop) });
+    let wb_flop =
+        2.0 * n * (4.0 * (d * d) as f64 + 2.0 * win * d as f64 + 2.0 * d as f64 * hidden) / 1e9;
+    rows.push(Row {
+        name: format!("  window block {h8}x{w8}x{d} (stride 8)"),
+        ms: wb_ms,
+        gflop: Some(wb_flop),
+    });
 
     let value = Tensor::randn(0f32, 1.0, (cfg.heads, h8 * w8, d / cfg.heads), &dev)?;
     let q = cfg.num_queries * cfg.deform_points;
@@ -125,28 +161,62 @@ fn main() -> anyhow::Result<()> {
     let temb = tnet.embed_patches(&patches)?;
     let step_ms = median_ms(iters.min(3), || {
         let p = tnet.forward(&images2, &[&temb, &temb]).unwrap();
-        let loss = (p.logits.sum_all().unwrap() + p.boxes.sum_all().unwrap() + p.masks.sum_all().unwrap()).unwrap();
+        let loss =
+            (p.logits.sum_all().unwrap() + p.boxes.sum_all().unwrap() + p.masks.sum_all().unwrap())
+                .unwrap();
         loss.backward().unwrap();
     });
-    rows.push(Row { name: "train step fwd+bwd, batch 2".into(), ms: step_ms, gflop: None });
+    rows.push(Row {
+        name: "train step fwd+bwd, batch 2".into(),
+        ms: step_ms,
+        gflop: None,
+    });
 
-    println!("\nmodel benchmark: preset {} ({source}), canvas {cw}x{ch}, d {d}, K {}", cfg.preset, cfg.num_queries);
-    println!("| {:<42} | {:>9} | {:>7} | {:>8} | {:>10} |", "what", "median ms", "GFLOP", "GFLOP/s", "of matmul");
-    println!("|{}|{}|{}|{}|{}|", "-".repeat(44), "-".repeat(11), "-".repeat(9), "-".repeat(10), "-".repeat(12));
+    println!(
+        "\nmodel benchmark: preset {} ({source}), canvas {cw}x{ch}, d {d}, K {}",
+        cfg.preset, cfg.num_queries
+    );
+    println!(
+        "| {:<42} | {:>9} | {:>7} | {:>8} | {:>10} |",
+        "what", "median ms", "GFLOP", "GFLOP/s", "of matmul"
+    );
+    println!(
+        "|{}|{}|{}|{}|{}|",
+        "-".repeat(44),
+        "-".repeat(11),
+        "-".repeat(9),
+        "-".repeat(10),
+        "-".repeat(12)
+    );
     for r in &rows {
         let (g, rate, share) = match r.gflop {
             Some(g) => {
                 let rate = g / (r.ms * 1e-3);
-                (format!("{g:.3}"), format!("{rate:.1}"), format!("{:.0}%", 100.0 * rate / mm_gflops))
+                (
+                    format!("{g:.3}"),
+                    format!("{rate:.1}"),
+                    format!("{:.0}%", 100.0 * rate / mm_gflops),
+                )
             }
             None => (String::new(), String::new(), String::new()),
         };
-        println!("| {:<42} | {:>9.2} | {:>7} | {:>8} | {:>10} |", r.name, r.ms, g, rate, share);
+        println!(
+            "| {:<42} | {:>9.2} | {:>7} | {:>8} | {:>10} |",
+            r.name, r.ms, g, rate, share
+        );
     }
     let b1 = fwd[0].1;
-    println!("\nshare of forward batch 1: trunk {:.0}%, encoder+decoder+heads {:.0}%", 100.0 * trunk_ms / b1, 100.0 * (b1 - trunk_ms) / b1);
+    println!(
+        "\nshare of forward batch 1: trunk {:.0}%, encoder+decoder+heads {:.0}%",
+        100.0 * trunk_ms / b1,
+        100.0 * (b1 - trunk_ms) / b1
+    );
     for (bsz, ms) in &fwd {
-        println!("batch {bsz}: {:.1} ms per item, {:.2}x the batch-1 throughput", ms / *bsz as f64, b1 * *bsz as f64 / ms);
+        println!(
+            "batch {bsz}: {:.1} ms per item, {:.2}x the batch-1 throughput",
+            ms / *bsz as f64,
+            b1 * *bsz as f64 / ms
+        );
     }
     Ok(())
 }
@@ -154,7 +224,15 @@ fn main() -> anyhow::Result<()> {
 /// FLOPs of the EfficientNet-Lite0 feature trunk (stem .. stage 7, no head) at h x w, from its stage table.
 fn lite0_gflop(h: usize, w: usize) -> f64 {
     // (expand, kernel, stride, in, out, repeats)
-    let stages = [(1, 3, 1, 32, 16, 1), (6, 3, 2, 16, 24, 2), (6, 5, 2, 24, 40, 2), (6, 3, 2, 40, 80, 3), (6, 5, 1, 80, 112, 3), (6, 5, 2, 112, 192, 4), (6, 3, 1, 192, 320, 1)];
+    let stages = [
+        (1, 3, 1, 32, 16, 1),
+        (6, 3, 2, 16, 24, 2),
+        (6, 5, 2, 24, 40, 2),
+        (6, 3, 2, 40, 80, 3),
+        (6, 5, 1, 80, 112, 3),
+        (6, 5, 2, 112, 192, 4),
+        (6, 3, 1, 192, 320, 1),
+    ];
     let (mut hh, mut ww) = (h.div_ceil(2) as f64, w.div_ceil(2) as f64);
     let mut flop = 2.0 * hh * ww * 27.0 * 32.0; // stem 3x3x3 -> 32
     for (e, k, s, cin, cout, r) in stages {

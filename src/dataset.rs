@@ -72,7 +72,8 @@ pub struct CocoDetection {
 
 impl CocoDataset {
     pub fn load_json(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         serde_json::from_str(&text).with_context(|| format!("parsing COCO json {}", path.display()))
     }
 
@@ -103,7 +104,10 @@ impl DatasetDir {
 
     pub fn open(root: &Path) -> Result<Self> {
         let coco = CocoDataset::load_json(&root.join(Self::ANNOTATIONS))?;
-        Ok(Self { root: root.to_path_buf(), coco })
+        Ok(Self {
+            root: root.to_path_buf(),
+            coco,
+        })
     }
 
     pub fn image_path(&self, image: &CocoImage) -> PathBuf {
@@ -123,7 +127,10 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {
             matches!(
-                p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
+                p.extension()
+                    .and_then(|e| e.to_str())
+                    .map(|e| e.to_ascii_lowercase())
+                    .as_deref(),
                 Some("png" | "jpg" | "jpeg")
             )
         })

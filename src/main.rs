@@ -13,7 +13,11 @@ use skupatch::config::{LogFormat, ServeConfig, DEFAULT_MODEL_DIR};
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Parser)]
-#[command(name = "skupatch", version, about = "Patch-guided instance segmentation of unseen SKUs, served over gRPC")]
+#[command(
+    name = "skupatch",
+    version,
+    about = "Patch-guided instance segmentation of unseen SKUs, served over gRPC"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -150,7 +154,9 @@ struct EvalArgs {
 fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
     match format {
         LogFormat::Json => builder.json().init(),
         LogFormat::Text => builder.init(),
@@ -183,7 +189,11 @@ fn main() -> Result<()> {
                 other => anyhow::bail!("--dtype {other:?}: use f16 or f32"),
             };
             let id = skupatch::train::export(&a.run, &a.out, dtype)?;
-            println!("exported {} -> {} (model id {id})", a.run.display(), a.out.display());
+            println!(
+                "exported {} -> {} (model id {id})",
+                a.run.display(),
+                a.out.display()
+            );
             Ok(())
         }
         Command::Eval(a) => {
@@ -194,7 +204,9 @@ fn main() -> Result<()> {
 }
 
 fn serve(cfg: ServeConfig) -> Result<()> {
-    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
     rt.block_on(async move {
         if let Some(addr) = cfg.metrics_listen {
             skupatch::api::install_metrics(addr)?;
@@ -208,12 +220,22 @@ fn serve(cfg: ServeConfig) -> Result<()> {
 fn segment(a: SegmentArgs) -> Result<()> {
     let pipeline = skupatch::pipeline::Pipeline::load(&a.model)?;
     let ds_patches = skupatch::dataset::list_images(&a.patches)?;
-    anyhow::ensure!(!ds_patches.is_empty(), "no PNG/JPEG patches in {}", a.patches.display());
+    anyhow::ensure!(
+        !ds_patches.is_empty(),
+        "no PNG/JPEG patches in {}",
+        a.patches.display()
+    );
     let patches = ds_patches
         .iter()
-        .map(|p| Ok(image::open(p).with_context(|| format!("reading {}", p.display()))?.to_rgb8()))
+        .map(|p| {
+            Ok(image::open(p)
+                .with_context(|| format!("reading {}", p.display()))?
+                .to_rgb8())
+        })
         .collect::<Result<Vec<_>>>()?;
-    let scene = image::open(&a.image).with_context(|| format!("reading {}", a.image.display()))?.to_rgb8();
+    let scene = image::open(&a.image)
+        .with_context(|| format!("reading {}", a.image.display()))?
+        .to_rgb8();
     let t = std::time::Instant::now();
     let emb = pipeline.embed_patches(&patches)?;
     let pp = skupatch::postprocess::PostprocessConfig {
@@ -224,7 +246,8 @@ fn segment(a: SegmentArgs) -> Result<()> {
     };
     let instances = pipeline.segment(&scene, &[&emb], &pp)?.remove(0);
     let ms = t.elapsed().as_secs_f64() * 1e3;
-    let json = skupatch::pipeline::response_json(&a.sku_id, &instances, &scene, pipeline.model_id());
+    let json =
+        skupatch::pipeline::response_json(&a.sku_id, &instances, &scene, pipeline.model_id());
     std::fs::write(&a.out, serde_json::to_string_pretty(&json)?)?;
     if let Some(path) = &a.overlay {
         skupatch::pipeline::overlay(&scene, &instances).save(path)?;
@@ -281,8 +304,11 @@ fn train(a: TrainArgs) -> Result<()> {
         cfg.warmup_steps = w;
     }
     if let Some(path) = &a.model_config {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        cfg.model = Some(serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?);
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        cfg.model = Some(
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?,
+        );
     }
     let summary = skupatch::train::train(&cfg)?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
@@ -293,7 +319,11 @@ fn eval(a: EvalArgs) -> Result<()> {
     let pipeline = skupatch::pipeline::Pipeline::load(&a.model)?;
     let report = skupatch::eval::predict::evaluate_model(
         &pipeline,
-        &skupatch::eval::predict::PredictConfig { data_dir: a.data, patch_counts: a.patches, limit: a.limit },
+        &skupatch::eval::predict::PredictConfig {
+            data_dir: a.data,
+            patch_counts: a.patches,
+            limit: a.limit,
+        },
     )?;
     report.save_json(&a.out)?;
     println!("{}", report.to_json_pretty()?);

@@ -36,12 +36,28 @@ impl Pipeline {
         let device = Device::Cpu;
         let loaded = checkpoint::load(dir, &device)
             .with_context(|| format!("loading the checkpoint in {}", dir.display()))?;
-        Ok(Self::from_parts(loaded.net, loaded.config, loaded.model_id, device))
+        Ok(Self::from_parts(
+            loaded.net,
+            loaded.config,
+            loaded.model_id,
+            device,
+        ))
     }
 
-    pub fn from_parts(net: SkuPatchNet, config: ModelConfig, model_id: String, device: Device) -> Self {
+    pub fn from_parts(
+        net: SkuPatchNet,
+        config: ModelConfig,
+        model_id: String,
+        device: Device,
+    ) -> Self {
         let codec = MaskCodec::new(config.mask);
-        Self { net, config, model_id, codec, device }
+        Self {
+            net,
+            config,
+            model_id,
+            codec,
+            device,
+        }
     }
 
     pub fn model_id(&self) -> &str {
@@ -63,8 +79,11 @@ impl Pipeline {
     /// N-to-1 fused embedding of one SKU's patches.
     pub fn embed_patches(&self, patches: &[RgbImage]) -> Result<PatchEmbedding> {
         anyhow::ensure!(!patches.is_empty(), "no patches to embed");
-        let size = self.config.patch_size as u32;
-        let tensors: Vec<Tensor> = patches.iter().map(|p| preprocess::patch_to_tensor(p, size)).collect();
+        let size = self.config.patch_size;
+        let tensors: Vec<Tensor> = patches
+            .iter()
+            .map(|p| preprocess::patch_to_tensor(p, size))
+            .collect();
         let batch = Tensor::stack(&tensors, 0)?;
         Ok(self.net.embed_patches(&batch)?)
     }
@@ -100,13 +119,21 @@ impl Pipeline {
             .zip(masks)
             .map(|((scores, boxes), mask_coeffs)| RawDetections {
                 scores,
-                boxes: boxes.into_iter().map(|b| [b[0], b[1], b[2], b[3]]).collect(),
+                boxes: boxes
+                    .into_iter()
+                    .map(|b| [b[0], b[1], b[2], b[3]])
+                    .collect(),
                 mask_coeffs,
             })
             .collect())
     }
 
-    pub fn postprocess(&self, raw: &RawDetections, letterbox: &Letterbox, cfg: &PostprocessConfig) -> Vec<Instance> {
+    pub fn postprocess(
+        &self,
+        raw: &RawDetections,
+        letterbox: &Letterbox,
+        cfg: &PostprocessConfig,
+    ) -> Vec<Instance> {
         postprocess::instances(raw, letterbox, &self.codec, cfg)
     }
 
@@ -120,7 +147,10 @@ impl Pipeline {
         let scene = self.prepare_scene(image)?;
         let items: Vec<_> = embeddings.iter().map(|e| (&scene, *e)).collect();
         let raws = self.infer(&items)?;
-        Ok(raws.iter().map(|r| self.postprocess(r, &scene.letterbox, cfg)).collect())
+        Ok(raws
+            .iter()
+            .map(|r| self.postprocess(r, &scene.letterbox, cfg))
+            .collect())
     }
 }
 
@@ -140,21 +170,30 @@ impl crate::batcher::BatchRunner for SegmentRunner {
     type Output = RawDetections;
 
     fn run(&mut self, items: Vec<SegmentItem>) -> Vec<Result<RawDetections>> {
-        let pairs: Vec<(&Scene, &PatchEmbedding)> =
-            items.iter().map(|i| (i.scene.as_ref(), i.embedding.as_ref())).collect();
+        let pairs: Vec<(&Scene, &PatchEmbedding)> = items
+            .iter()
+            .map(|i| (i.scene.as_ref(), i.embedding.as_ref()))
+            .collect();
         match self.pipeline.infer(&pairs) {
             Ok(v) => v.into_iter().map(Ok).collect(),
             Err(e) => {
                 let msg = format!("{e:#}");
-                items.iter().map(|_| Err(anyhow::anyhow!(msg.clone()))).collect()
+                items
+                    .iter()
+                    .map(|_| Err(anyhow::anyhow!(msg.clone())))
+                    .collect()
             }
         }
     }
 }
 
-
 /// `SegmentResponse` in proto3's JSON mapping (what grpcurl prints), for the offline `segment` command.
-pub fn response_json(sku_id: &str, instances: &[Instance], image: &RgbImage, model_id: &str) -> serde_json::Value {
+pub fn response_json(
+    sku_id: &str,
+    instances: &[Instance],
+    image: &RgbImage,
+    model_id: &str,
+) -> serde_json::Value {
     let instances: Vec<serde_json::Value> = instances
         .iter()
         .map(|i| {
@@ -180,8 +219,16 @@ pub fn response_json(sku_id: &str, instances: &[Instance], image: &RgbImage, mod
 
 /// The scene with each instance's mask tinted in its own colour and its box outlined, for a person to check.
 pub fn overlay(image: &RgbImage, instances: &[Instance]) -> RgbImage {
-    const COLOURS: [[u8; 3]; 8] =
-        [[255, 64, 64], [64, 220, 64], [64, 128, 255], [255, 200, 0], [255, 0, 255], [0, 230, 230], [255, 128, 0], [160, 90, 255]];
+    const COLOURS: [[u8; 3]; 8] = [
+        [255, 64, 64],
+        [64, 220, 64],
+        [64, 128, 255],
+        [255, 200, 0],
+        [255, 0, 255],
+        [0, 230, 230],
+        [255, 128, 0],
+        [160, 90, 255],
+    ];
     let mut out = image.clone();
     let (w, h) = image.dimensions();
     for (k, inst) in instances.iter().enumerate() {
@@ -190,8 +237,8 @@ pub fn overlay(image: &RgbImage, instances: &[Instance]) -> RgbImage {
         for (idx, &m) in mask.iter().enumerate() {
             if m != 0 {
                 let p = out.get_pixel_mut(idx as u32 % w, idx as u32 / w);
-                for ch in 0..3 {
-                    p.0[ch] = ((p.0[ch] as u16 + c[ch] as u16) / 2) as u8;
+                for (v, &t) in p.0.iter_mut().zip(&c) {
+                    *v = ((*v as u16 + t as u16) / 2) as u8;
                 }
             }
         }

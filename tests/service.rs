@@ -29,22 +29,33 @@ fn config(db: &Path) -> ServeConfig {
 }
 
 async fn start(cfg: ServeConfig) -> RunningServer {
-    let server = api::start(cfg, std::future::pending()).await.expect("server starts");
+    let server = api::start(cfg, std::future::pending())
+        .await
+        .expect("server starts");
     server.ready().await.expect("model loads");
     server
 }
 
 async fn clients(server: &RunningServer) -> (SkuRegistryClient<Channel>, SegmenterClient<Channel>) {
-    let ch = Channel::from_shared(format!("http://{}", server.addr)).unwrap().connect().await.unwrap();
+    let ch = Channel::from_shared(format!("http://{}", server.addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
     (
-        SkuRegistryClient::new(ch.clone()).max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20),
-        SegmenterClient::new(ch).max_decoding_message_size(64 << 20).max_encoding_message_size(64 << 20),
+        SkuRegistryClient::new(ch.clone())
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20),
+        SegmenterClient::new(ch)
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20),
     )
 }
 
 fn png(img: &RgbImage) -> Vec<u8> {
     let mut out = Vec::new();
-    img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png).unwrap();
+    img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png)
+        .unwrap();
     out
 }
 
@@ -65,7 +76,9 @@ fn product(w: u32, h: u32, hue: u8) -> RgbImage {
 }
 
 fn patches(n: usize, hue: u8) -> Vec<Vec<u8>> {
-    (0..n).map(|i| png(&product(96 + 8 * i as u32, 96, hue))).collect()
+    (0..n)
+        .map(|i| png(&product(96 + 8 * i as u32, 96, hue)))
+        .collect()
 }
 
 /// A bin with a few copies of the product.
@@ -79,7 +92,11 @@ fn scene(hue: u8) -> RgbImage {
 }
 
 fn register(sku: &str, n: usize) -> RegisterSkuRequest {
-    RegisterSkuRequest { sku_id: sku.into(), patches: patches(n, 200), display_name: format!("SKU {sku}") }
+    RegisterSkuRequest {
+        sku_id: sku.into(),
+        patches: patches(n, 200),
+        display_name: format!("SKU {sku}"),
+    }
 }
 
 fn segment_req(image: Vec<u8>, skus: &[&str]) -> SegmentRequest {
@@ -97,30 +114,58 @@ async fn registry_lifecycle_with_pagination() {
     let server = start(config(&dir.path().join("t.db"))).await;
     let (mut reg, _) = clients(&server).await;
 
-    let sku = reg.register_sku(register("ACME-1", 3)).await.unwrap().into_inner();
+    let sku = reg
+        .register_sku(register("ACME-1", 3))
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!((sku.sku_id.as_str(), sku.patch_count), ("ACME-1", 3));
-    assert!(!sku.model_id.is_empty(), "registration must cache the embedding");
+    assert!(
+        !sku.model_id.is_empty(),
+        "registration must cache the embedding"
+    );
     assert!(sku.create_time.is_some());
 
     // Replace: same id, new patches.
-    let sku = reg.register_sku(register("ACME-1", 2)).await.unwrap().into_inner();
+    let sku = reg
+        .register_sku(register("ACME-1", 2))
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(sku.patch_count, 2);
     let sku = reg
-        .add_patches(AddPatchesRequest { sku_id: "ACME-1".into(), patches: patches(3, 90) })
+        .add_patches(AddPatchesRequest {
+            sku_id: "ACME-1".into(),
+            patches: patches(3, 90),
+        })
         .await
         .unwrap()
         .into_inner();
     assert_eq!(sku.patch_count, 5);
-    assert_eq!(reg.get_sku(GetSkuRequest { sku_id: "ACME-1".into() }).await.unwrap().into_inner().patch_count, 5);
+    assert_eq!(
+        reg.get_sku(GetSkuRequest {
+            sku_id: "ACME-1".into()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .patch_count,
+        5
+    );
 
     for i in 0..11 {
-        reg.register_sku(register(&format!("bulk-{i:02}"), 1)).await.unwrap();
+        reg.register_sku(register(&format!("bulk-{i:02}"), 1))
+            .await
+            .unwrap();
     }
     let mut seen = Vec::new();
     let mut token = String::new();
     loop {
         let page = reg
-            .list_skus(ListSkusRequest { page_size: 4, page_token: token.clone() })
+            .list_skus(ListSkusRequest {
+                page_size: 4,
+                page_token: token.clone(),
+            })
             .await
             .unwrap()
             .into_inner();
@@ -135,11 +180,28 @@ async fn registry_lifecycle_with_pagination() {
     expected.insert(0, "ACME-1".into());
     assert_eq!(seen, expected, "every SKU exactly once, in sku_id order");
 
-    let del = reg.delete_sku(DeleteSkuRequest { sku_id: "ACME-1".into() }).await.unwrap().into_inner();
+    let del = reg
+        .delete_sku(DeleteSkuRequest {
+            sku_id: "ACME-1".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
     assert!(del.deleted);
-    let del = reg.delete_sku(DeleteSkuRequest { sku_id: "ACME-1".into() }).await.unwrap().into_inner();
+    let del = reg
+        .delete_sku(DeleteSkuRequest {
+            sku_id: "ACME-1".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
     assert!(!del.deleted, "deleting twice is idempotent");
-    let err = reg.get_sku(GetSkuRequest { sku_id: "ACME-1".into() }).await.unwrap_err();
+    let err = reg
+        .get_sku(GetSkuRequest {
+            sku_id: "ACME-1".into(),
+        })
+        .await
+        .unwrap_err();
     assert_eq!(err.code(), Code::NotFound);
     server.shutdown().await.unwrap();
 }
@@ -150,16 +212,27 @@ async fn segment_returns_decodable_instances() {
     let server = start(config(&dir.path().join("t.db"))).await;
     let (mut reg, mut seg) = clients(&server).await;
     reg.register_sku(register("can-1", 5)).await.unwrap();
-    reg.register_sku(RegisterSkuRequest { sku_id: "box-2".into(), patches: patches(2, 30), display_name: String::new() })
-        .await
-        .unwrap();
+    reg.register_sku(RegisterSkuRequest {
+        sku_id: "box-2".into(),
+        patches: patches(2, 30),
+        display_name: String::new(),
+    })
+    .await
+    .unwrap();
     let img = scene(200);
-    let resp = seg.segment(segment_req(png(&img), &["can-1", "box-2"])).await.unwrap().into_inner();
+    let resp = seg
+        .segment(segment_req(png(&img), &["can-1", "box-2"]))
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!((resp.image_width, resp.image_height), (640, 480));
     assert!(!resp.model_id.is_empty());
     let timing = resp.timing.unwrap();
     assert!(timing.inference_ms > 0.0 && timing.batch_size >= 1);
-    assert!(resp.instances.windows(2).all(|w| w[0].score >= w[1].score), "sorted by score");
+    assert!(
+        resp.instances.windows(2).all(|w| w[0].score >= w[1].score),
+        "sorted by score"
+    );
     for inst in &resp.instances {
         assert!(inst.sku_id == "can-1" || inst.sku_id == "box-2");
         assert!((0.01..=1.0).contains(&inst.score));
@@ -169,12 +242,16 @@ async fn segment_returns_decodable_instances() {
         assert_eq!(rle.area(), m.area as u64);
         assert!(m.area > 0);
         let b = inst.r#box.as_ref().unwrap();
-        assert!(b.x >= 0.0 && b.y >= 0.0 && b.x + b.width <= 640.5 && b.y + b.height <= 480.5, "{b:?}");
+        assert!(
+            b.x >= 0.0 && b.y >= 0.0 && b.x + b.width <= 640.5 && b.y + b.height <= 480.5,
+            "{b:?}"
+        );
         assert!(inst.rotated_box.is_some());
     }
     // JPEG works too.
     let mut jpg = Vec::new();
-    img.write_to(&mut Cursor::new(&mut jpg), ImageFormat::Jpeg).unwrap();
+    img.write_to(&mut Cursor::new(&mut jpg), ImageFormat::Jpeg)
+        .unwrap();
     seg.segment(segment_req(jpg, &["can-1"])).await.unwrap();
     server.shutdown().await.unwrap();
 }
@@ -190,69 +267,173 @@ async fn bad_input_gets_clear_statuses_and_changes_nothing() {
     reg.register_sku(register("ok-1", 2)).await.unwrap();
     let good = png(&scene(200));
 
-    let expect = |r: Result<tonic::Response<SegmentResponse>, tonic::Status>, code: Code, needle: &str| {
-        let s = r.expect_err("must fail");
-        assert_eq!(s.code(), code, "{s:?}");
-        assert!(s.message().contains(needle), "message {:?} lacks {needle:?}", s.message());
-    };
-    expect(seg.segment(segment_req(vec![], &["ok-1"])).await, Code::InvalidArgument, "image");
-    expect(seg.segment(segment_req(b"not an image".to_vec(), &["ok-1"])).await, Code::InvalidArgument, "image");
-    expect(seg.segment(segment_req(b"GIF89a\x01\x00".to_vec(), &["ok-1"])).await, Code::InvalidArgument, "PNG or JPEG");
-    expect(seg.segment(segment_req(good[..good.len() / 3].to_vec(), &["ok-1"])).await, Code::InvalidArgument, "image");
+    let expect =
+        |r: Result<tonic::Response<SegmentResponse>, tonic::Status>, code: Code, needle: &str| {
+            let s = r.expect_err("must fail");
+            assert_eq!(s.code(), code, "{s:?}");
+            assert!(
+                s.message().contains(needle),
+                "message {:?} lacks {needle:?}",
+                s.message()
+            );
+        };
+    expect(
+        seg.segment(segment_req(vec![], &["ok-1"])).await,
+        Code::InvalidArgument,
+        "image",
+    );
+    expect(
+        seg.segment(segment_req(b"not an image".to_vec(), &["ok-1"]))
+            .await,
+        Code::InvalidArgument,
+        "image",
+    );
+    expect(
+        seg.segment(segment_req(b"GIF89a\x01\x00".to_vec(), &["ok-1"]))
+            .await,
+        Code::InvalidArgument,
+        "PNG or JPEG",
+    );
+    expect(
+        seg.segment(segment_req(good[..good.len() / 3].to_vec(), &["ok-1"]))
+            .await,
+        Code::InvalidArgument,
+        "image",
+    );
     let mut jpg = Vec::new();
-    scene(1).write_to(&mut Cursor::new(&mut jpg), ImageFormat::Jpeg).unwrap();
-    expect(seg.segment(segment_req(jpg[..jpg.len() / 2].to_vec(), &["ok-1"])).await, Code::InvalidArgument, "image");
+    scene(1)
+        .write_to(&mut Cursor::new(&mut jpg), ImageFormat::Jpeg)
+        .unwrap();
+    expect(
+        seg.segment(segment_req(jpg[..jpg.len() / 2].to_vec(), &["ok-1"]))
+            .await,
+        Code::InvalidArgument,
+        "image",
+    );
     // 2000 x 1000 = 2 MP over the 1 MP limit (and a bomb claims far more in its header).
     let big = png(&RgbImage::from_pixel(2000, 1000, Rgb([1, 2, 3])));
-    expect(seg.segment(segment_req(big, &["ok-1"])).await, Code::InvalidArgument, "over the limit");
+    expect(
+        seg.segment(segment_req(big, &["ok-1"])).await,
+        Code::InvalidArgument,
+        "over the limit",
+    );
     let mut bomb = png(&RgbImage::from_pixel(16, 16, Rgb([0, 0, 0])));
     bomb[16..20].copy_from_slice(&60_000u32.to_be_bytes());
     bomb[20..24].copy_from_slice(&60_000u32.to_be_bytes());
-    expect(seg.segment(segment_req(bomb, &["ok-1"])).await, Code::InvalidArgument, "image");
+    expect(
+        seg.segment(segment_req(bomb, &["ok-1"])).await,
+        Code::InvalidArgument,
+        "image",
+    );
 
-    expect(seg.segment(segment_req(good.clone(), &[])).await, Code::InvalidArgument, "sku_ids");
+    expect(
+        seg.segment(segment_req(good.clone(), &[])).await,
+        Code::InvalidArgument,
+        "sku_ids",
+    );
     let many: Vec<String> = (0..17).map(|i| format!("s{i}")).collect();
     let many: Vec<&str> = many.iter().map(|s| s.as_str()).collect();
-    expect(seg.segment(segment_req(good.clone(), &many)).await, Code::InvalidArgument, "at most 16");
-    expect(seg.segment(segment_req(good.clone(), &["ok-1", "ok-1"])).await, Code::InvalidArgument, "duplicate");
-    expect(seg.segment(segment_req(good.clone(), &[""])).await, Code::InvalidArgument, "empty");
+    expect(
+        seg.segment(segment_req(good.clone(), &many)).await,
+        Code::InvalidArgument,
+        "at most 16",
+    );
+    expect(
+        seg.segment(segment_req(good.clone(), &["ok-1", "ok-1"]))
+            .await,
+        Code::InvalidArgument,
+        "duplicate",
+    );
+    expect(
+        seg.segment(segment_req(good.clone(), &[""])).await,
+        Code::InvalidArgument,
+        "empty",
+    );
     let long = "x".repeat(129);
-    expect(seg.segment(segment_req(good.clone(), &[&long])).await, Code::InvalidArgument, "128");
-    expect(seg.segment(segment_req(good.clone(), &["bad id!"])).await, Code::InvalidArgument, "allowed characters");
-    expect(seg.segment(segment_req(good.clone(), &["ok-1", "ghost-7"])).await, Code::NotFound, "ghost-7");
+    expect(
+        seg.segment(segment_req(good.clone(), &[&long])).await,
+        Code::InvalidArgument,
+        "128",
+    );
+    expect(
+        seg.segment(segment_req(good.clone(), &["bad id!"])).await,
+        Code::InvalidArgument,
+        "allowed characters",
+    );
+    expect(
+        seg.segment(segment_req(good.clone(), &["ok-1", "ghost-7"]))
+            .await,
+        Code::NotFound,
+        "ghost-7",
+    );
     for t in [-0.5f32, 1.5, f32::NAN] {
         let mut r = segment_req(good.clone(), &["ok-1"]);
         r.score_threshold = t;
-        expect(seg.segment(r).await, Code::InvalidArgument, "score_threshold");
+        expect(
+            seg.segment(r).await,
+            Code::InvalidArgument,
+            "score_threshold",
+        );
     }
     // Over the 2 MiB receive limit: tonic's own RESOURCE_EXHAUSTED.
     let huge = vec![0u8; 3 << 20];
-    expect(seg.segment(segment_req(huge, &["ok-1"])).await, Code::ResourceExhausted, "");
+    expect(
+        seg.segment(segment_req(huge, &["ok-1"])).await,
+        Code::ResourceExhausted,
+        "",
+    );
 
     let reg_err = |r: Result<tonic::Response<Sku>, tonic::Status>, needle: &str| {
         let s = r.expect_err("must fail");
         assert_eq!(s.code(), Code::InvalidArgument, "{s:?}");
-        assert!(s.message().contains(needle), "message {:?} lacks {needle:?}", s.message());
+        assert!(
+            s.message().contains(needle),
+            "message {:?} lacks {needle:?}",
+            s.message()
+        );
     };
     reg_err(reg.register_sku(register("ok-1", 0)).await, "patches");
     reg_err(reg.register_sku(register("ok-1", 33)).await, "at most 32");
     let mut tiny = register("ok-1", 1);
-    tiny.patches.push(png(&RgbImage::from_pixel(7, 7, Rgb([9, 9, 9]))));
+    tiny.patches
+        .push(png(&RgbImage::from_pixel(7, 7, Rgb([9, 9, 9]))));
     reg_err(reg.register_sku(tiny).await, "patches[1]");
     let mut junk = register("ok-1", 1);
     junk.patches.push(b"junk".to_vec());
     reg_err(reg.register_sku(junk).await, "patches[1]");
-    reg_err(reg.register_sku(register("no spaces", 1)).await, "allowed characters");
-    let full = AddPatchesRequest { sku_id: "ok-1".into(), patches: patches(31, 5) };
+    reg_err(
+        reg.register_sku(register("no spaces", 1)).await,
+        "allowed characters",
+    );
+    let full = AddPatchesRequest {
+        sku_id: "ok-1".into(),
+        patches: patches(31, 5),
+    };
     let s = reg.add_patches(full).await.unwrap_err();
     assert_eq!(s.code(), Code::InvalidArgument);
-    let s = reg.add_patches(AddPatchesRequest { sku_id: "ghost".into(), patches: patches(1, 5) }).await.unwrap_err();
+    let s = reg
+        .add_patches(AddPatchesRequest {
+            sku_id: "ghost".into(),
+            patches: patches(1, 5),
+        })
+        .await
+        .unwrap_err();
     assert_eq!(s.code(), Code::NotFound);
 
     // Nothing above changed the stored SKU.
-    let sku = reg.get_sku(GetSkuRequest { sku_id: "ok-1".into() }).await.unwrap().into_inner();
+    let sku = reg
+        .get_sku(GetSkuRequest {
+            sku_id: "ok-1".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(sku.patch_count, 2);
-    let listed = reg.list_skus(ListSkusRequest::default()).await.unwrap().into_inner();
+    let listed = reg
+        .list_skus(ListSkusRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(listed.skus.len(), 1);
     // And the server still serves.
     seg.segment(segment_req(good, &["ok-1"])).await.unwrap();
@@ -266,18 +447,35 @@ async fn restart_keeps_everything() {
     let server = start(config(&db)).await;
     let (mut reg, mut seg) = clients(&server).await;
     reg.register_sku(register("keep-1", 4)).await.unwrap();
-    let before = seg.segment(segment_req(png(&scene(200)), &["keep-1"])).await.unwrap().into_inner();
+    let before = seg
+        .segment(segment_req(png(&scene(200)), &["keep-1"]))
+        .await
+        .unwrap()
+        .into_inner();
     server.shutdown().await.unwrap();
 
     let server = start(config(&db)).await;
     let (mut reg, mut seg) = clients(&server).await;
-    let sku = reg.get_sku(GetSkuRequest { sku_id: "keep-1".into() }).await.unwrap().into_inner();
+    let sku = reg
+        .get_sku(GetSkuRequest {
+            sku_id: "keep-1".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(sku.patch_count, 4);
     assert_eq!(sku.display_name, "SKU keep-1");
-    let after = seg.segment(segment_req(png(&scene(200)), &["keep-1"])).await.unwrap().into_inner();
+    let after = seg
+        .segment(segment_req(png(&scene(200)), &["keep-1"]))
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(before.instances.len(), after.instances.len());
     for (a, b) in before.instances.iter().zip(&after.instances) {
-        assert_eq!(a.mask.as_ref().unwrap().counts, b.mask.as_ref().unwrap().counts);
+        assert_eq!(
+            a.mask.as_ref().unwrap().counts,
+            b.mask.as_ref().unwrap().counts
+        );
     }
     server.shutdown().await.unwrap();
 }
@@ -292,14 +490,26 @@ async fn concurrent_calls_batch_and_match_single_runs() {
     let server = start(cfg).await;
     let (mut reg, mut seg) = clients(&server).await;
     for (i, hue) in [200u8, 30, 120, 60].iter().enumerate() {
-        let req = RegisterSkuRequest { sku_id: format!("c-{i}"), patches: patches(2, *hue), display_name: String::new() };
+        let req = RegisterSkuRequest {
+            sku_id: format!("c-{i}"),
+            patches: patches(2, *hue),
+            display_name: String::new(),
+        };
         reg.register_sku(req).await.unwrap();
     }
-    let scenes: Vec<Vec<u8>> = [200u8, 30, 120, 60].iter().map(|h| png(&scene(*h))).collect();
+    let scenes: Vec<Vec<u8>> = [200u8, 30, 120, 60]
+        .iter()
+        .map(|h| png(&scene(*h)))
+        .collect();
     let mut single = Vec::new();
     for (i, s) in scenes.iter().enumerate() {
         let sku = format!("c-{i}");
-        single.push(seg.segment(segment_req(s.clone(), &[&sku])).await.unwrap().into_inner());
+        single.push(
+            seg.segment(segment_req(s.clone(), &[&sku]))
+                .await
+                .unwrap()
+                .into_inner(),
+        );
     }
     server.shutdown().await.unwrap();
 
@@ -314,12 +524,24 @@ async fn concurrent_calls_batch_and_match_single_runs() {
         tokio::spawn(async move { seg.segment(req).await.unwrap().into_inner() })
     });
     let batched: Vec<SegmentResponse> = futures_join(calls.collect()).await;
-    let max_batch = batched.iter().map(|r| r.timing.unwrap().batch_size).max().unwrap();
-    assert!(max_batch > 1, "concurrent calls did not batch (max batch {max_batch})");
+    let max_batch = batched
+        .iter()
+        .map(|r| r.timing.unwrap().batch_size)
+        .max()
+        .unwrap();
+    assert!(
+        max_batch > 1,
+        "concurrent calls did not batch (max batch {max_batch})"
+    );
     for (a, b) in single.iter().zip(&batched) {
         assert_eq!(a.instances.len(), b.instances.len());
         for (x, y) in a.instances.iter().zip(&b.instances) {
-            assert!((x.score - y.score).abs() < 1e-3, "{} vs {}", x.score, y.score);
+            assert!(
+                (x.score - y.score).abs() < 1e-3,
+                "{} vs {}",
+                x.score,
+                y.score
+            );
             let (mx, my) = (x.mask.as_ref().unwrap(), y.mask.as_ref().unwrap());
             let (rx, ry) = (
                 Rle::from_compressed(&mx.counts, mx.height, mx.width).unwrap(),
@@ -362,7 +584,9 @@ async fn deadlines_cancellation_and_queue_limits() {
     tokio::time::sleep(Duration::from_millis(30)).await;
     // Queue is now (nearly) full: 4 more items are refused at once.
     let mut full_client = seg.clone();
-    let full = full_client.segment(segment_req(img.clone(), &sku_refs)).await;
+    let full = full_client
+        .segment(segment_req(img.clone(), &sku_refs))
+        .await;
     assert_eq!(full.unwrap_err().code(), Code::ResourceExhausted);
 
     busy.await.unwrap().unwrap();
@@ -400,10 +624,15 @@ async fn bearer_auth_guards_the_services() {
     let err = reg.list_skus(ListSkusRequest::default()).await.unwrap_err();
     assert_eq!(err.code(), Code::Unauthenticated);
     let mut bad = tonic::Request::new(ListSkusRequest::default());
-    bad.metadata_mut().insert("authorization", "Bearer nope".parse().unwrap());
-    assert_eq!(reg.list_skus(bad).await.unwrap_err().code(), Code::Unauthenticated);
+    bad.metadata_mut()
+        .insert("authorization", "Bearer nope".parse().unwrap());
+    assert_eq!(
+        reg.list_skus(bad).await.unwrap_err().code(),
+        Code::Unauthenticated
+    );
     let mut ok = tonic::Request::new(ListSkusRequest::default());
-    ok.metadata_mut().insert("authorization", "Bearer wms-secret".parse().unwrap());
+    ok.metadata_mut()
+        .insert("authorization", "Bearer wms-secret".parse().unwrap());
     reg.list_skus(ok).await.unwrap();
     server.shutdown().await.unwrap();
 }

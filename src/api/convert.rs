@@ -16,14 +16,22 @@ pub fn sku(r: &SkuRecord) -> proto::Sku {
 }
 
 fn timestamp(ms: i64) -> prost_types::Timestamp {
-    prost_types::Timestamp { seconds: ms.div_euclid(1000), nanos: (ms.rem_euclid(1000) * 1_000_000) as i32 }
+    prost_types::Timestamp {
+        seconds: ms.div_euclid(1000),
+        nanos: (ms.rem_euclid(1000) * 1_000_000) as i32,
+    }
 }
 
 pub fn instance(sku_id: &str, i: &Instance) -> proto::Instance {
     proto::Instance {
         sku_id: sku_id.to_string(),
         score: i.score,
-        r#box: Some(proto::Box { x: i.bbox[0], y: i.bbox[1], width: i.bbox[2], height: i.bbox[3] }),
+        r#box: Some(proto::Box {
+            x: i.bbox[0],
+            y: i.bbox[1],
+            width: i.bbox[2],
+            height: i.bbox[3],
+        }),
         mask: Some(proto::Mask {
             height: i.mask.height,
             width: i.mask.width,

@@ -14,7 +14,10 @@ use crate::postprocess::RawDetections;
 use crate::store::{Embedding, Store};
 
 /// Limits for patch photos: a product photo, not a scene.
-pub const PATCH_LIMITS: DecodeLimits = DecodeLimits { max_pixels: 16_000_000, min_side: 8 };
+pub const PATCH_LIMITS: DecodeLimits = DecodeLimits {
+    max_pixels: 16_000_000,
+    min_side: 8,
+};
 
 pub struct Engine {
     pub pipeline: Arc<Pipeline>,
@@ -23,7 +26,12 @@ pub struct Engine {
 
 impl Engine {
     pub fn new(pipeline: Arc<Pipeline>, cfg: BatcherConfig) -> Self {
-        let batcher = Batcher::new(cfg, SegmentRunner { pipeline: pipeline.clone() });
+        let batcher = Batcher::new(
+            cfg,
+            SegmentRunner {
+                pipeline: pipeline.clone(),
+            },
+        );
         Self { pipeline, batcher }
     }
 
@@ -36,7 +44,11 @@ impl Engine {
         let canvas = self.pipeline.config().canvas;
         let patch = RgbImage::from_pixel(64, 64, image::Rgb([128, 128, 128]));
         let emb = self.pipeline.embed_patches(&[patch])?;
-        let scene = self.pipeline.prepare_scene(&RgbImage::from_pixel(canvas[0], canvas[1], image::Rgb([90, 90, 90])))?;
+        let scene = self.pipeline.prepare_scene(&RgbImage::from_pixel(
+            canvas[0],
+            canvas[1],
+            image::Rgb([90, 90, 90]),
+        ))?;
         self.pipeline.infer(&[(&scene, &emb)])?;
         Ok(())
     }
@@ -57,7 +69,10 @@ impl Engine {
                     .map_err(|e| ApiError::invalid(format!("{field}[{}] {e}", i + first_index)))?;
                 images.push(img);
             }
-            let emb = engine.pipeline.embed_patches(&images).map_err(ApiError::internal)?;
+            let emb = engine
+                .pipeline
+                .embed_patches(&images)
+                .map_err(ApiError::internal)?;
             Ok((patches, emb.to_bytes()))
         })
         .await
@@ -77,7 +92,10 @@ impl Engine {
                 Some(b) => b,
                 None => Arc::new(self.recompute(store, id).await?),
             };
-            let emb = self.pipeline.embedding_from_bytes(&bytes).map_err(ApiError::internal)?;
+            let emb = self
+                .pipeline
+                .embedding_from_bytes(&bytes)
+                .map_err(ApiError::internal)?;
             out.push(Arc::new(emb));
         }
         Ok(out)
@@ -85,13 +103,20 @@ impl Engine {
 
     /// Embeds a SKU's stored patches with this model and caches the result; used after a checkpoint
     /// change (first use, or the background backfill).
-    pub async fn recompute(self: &Arc<Self>, store: &Store, sku_id: &str) -> Result<Vec<u8>, ApiError> {
+    pub async fn recompute(
+        self: &Arc<Self>,
+        store: &Store,
+        sku_id: &str,
+    ) -> Result<Vec<u8>, ApiError> {
         let (version, patches) = store
             .get_patches(sku_id)
             .await?
             .ok_or_else(|| ApiError::NotFound(format!("SKU {sku_id:?} is not registered")))?;
         let (_, bytes) = self.embed_encoded("stored patches", patches, 0).await?;
-        let emb = Embedding { model_id: self.model_id().to_string(), data: bytes.clone() };
+        let emb = Embedding {
+            model_id: self.model_id().to_string(),
+            data: bytes.clone(),
+        };
         // A concurrent patch change makes this embedding stale; the store refuses it then, and the
         // bytes still answer this one request consistently with the patches it read.
         store.put_embedding(sku_id, version, emb).await?;
@@ -115,13 +140,19 @@ impl Engine {
             for id in &ids {
                 match self.recompute(&store, id).await {
                     Ok(_) => progressed = true,
-                    Err(e) => tracing::warn!(sku_id = %id, error = %e, "could not embed stored patches"),
+                    Err(e) => {
+                        tracing::warn!(sku_id = %id, error = %e, "could not embed stored patches")
+                    }
                 }
             }
             if !progressed {
                 return;
             }
-            tracing::info!(count = ids.len(), model_id = self.model_id(), "re-embedded SKUs for the serving model");
+            tracing::info!(
+                count = ids.len(),
+                model_id = self.model_id(),
+                "re-embedded SKUs for the serving model"
+            );
         }
     }
 }

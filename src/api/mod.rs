@@ -41,10 +41,9 @@ pub struct AppState {
 impl AppState {
     /// The loaded model, or UNAVAILABLE while it is still loading.
     pub fn engine(&self) -> Result<Arc<Engine>, ApiError> {
-        self.engine
-            .get()
-            .cloned()
-            .ok_or_else(|| ApiError::Unavailable("the model is still loading; retry shortly".into()))
+        self.engine.get().cloned().ok_or_else(|| {
+            ApiError::Unavailable("the model is still loading; retry shortly".into())
+        })
     }
 }
 
@@ -59,8 +58,10 @@ pub(crate) async fn observe<T>(
         Ok(_) => "OK".to_string(),
         Err(e) => format!("{:?}", e.code()),
     };
-    metrics::counter!("skupatch_requests_total", "method" => method, "code" => code.clone()).increment(1);
-    metrics::histogram!("skupatch_request_seconds", "method" => method).record(started.elapsed().as_secs_f64());
+    metrics::counter!("skupatch_requests_total", "method" => method, "code" => code.clone())
+        .increment(1);
+    metrics::histogram!("skupatch_request_seconds", "method" => method)
+        .record(started.elapsed().as_secs_f64());
     if let Err(e) = &result {
         tracing::debug!(method, code, error = %e, "request failed");
     }
@@ -103,7 +104,10 @@ impl RunningServer {
 
 /// Binds, opens the database, starts serving (health NOT_SERVING) and loads the model in the background.
 /// `shutdown` ends the server gracefully when it resolves.
-pub async fn start(config: ServeConfig, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<RunningServer> {
+pub async fn start(
+    config: ServeConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<RunningServer> {
     let store = Store::open(&StoreConfig {
         url: config.database.clone(),
         max_connections: 4,
@@ -117,20 +121,34 @@ pub async fn start(config: ServeConfig, shutdown: impl Future<Output = ()> + Sen
     });
     let tls = match (&config.tls_cert, &config.tls_key) {
         (Some(c), Some(k)) => {
-            let cert = std::fs::read(c).with_context(|| format!("reading --tls-cert {}", c.display()))?;
-            let key = std::fs::read(k).with_context(|| format!("reading --tls-key {}", k.display()))?;
+            let cert =
+                std::fs::read(c).with_context(|| format!("reading --tls-cert {}", c.display()))?;
+            let key =
+                std::fs::read(k).with_context(|| format!("reading --tls-key {}", k.display()))?;
             Some(ServerTlsConfig::new().identity(Identity::from_pem(cert, key)))
         }
         _ => None,
     };
-    let listener = TcpListener::bind(config.listen).await.with_context(|| format!("binding {}", config.listen))?;
+    let listener = TcpListener::bind(config.listen)
+        .await
+        .with_context(|| format!("binding {}", config.listen))?;
     let addr = listener.local_addr()?;
 
-    let state = Arc::new(AppState { config: config.clone(), store: store.clone(), engine: OnceLock::new() });
+    let state = Arc::new(AppState {
+        config: config.clone(),
+        store: store.clone(),
+        engine: OnceLock::new(),
+    });
     let (health, health_service) = tonic_health::server::health_reporter();
-    health.set_service_status("", ServingStatus::NotServing).await;
-    health.set_not_serving::<SegmenterServer<segmenter::SegmenterService>>().await;
-    health.set_not_serving::<SkuRegistryServer<registry::RegistryService>>().await;
+    health
+        .set_service_status("", ServingStatus::NotServing)
+        .await;
+    health
+        .set_not_serving::<SegmenterServer<segmenter::SegmenterService>>()
+        .await;
+    health
+        .set_not_serving::<SkuRegistryServer<registry::RegistryService>>()
+        .await;
 
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
@@ -144,15 +162,19 @@ pub async fn start(config: ServeConfig, shutdown: impl Future<Output = ()> + Sen
     let max = config.max_message_bytes();
     let registry_auth = auth.clone();
     let registry = InterceptedService::new(
-        SkuRegistryServer::new(registry::RegistryService { state: state.clone() })
-            .max_decoding_message_size(max)
-            .max_encoding_message_size(max),
+        SkuRegistryServer::new(registry::RegistryService {
+            state: state.clone(),
+        })
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max),
         move |r| registry_auth.check(r),
     );
     let segmenter = InterceptedService::new(
-        SegmenterServer::new(segmenter::SegmenterService { state: state.clone() })
-            .max_decoding_message_size(max)
-            .max_encoding_message_size(max),
+        SegmenterServer::new(segmenter::SegmenterService {
+            state: state.clone(),
+        })
+        .max_decoding_message_size(max)
+        .max_encoding_message_size(max),
         move |r| auth.check(r),
     );
 
@@ -178,7 +200,11 @@ pub async fn start(config: ServeConfig, shutdown: impl Future<Output = ()> + Sen
             let pipeline = Arc::new(Pipeline::load(&model_dir)?);
             let engine = Engine::new(pipeline, batcher_cfg);
             engine.warm_up()?;
-            tracing::info!(model_id = engine.model_id(), ms = t.elapsed().as_millis() as u64, "model loaded and warmed up");
+            tracing::info!(
+                model_id = engine.model_id(),
+                ms = t.elapsed().as_millis() as u64,
+                "model loaded and warmed up"
+            );
             Ok(engine)
         })
         .await;
@@ -186,12 +212,21 @@ pub async fn start(config: ServeConfig, shutdown: impl Future<Output = ()> + Sen
             Ok(Ok(engine)) => {
                 let engine = Arc::new(engine);
                 let _ = loader_state.engine.set(engine.clone());
-                loader_health.set_service_status("", ServingStatus::Serving).await;
-                loader_health.set_serving::<SegmenterServer<segmenter::SegmenterService>>().await;
-                loader_health.set_serving::<SkuRegistryServer<registry::RegistryService>>().await;
+                loader_health
+                    .set_service_status("", ServingStatus::Serving)
+                    .await;
+                loader_health
+                    .set_serving::<SegmenterServer<segmenter::SegmenterService>>()
+                    .await;
+                loader_health
+                    .set_serving::<SkuRegistryServer<registry::RegistryService>>()
+                    .await;
                 engine.backfill(loader_state.store.clone()).await;
             }
-            Ok(Err(e)) => tracing::error!(error = format!("{e:#}"), "the model failed to load; health stays NOT_SERVING"),
+            Ok(Err(e)) => tracing::error!(
+                error = format!("{e:#}"),
+                "the model failed to load; health stays NOT_SERVING"
+            ),
             Err(e) => tracing::error!(error = %e, "the model loader panicked"),
         }
     });
@@ -210,13 +245,20 @@ pub async fn start(config: ServeConfig, shutdown: impl Future<Output = ()> + Sen
         let served = router.serve_with_incoming_shutdown(incoming, signal).await;
         if let Some(engine) = task_state.engine.get() {
             let engine = engine.clone();
-            tokio::task::spawn_blocking(move || engine.batcher.shutdown()).await.ok();
+            tokio::task::spawn_blocking(move || engine.batcher.shutdown())
+                .await
+                .ok();
         }
         task_state.store.close().await;
         served.context("gRPC server")
     });
     tracing::info!(%addr, "listening");
-    Ok(RunningServer { addr, state, stop: Some(stop_tx), task })
+    Ok(RunningServer {
+        addr,
+        state,
+        stop: Some(stop_tx),
+        task,
+    })
 }
 
 /// SIGINT or SIGTERM.
@@ -243,10 +285,15 @@ pub async fn shutdown_signal() {
 
 /// Prometheus exporter on its own HTTP port.
 pub fn install_metrics(addr: SocketAddr) -> Result<()> {
-    let buckets = [0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0];
+    let buckets = [
+        0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0,
+    ];
     metrics_exporter_prometheus::PrometheusBuilder::new()
         .with_http_listener(addr)
-        .set_buckets_for_metric(metrics_exporter_prometheus::Matcher::Suffix("_seconds".into()), &buckets)?
+        .set_buckets_for_metric(
+            metrics_exporter_prometheus::Matcher::Suffix("_seconds".into()),
+            &buckets,
+        )?
         .set_buckets_for_metric(
             metrics_exporter_prometheus::Matcher::Full("skupatch_batch_size".into()),
             &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 32.0],

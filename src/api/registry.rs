@@ -29,7 +29,10 @@ impl RegistryService {
                 sku_id: &req.sku_id,
                 display_name: &req.display_name,
                 patches: &patches,
-                embedding: Some(Embedding { model_id: engine.model_id().to_string(), data: bytes }),
+                embedding: Some(Embedding {
+                    model_id: engine.model_id().to_string(),
+                    data: bytes,
+                }),
             })
             .await?;
         tracing::info!(sku_id = %record.sku_id, patches = record.patch_count, "registered SKU");
@@ -55,18 +58,24 @@ impl RegistryService {
             )));
         }
         all.extend(req.patches);
-        let (all, bytes) = engine.embed_encoded("patches", all, 0).await.map_err(|e| match e {
-            // Messages index the new patches as the client sent them.
-            ApiError::InvalidArgument(m) => ApiError::InvalidArgument(reindex(&m, existing)),
-            other => other,
-        })?;
+        let (all, bytes) = engine
+            .embed_encoded("patches", all, 0)
+            .await
+            .map_err(|e| match e {
+                // Messages index the new patches as the client sent them.
+                ApiError::InvalidArgument(m) => ApiError::InvalidArgument(reindex(&m, existing)),
+                other => other,
+            })?;
         let record = store
             .add_patches(AddPatches {
                 sku_id: &req.sku_id,
                 patches: &all[existing..],
                 expected_version: version,
                 max_total: validate::MAX_PATCHES as u32,
-                embedding: Some(Embedding { model_id: engine.model_id().to_string(), data: bytes }),
+                embedding: Some(Embedding {
+                    model_id: engine.model_id().to_string(),
+                    data: bytes,
+                }),
             })
             .await?;
         Ok(convert::sku(&record))
@@ -89,20 +98,31 @@ fn reindex(msg: &str, offset: usize) -> String {
 
 #[tonic::async_trait]
 impl SkuRegistry for RegistryService {
-    async fn register_sku(&self, req: Request<proto::RegisterSkuRequest>) -> Result<Response<proto::Sku>, Status> {
+    async fn register_sku(
+        &self,
+        req: Request<proto::RegisterSkuRequest>,
+    ) -> Result<Response<proto::Sku>, Status> {
         observe("RegisterSku", self.register(req.into_inner())).await
     }
 
-    async fn add_patches(&self, req: Request<proto::AddPatchesRequest>) -> Result<Response<proto::Sku>, Status> {
+    async fn add_patches(
+        &self,
+        req: Request<proto::AddPatchesRequest>,
+    ) -> Result<Response<proto::Sku>, Status> {
         observe("AddPatches", self.add(req.into_inner())).await
     }
 
-    async fn get_sku(&self, req: Request<proto::GetSkuRequest>) -> Result<Response<proto::Sku>, Status> {
+    async fn get_sku(
+        &self,
+        req: Request<proto::GetSkuRequest>,
+    ) -> Result<Response<proto::Sku>, Status> {
         observe("GetSku", async {
             let req = req.into_inner();
             validate::sku_id("sku_id", &req.sku_id)?;
             let record = self.state.store.get_sku(&req.sku_id).await?;
-            let record = record.ok_or_else(|| ApiError::NotFound(format!("SKU {:?} is not registered", req.sku_id)))?;
+            let record = record.ok_or_else(|| {
+                ApiError::NotFound(format!("SKU {:?} is not registered", req.sku_id))
+            })?;
             Ok(convert::sku(&record))
         })
         .await
@@ -121,7 +141,10 @@ impl SkuRegistry for RegistryService {
                 (true, Some(last)) => validate::encode_page_token(&last.sku_id),
                 _ => String::new(),
             };
-            Ok(proto::ListSkusResponse { skus: records.iter().map(convert::sku).collect(), next_page_token })
+            Ok(proto::ListSkusResponse {
+                skus: records.iter().map(convert::sku).collect(),
+                next_page_token,
+            })
         })
         .await
     }
@@ -137,7 +160,10 @@ impl SkuRegistry for RegistryService {
             if deleted {
                 tracing::info!(sku_id = %req.sku_id, "deleted SKU");
             }
-            Ok(proto::DeleteSkuResponse { sku_id: req.sku_id, deleted })
+            Ok(proto::DeleteSkuResponse {
+                sku_id: req.sku_id,
+                deleted,
+            })
         })
         .await
     }
@@ -147,8 +173,14 @@ impl SkuRegistry for RegistryService {
 mod tests {
     #[test]
     fn reindexes_messages() {
-        assert_eq!(super::reindex("patches[7] is empty", 5), "patches[2] is empty");
-        assert_eq!(super::reindex("patches[1] is empty", 5), "stored patch 1 is empty");
+        assert_eq!(
+            super::reindex("patches[7] is empty", 5),
+            "patches[2] is empty"
+        );
+        assert_eq!(
+            super::reindex("patches[1] is empty", 5),
+            "stored patch 1 is empty"
+        );
         assert_eq!(super::reindex("other", 5), "other");
     }
 }

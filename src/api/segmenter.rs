@@ -30,26 +30,37 @@ impl SegmenterService {
         let started = Instant::now();
         let cfg = &self.state.config;
         validate::segment_sku_ids(&req.sku_ids)?;
-        let score_threshold = validate::score_threshold(req.score_threshold, cfg.default_score_threshold)?;
+        let score_threshold =
+            validate::score_threshold(req.score_threshold, cfg.default_score_threshold)?;
         if req.max_instances > MAX_INSTANCES {
             return Err(ApiError::invalid(format!(
                 "max_instances {} is over {MAX_INSTANCES}",
                 req.max_instances
             )));
         }
-        let max_instances = if req.max_instances == 0 { cfg.default_max_instances } else { req.max_instances };
+        let max_instances = if req.max_instances == 0 {
+            cfg.default_max_instances
+        } else {
+            req.max_instances
+        };
         if req.image.is_empty() {
-            return Err(ApiError::invalid("image is empty; send the bin image as PNG or JPEG bytes"));
+            return Err(ApiError::invalid(
+                "image is empty; send the bin image as PNG or JPEG bytes",
+            ));
         }
         let engine = self.state.engine()?;
         // Unknown SKUs are answered before the image is decoded.
         let embeddings = engine.embeddings(&self.state.store, &req.sku_ids).await?;
 
-        let limits = imageio::DecodeLimits { max_pixels: cfg.max_image_pixels(), min_side: 8 };
+        let limits = imageio::DecodeLimits {
+            max_pixels: cfg.max_image_pixels(),
+            min_side: 8,
+        };
         let pipeline = engine.pipeline.clone();
         let image = req.image;
         let scene = tokio::task::spawn_blocking(move || {
-            let rgb = imageio::decode_rgb(&image, &limits).map_err(|e| ApiError::invalid(format!("image {e}")))?;
+            let rgb = imageio::decode_rgb(&image, &limits)
+                .map_err(|e| ApiError::invalid(format!("image {e}")))?;
             pipeline.prepare_scene(&rgb).map_err(ApiError::internal)
         })
         .await
@@ -59,10 +70,15 @@ impl SegmenterService {
 
         let items = embeddings
             .iter()
-            .map(|e| SegmentItem { scene: scene.clone(), embedding: e.clone() })
+            .map(|e| SegmentItem {
+                scene: scene.clone(),
+                embedding: e.clone(),
+            })
             .collect();
         let ticket = engine.batcher.submit(items, deadline)?;
-        let results = ticket.await.map_err(|_| ApiError::Unavailable("the model worker stopped".into()))?;
+        let results = ticket
+            .await
+            .map_err(|_| ApiError::Unavailable("the model worker stopped".into()))?;
 
         let post_started = Instant::now();
         let mut queue = Duration::ZERO;
@@ -139,7 +155,10 @@ pub fn deadline_from_metadata(md: &tonic::metadata::MetadataMap, now: Instant) -
 
 #[tonic::async_trait]
 impl Segmenter for SegmenterService {
-    async fn segment(&self, req: Request<proto::SegmentRequest>) -> Result<Response<proto::SegmentResponse>, Status> {
+    async fn segment(
+        &self,
+        req: Request<proto::SegmentRequest>,
+    ) -> Result<Response<proto::SegmentResponse>, Status> {
         let deadline = deadline_from_metadata(req.metadata(), Instant::now());
         observe("Segment", self.segment(req.into_inner(), deadline)).await
     }
@@ -155,9 +174,15 @@ mod tests {
         let mut md = tonic::metadata::MetadataMap::new();
         assert_eq!(deadline_from_metadata(&md, now), None);
         md.insert("grpc-timeout", "250m".parse().unwrap());
-        assert_eq!(deadline_from_metadata(&md, now), Some(now + Duration::from_millis(250)));
+        assert_eq!(
+            deadline_from_metadata(&md, now),
+            Some(now + Duration::from_millis(250))
+        );
         md.insert("grpc-timeout", "2S".parse().unwrap());
-        assert_eq!(deadline_from_metadata(&md, now), Some(now + Duration::from_secs(2)));
+        assert_eq!(
+            deadline_from_metadata(&md, now),
+            Some(now + Duration::from_secs(2))
+        );
         md.insert("grpc-timeout", "x".parse().unwrap());
         assert_eq!(deadline_from_metadata(&md, now), None);
     }

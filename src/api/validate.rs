@@ -13,7 +13,9 @@ pub const DEFAULT_PAGE_SIZE: u32 = 100;
 /// 1-128 characters of `[A-Za-z0-9._:/-]`.
 pub fn sku_id(field: &str, id: &str) -> Result<(), ApiError> {
     if id.is_empty() {
-        return Err(ApiError::invalid(format!("{field} is empty; give a SKU id of 1-{MAX_SKU_ID_LEN} characters")));
+        return Err(ApiError::invalid(format!(
+            "{field} is empty; give a SKU id of 1-{MAX_SKU_ID_LEN} characters"
+        )));
     }
     if id.len() > MAX_SKU_ID_LEN {
         return Err(ApiError::invalid(format!(
@@ -21,7 +23,10 @@ pub fn sku_id(field: &str, id: &str) -> Result<(), ApiError> {
             id.chars().count()
         )));
     }
-    if let Some(bad) = id.chars().find(|c| !(c.is_ascii_alphanumeric() || "._:/-".contains(*c))) {
+    if let Some(bad) = id
+        .chars()
+        .find(|c| !(c.is_ascii_alphanumeric() || "._:/-".contains(*c)))
+    {
         return Err(ApiError::invalid(format!(
             "{field} {:?} contains {bad:?}; allowed characters are A-Z a-z 0-9 . _ : / -",
             truncate(id)
@@ -33,7 +38,9 @@ pub fn sku_id(field: &str, id: &str) -> Result<(), ApiError> {
 /// The SKU ids of a Segment call: 1..=16, each valid, no duplicates.
 pub fn segment_sku_ids(ids: &[String]) -> Result<(), ApiError> {
     if ids.is_empty() {
-        return Err(ApiError::invalid("sku_ids is empty; name 1-16 registered SKUs to look for"));
+        return Err(ApiError::invalid(
+            "sku_ids is empty; name 1-16 registered SKUs to look for",
+        ));
     }
     if ids.len() > MAX_SKUS_PER_SEGMENT {
         return Err(ApiError::invalid(format!(
@@ -45,7 +52,9 @@ pub fn segment_sku_ids(ids: &[String]) -> Result<(), ApiError> {
     for (i, id) in ids.iter().enumerate() {
         sku_id(&format!("sku_ids[{i}]"), id)?;
         if !seen.insert(id.as_str()) {
-            return Err(ApiError::invalid(format!("sku_ids[{i}] {id:?} is a duplicate; list each SKU once")));
+            return Err(ApiError::invalid(format!(
+                "sku_ids[{i}] {id:?} is a duplicate; list each SKU once"
+            )));
         }
     }
     Ok(())
@@ -58,17 +67,23 @@ pub fn patch_count(field: &str, n: usize, min: usize) -> Result<(), ApiError> {
         )));
     }
     if n > MAX_PATCHES {
-        return Err(ApiError::invalid(format!("{field} has {n} images; at most {MAX_PATCHES} per SKU")));
+        return Err(ApiError::invalid(format!(
+            "{field} has {n} images; at most {MAX_PATCHES} per SKU"
+        )));
     }
     Ok(())
 }
 
 pub fn display_name(name: &str) -> Result<(), ApiError> {
     if name.len() > MAX_DISPLAY_NAME_LEN {
-        return Err(ApiError::invalid(format!("display_name is over {MAX_DISPLAY_NAME_LEN} bytes")));
+        return Err(ApiError::invalid(format!(
+            "display_name is over {MAX_DISPLAY_NAME_LEN} bytes"
+        )));
     }
     if name.chars().any(|c| c.is_control()) {
-        return Err(ApiError::invalid("display_name contains control characters"));
+        return Err(ApiError::invalid(
+            "display_name contains control characters",
+        ));
     }
     Ok(())
 }
@@ -76,7 +91,9 @@ pub fn display_name(name: &str) -> Result<(), ApiError> {
 /// `score_threshold`: 0 means the server default; otherwise in (0, 1].
 pub fn score_threshold(t: f32, default: f32) -> Result<f32, ApiError> {
     if !t.is_finite() || !(0.0..=1.0).contains(&t) {
-        return Err(ApiError::invalid(format!("score_threshold {t} is outside [0, 1]")));
+        return Err(ApiError::invalid(format!(
+            "score_threshold {t} is outside [0, 1]"
+        )));
     }
     Ok(if t == 0.0 { default } else { t })
 }
@@ -84,7 +101,9 @@ pub fn score_threshold(t: f32, default: f32) -> Result<f32, ApiError> {
 pub fn page_size(n: u32) -> Result<u32, ApiError> {
     match n {
         0 => Ok(DEFAULT_PAGE_SIZE),
-        n if n > MAX_PAGE_SIZE => Err(ApiError::invalid(format!("page_size {n} is over {MAX_PAGE_SIZE}"))),
+        n if n > MAX_PAGE_SIZE => Err(ApiError::invalid(format!(
+            "page_size {n} is over {MAX_PAGE_SIZE}"
+        ))),
         n => Ok(n),
     }
 }
@@ -98,7 +117,11 @@ pub fn decode_page_token(token: &str) -> Result<Option<String>, ApiError> {
     if token.is_empty() {
         return Ok(None);
     }
-    let bad = || ApiError::invalid("page_token is not one this server returned; start again with an empty page_token");
+    let bad = || {
+        ApiError::invalid(
+            "page_token is not one this server returned; start again with an empty page_token",
+        )
+    };
     let bytes = hex::decode(token).map_err(|_| bad())?;
     let id = String::from_utf8(bytes).map_err(|_| bad())?;
     sku_id("page_token", &id).map_err(|_| bad())?;

@@ -39,15 +39,32 @@ pub fn evaluate_model(pipeline: &Pipeline, cfg: &PredictConfig) -> Result<EvalRe
     for &n in &cfg.patch_counts {
         let t = std::time::Instant::now();
         let detections = predict(pipeline, &ds, n)?;
-        tracing::info!(patches = n, detections = detections.len(), secs = t.elapsed().as_secs_f32(), "predicted");
-        runs.push(PatchRun { num_patches: n, detections });
+        tracing::info!(
+            patches = n,
+            detections = detections.len(),
+            secs = t.elapsed().as_secs_f32(),
+            "predicted"
+        );
+        runs.push(PatchRun {
+            num_patches: n,
+            detections,
+        });
     }
     EvalReport::from_runs(&ds.coco, &runs, MAX_DETS)
 }
 
 /// COCO detections of the model on every image, SKUs embedded from their first `num_patches` patches.
-pub fn predict(pipeline: &Pipeline, ds: &DatasetDir, num_patches: usize) -> Result<Vec<CocoDetection>> {
-    let names: BTreeMap<u64, &str> = ds.coco.categories.iter().map(|c| (c.id, c.name.as_str())).collect();
+pub fn predict(
+    pipeline: &Pipeline,
+    ds: &DatasetDir,
+    num_patches: usize,
+) -> Result<Vec<CocoDetection>> {
+    let names: BTreeMap<u64, &str> = ds
+        .coco
+        .categories
+        .iter()
+        .map(|c| (c.id, c.name.as_str()))
+        .collect();
     let mut embeddings: BTreeMap<u64, PatchEmbedding> = BTreeMap::new();
     let by_image = ds.coco.annotations_by_image();
     let pp = PostprocessConfig {
@@ -60,26 +77,39 @@ pub fn predict(pipeline: &Pipeline, ds: &DatasetDir, num_patches: usize) -> Resu
     for image in &ds.coco.images {
         let cats: BTreeSet<u64> = by_image
             .get(&image.id)
-            .map(|anns| anns.iter().filter(|a| a.iscrowd == 0).map(|a| a.category_id).collect())
+            .map(|anns| {
+                anns.iter()
+                    .filter(|a| a.iscrowd == 0)
+                    .map(|a| a.category_id)
+                    .collect()
+            })
             .unwrap_or_default();
         if cats.is_empty() {
             continue;
         }
         for &c in &cats {
-            if !embeddings.contains_key(&c) {
-                let sku = names.get(&c).with_context(|| format!("annotation category {c} has no category entry"))?;
+            if let std::collections::btree_map::Entry::Vacant(slot) = embeddings.entry(c) {
+                let sku = names
+                    .get(&c)
+                    .with_context(|| format!("annotation category {c} has no category entry"))?;
                 let paths = ds.patch_paths(sku)?;
                 let patches = paths
                     .iter()
                     .take(num_patches.max(1))
-                    .map(|p| Ok(image::open(p).with_context(|| format!("reading {}", p.display()))?.to_rgb8()))
+                    .map(|p| {
+                        Ok(image::open(p)
+                            .with_context(|| format!("reading {}", p.display()))?
+                            .to_rgb8())
+                    })
                     .collect::<Result<Vec<_>>>()?;
                 anyhow::ensure!(!patches.is_empty(), "SKU {sku} has no patches");
-                embeddings.insert(c, pipeline.embed_patches(&patches)?);
+                slot.insert(pipeline.embed_patches(&patches)?);
             }
         }
         let path = ds.image_path(image);
-        let rgb = image::open(&path).with_context(|| format!("reading {}", path.display()))?.to_rgb8();
+        let rgb = image::open(&path)
+            .with_context(|| format!("reading {}", path.display()))?
+            .to_rgb8();
         let cat_list: Vec<u64> = cats.into_iter().collect();
         let embs: Vec<&PatchEmbedding> = cat_list.iter().map(|c| &embeddings[c]).collect();
         for (chunk_cats, chunk_embs) in cat_list.chunks(8).zip(embs.chunks(8)) {
@@ -89,7 +119,10 @@ pub fn predict(pipeline: &Pipeline, ds: &DatasetDir, num_patches: usize) -> Resu
                     out.push(CocoDetection {
                         image_id: image.id,
                         category_id: c,
-                        segmentation: CocoRle { size: [inst.mask.height, inst.mask.width], counts: inst.mask.to_compressed() },
+                        segmentation: CocoRle {
+                            size: [inst.mask.height, inst.mask.width],
+                            counts: inst.mask.to_compressed(),
+                        },
                         bbox: inst.bbox,
                         score: inst.score,
                     });
