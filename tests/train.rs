@@ -23,9 +23,9 @@ const COLOURS: [[u8; 3]; 3] = [[220, 40, 40], [40, 200, 60], [50, 70, 230]];
 fn sku_pixel(sku: usize, x: u32, y: u32) -> Rgb<u8> {
     // Stripes in a SKU-specific direction, so SKUs differ in texture as well as colour.
     let on = match sku {
-        0 => (x / 3) % 2 == 0,
-        1 => (y / 3) % 2 == 0,
-        _ => ((x + y) / 3) % 2 == 0,
+        0 => (x / 3).is_multiple_of(2),
+        1 => (y / 3).is_multiple_of(2),
+        _ => ((x + y) / 3).is_multiple_of(2),
     };
     let c = COLOURS[sku];
     if on {

@@ -11,7 +11,6 @@ pub mod loss;
 pub mod matcher;
 pub mod optim;
 
-use std::collections::HashMap;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -702,19 +701,4 @@ pub fn vars_without_gradient(vars: &[(String, Var)], grads: &GradStore) -> Resul
         }
     }
     Ok(bad)
-}
-
-/// Named tensors of a map, for tests comparing checkpoints.
-pub fn snapshot(varmap: &VarMap) -> HashMap<String, Tensor> {
-    let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
-    data.iter()
-        .map(|(k, v)| {
-            (
-                k.clone(),
-                v.as_tensor()
-                    .copy()
-                    .unwrap_or_else(|_| v.as_tensor().clone()),
-            )
-        })
-        .collect()
 }
