@@ -76,6 +76,14 @@ pub fn decode_rgb(bytes: &[u8], limits: &DecodeLimits) -> Result<RgbImage, Image
             min: limits.min_side,
         });
     }
+    // The JPEG decoder fills a cut-off scan with grey instead of failing; a cut-off file lacks the
+    // end-of-image marker after its last scan.
+    if format == ImageFormat::Jpeg && !jpeg_has_end_marker(bytes) {
+        return Err(ImageError::Corrupt {
+            format: name,
+            reason: "truncated: no end-of-image marker".into(),
+        });
+    }
     reader = ImageReader::with_format(Cursor::new(bytes), format);
     let mut lim = image::Limits::default();
     lim.max_image_width = Some(width);
@@ -85,6 +93,16 @@ pub fn decode_rgb(bytes: &[u8], limits: &DecodeLimits) -> Result<RgbImage, Image
     reader.limits(lim);
     let img = reader.decode().map_err(corrupt)?;
     Ok(img.into_rgb8())
+}
+
+/// An EOI marker (FF D9) after the last start-of-scan (FF DA). Inside entropy-coded data every FF is
+/// followed by 00 or a restart marker, so neither can appear there by accident.
+fn jpeg_has_end_marker(bytes: &[u8]) -> bool {
+    let last_sos = bytes.windows(2).rposition(|w| w == [0xFF, 0xDA]);
+    match last_sos {
+        Some(i) => bytes[i..].windows(2).any(|w| w == [0xFF, 0xD9]),
+        None => false,
+    }
 }
 
 #[cfg(test)]

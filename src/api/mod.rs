@@ -178,7 +178,9 @@ pub async fn start(
         move |r| auth.check(r),
     );
 
-    let mut builder = tonic::transport::Server::builder();
+    let mut builder = tonic::transport::Server::builder().layer(
+        tower::util::MapResponseLayer::new(too_large_is_resource_exhausted),
+    );
     if let Some(tls) = tls {
         builder = builder.tls_config(tls).context("TLS configuration")?;
     }
@@ -259,6 +261,25 @@ pub async fn start(
         stop: Some(stop_tx),
         task,
     })
+}
+
+/// tonic 0.14 answers a message over the receive limit with OUT_OF_RANGE; gRPC (and our contract)
+/// says RESOURCE_EXHAUSTED. Such errors are trailers-only responses, so the status is in the headers.
+fn too_large_is_resource_exhausted<B>(mut resp: http::Response<B>) -> http::Response<B> {
+    let headers = resp.headers_mut();
+    let out_of_range = headers
+        .get("grpc-status")
+        .is_some_and(|v| v.as_bytes() == b"11");
+    let too_large = headers
+        .get("grpc-message")
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|m| {
+            m.contains("message%20length%20too%20large") || m.contains("message length too large")
+        });
+    if out_of_range && too_large {
+        headers.insert("grpc-status", http::HeaderValue::from_static("8"));
+    }
+    resp
 }
 
 /// SIGINT or SIGTERM.

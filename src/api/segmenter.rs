@@ -76,9 +76,18 @@ impl SegmenterService {
             })
             .collect();
         let ticket = engine.batcher.submit(items, deadline)?;
-        let results = ticket
-            .await
-            .map_err(|_| ApiError::Unavailable("the model worker stopped".into()))?;
+        // Answer at the deadline even while queued; dropping the ticket makes the worker skip the items.
+        let results = match deadline {
+            Some(d) => tokio::time::timeout_at(d.into(), ticket)
+                .await
+                .map_err(|_| {
+                    ApiError::DeadlineExceeded(
+                        "the deadline passed while the request waited for inference".into(),
+                    )
+                })?,
+            None => ticket.await,
+        }
+        .map_err(|_| ApiError::Unavailable("the model worker stopped".into()))?;
 
         let post_started = Instant::now();
         let mut queue = Duration::ZERO;

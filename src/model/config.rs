@@ -51,21 +51,24 @@ pub struct ModelConfig {
 }
 
 impl ModelConfig {
-    /// The CPU default: frozen EfficientNet-Lite0 at 384x384, d = 128, K = 100.
+    /// The CPU default we train and ship: frozen EfficientNet-Lite0 at 384x384, d = 128, K = 50.
+    /// Levels at strides 16, 32 (trunk) and 64 (extra conv); no stride-8 level: with it a training step
+    /// at batch 2 took 7-8 s here against 1.5 s without (`benches/model.rs`, `train` logs), and 2 CPU
+    /// cores cannot afford that. Masks are box-relative DCT vectors, so they keep their detail anyway.
     pub fn cpu() -> Self {
         Self {
             preset: "cpu".into(),
             backbone: BackboneKind::EfficientNetLite0,
             train_backbone: false,
             d_model: 128,
-            heads: 8,
-            ffn_dim: 512,
-            trunk_levels: 3,
-            num_levels: 4,
-            num_queries: 100,
+            heads: 4,
+            ffn_dim: 256,
+            trunk_levels: 2,
+            num_levels: 3,
+            num_queries: 50,
             window: 8,
             deform_points: 4,
-            decoder_layers: 4,
+            decoder_layers: 3,
             canvas: [384, 384],
             patch_size: 128,
             patch_tokens: 64,

@@ -120,6 +120,8 @@ pub struct DecoderConfig {
     pub levels: usize,
     pub layers: usize,
     pub mask_len: usize,
+    /// Side of the box-relative mask grid the coefficients describe (scales the mask head).
+    pub mask_resolution: usize,
 }
 
 /// Inputs: the encoder's calibrated pyramid and patch tokens, object tokens and initial references.
@@ -165,7 +167,7 @@ impl Decoder {
                     )?,
                     objects_self: AttentionBlock::new(vb.pp("objects_self"), cfg.dim, cfg.heads)?,
                     ffn: FeedForward::new(vb.pp("ffn"), cfg.dim, cfg.ffn_dim)?,
-                    heads: Heads::new(vb.pp("heads"), cfg.dim, cfg.mask_len)?,
+                    heads: Heads::new(vb.pp("heads"), cfg.dim, cfg.mask_len, cfg.mask_resolution)?,
                 })
             })
             .collect::<Result<_>>()?;

@@ -67,11 +67,38 @@ pub struct Heads {
     class: Mlp,
     boxes: Mlp,
     mask: Mlp,
+    /// `[M]` per-coefficient output scale, see [`mask_coefficient_scale`].
+    mask_scale: Tensor,
+}
+
+/// Orthonormal DCT coefficients of a box-relative R x R mask span two orders of magnitude: the DC term
+/// is about R x the fill ratio (up to 64 at R = 64), high frequencies are below 1. An MLP with small
+/// initial weights cannot reach the large ones at Adam's step sizes (the mask loss plateaued), so the
+/// head predicts `coefficient / scale_k` with `scale_k = R / (1 + u + v)` for zig-zag entry `k = (u, v)`,
+/// roughly the magnitude of that frequency's coefficient for a filled shape.
+pub fn mask_coefficient_scale(resolution: usize, coefficients: usize) -> Vec<f32> {
+    crate::model::dct::zigzag_order(resolution, coefficients)
+        .into_iter()
+        .map(|(u, v)| resolution as f32 / (1 + u + v) as f32)
+        .collect()
 }
 
 impl Heads {
-    pub fn new(vb: VarBuilder, dim: usize, mask_len: usize) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        dim: usize,
+        mask_len: usize,
+        mask_resolution: usize,
+    ) -> Result<Self> {
+        let scale = mask_coefficient_scale(mask_resolution, mask_len);
+        if scale.len() != mask_len {
+            candle_core::bail!(
+                "mask length {mask_len} exceeds {mask_resolution}x{mask_resolution} coefficients"
+            );
+        }
+        let mask_scale = Tensor::from_vec(scale, mask_len, vb.device())?;
         Ok(Self {
+            mask_scale,
             class: Mlp::new(vb.pp("class"), dim, 1, 4, Some((0.0, CLASS_PRIOR_BIAS)))?,
             // Zero-initialised so the first predictions are the reference boxes.
             boxes: Mlp::new(vb.pp("box"), dim, 4, 4, Some((0.0, 0.0)))?,
@@ -84,7 +111,10 @@ impl Heads {
         let logits = self.class.forward(objects)?.squeeze(2)?;
         let delta = self.boxes.forward(objects)?;
         let boxes = candle_nn::ops::sigmoid(&(inverse_sigmoid(reference)? + delta)?)?;
-        let masks = self.mask.forward(objects)?;
+        let masks = self
+            .mask
+            .forward(objects)?
+            .broadcast_mul(&self.mask_scale)?;
         Ok(LayerOutput {
             logits,
             boxes,

@@ -253,6 +253,7 @@ impl SkuPatchNet {
                 levels: cfg.num_levels,
                 layers: cfg.decoder_layers,
                 mask_len: cfg.mask.coefficients,
+                mask_resolution: cfg.mask.resolution,
             },
         )?;
         Ok(Self {
