@@ -128,8 +128,11 @@ impl AdamW {
                 } else {
                     grad.clone()
                 };
-                p.m = ((&p.m * c.beta1)? + (&grad * (1.0 - c.beta1))?)?;
-                p.v = ((&p.v * c.beta2)? + (grad.sqr()? * (1.0 - c.beta2))?)?;
+                // Detached: a moment that kept its op graph would chain every earlier step's tensors
+                // behind it (RSS grew ~160 MB a step until the OOM killer stopped the run).
+                let grad = grad.detach();
+                p.m = ((&p.m * c.beta1)? + (&grad * (1.0 - c.beta1))?)?.detach();
+                p.v = ((&p.v * c.beta2)? + (grad.sqr()? * (1.0 - c.beta2))?)?.detach();
                 let denom = ((&p.v / bc2)?.sqrt()? + c.eps)?;
                 let update = ((&p.m / bc1)? / denom)?;
                 let theta = p.var.as_tensor();
