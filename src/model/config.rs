@@ -113,6 +113,10 @@ impl ModelConfig {
             canvas: [64, 64],
             patch_size: 32,
             patch_tokens: 4,
+            // Every code path: trunk levels, two extra conv levels, four decoder layers.
+            trunk_levels: 2,
+            num_levels: 4,
+            decoder_layers: 4,
             ..Self::cpu()
         }
     }
