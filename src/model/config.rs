@@ -113,8 +113,9 @@ impl ModelConfig {
             canvas: [64, 64],
             patch_size: 32,
             patch_tokens: 4,
-            // Every code path: trunk levels, two extra conv levels, four decoder layers.
-            trunk_levels: 2,
+            // Every code path: three trunk levels, an extra conv level, four decoder layers (more
+            // extra levels would shrink to 1x1, where attention over one key has no q/k gradient).
+            trunk_levels: 3,
             num_levels: 4,
             decoder_layers: 4,
             ..Self::cpu()
