@@ -22,5 +22,6 @@ pub mod train;
 pub mod proto {
     tonic::include_proto!("skupatch.v1");
     /// Encoded descriptor set for server reflection.
-    pub const FILE_DESCRIPTOR_SET: &[u8] = tonic::include_file_descriptor_set!("skupatch_descriptor");
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        tonic::include_file_descriptor_set!("skupatch_descriptor");
 }
