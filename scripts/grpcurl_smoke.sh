@@ -4,7 +4,7 @@
 # Usage: scripts/grpcurl_smoke.sh [path/to/skupatch]   (default target/debug/skupatch)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bin=${1:-target/debug/skupatch}
+bin=${1:-${CARGO_TARGET_DIR:-target}/debug/skupatch}
 grpcurl=target/tools/grpcurl
 [ -x "$grpcurl" ] || bash scripts/fetch_grpcurl.sh
 tmp=$(mktemp -d)
