@@ -5,6 +5,10 @@
 //! Prints throughput, p50/p95/p99 latency, batch sizes, the share of each call spent outside the model
 //! (gRPC + decode + post-processing + RLE), RegisterSku latency with 5 patches, and peak RSS.
 
+// The same allocator as the `skupatch` binary, so the figures are the server's.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::io::Cursor;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};

@@ -5,6 +5,10 @@
 //! `cargo bench --bench model -- [--model models/cpu] [--iters 7]`
 //! Random weights are used when the checkpoint is missing (timing does not depend on the values).
 
+// The same allocator as the `skupatch` binary, so the figures are the server's.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::path::PathBuf;
 use std::time::Instant;
 
