@@ -106,6 +106,20 @@ fn main() -> anyhow::Result<()> {
         });
     }
 
+    // One bin, four SKUs: the trunk and pyramid run once for the four items.
+    {
+        let scene = Tensor::rand(0f32, 255.0, (1, 3, ch, cw), &dev)?;
+        let embs = [&emb, &emb, &emb, &emb];
+        let ms = median_ms(iters, || {
+            net.forward_scenes(&scene, &[0, 0, 0, 0], &embs).unwrap();
+        });
+        rows.push(Row {
+            name: "forward 4 SKUs of one scene (shared trunk)".into(),
+            ms,
+            gflop: None,
+        });
+    }
+
     // Components at batch 1.
     let image1 = Tensor::rand(0f32, 255.0, (1, 3, ch, cw), &dev)?;
     let x = net.backbone().normalize(&image1)?;

@@ -106,10 +106,23 @@ impl Pipeline {
         if items.is_empty() {
             return Ok(Vec::new());
         }
-        let images: Vec<&Tensor> = items.iter().map(|(s, _)| &s.tensor).collect();
+        // Items of one request share one Scene: its trunk pass runs once for all its SKUs.
+        let mut scenes: Vec<&Scene> = Vec::new();
+        let mut scene_of = Vec::with_capacity(items.len());
+        for (scene, _) in items {
+            let i = match scenes.iter().position(|s| std::ptr::eq(*s, *scene)) {
+                Some(i) => i,
+                None => {
+                    scenes.push(scene);
+                    scenes.len() - 1
+                }
+            };
+            scene_of.push(i);
+        }
+        let images: Vec<&Tensor> = scenes.iter().map(|s| &s.tensor).collect();
         let images = Tensor::stack(&images, 0)?;
         let embeddings: Vec<&PatchEmbedding> = items.iter().map(|(_, e)| *e).collect();
-        let pred = self.net.forward(&images, &embeddings)?;
+        let pred = self.net.forward_scenes(&images, &scene_of, &embeddings)?;
         let scores = candle_nn::ops::sigmoid(&pred.logits)?.to_vec2::<f32>()?;
         let boxes = pred.boxes.to_vec3::<f32>()?;
         let masks = pred.masks.to_vec3::<f32>()?;

@@ -357,6 +357,38 @@ fn resize_bilinear_matches_candle_upsample() {
 }
 
 #[test]
+fn shared_scenes_equal_duplicated_scenes() {
+    let cfg = ModelConfig::tiny();
+    let vm = VarMap::new();
+    let net = tiny_net(&vm, &cfg);
+    let p = cfg.patch_size as usize;
+    let e1 = net.embed_patches(&rand_images(1, p, p, 0.0)).unwrap();
+    let e2 = net.embed_patches(&rand_images(2, p, p, 60.0)).unwrap();
+    let [w, h] = cfg.canvas;
+    let a = rand_images(1, h as usize, w as usize, 20.0);
+    let b = rand_images(1, h as usize, w as usize, 90.0);
+    let dup = Tensor::cat(&[&a, &b, &a], 0).unwrap();
+    let full = net.forward(&dup, &[&e1, &e2, &e2]).unwrap();
+    let uniq = Tensor::cat(&[&a, &b], 0).unwrap();
+    let shared = net
+        .forward_scenes(&uniq, &[0, 1, 0], &[&e1, &e2, &e2])
+        .unwrap();
+    let worst = [
+        (&full.logits, &shared.logits),
+        (&full.boxes, &shared.boxes),
+        (&full.masks, &shared.masks),
+    ]
+    .iter()
+    .map(|(x, y)| max_abs_diff(x, y) / max_abs(x).max(1.0))
+    .fold(0.0, f32::max);
+    assert!(worst <= 1e-5, "shared-scene forward differs by {worst}");
+    assert!(
+        net.forward_scenes(&uniq, &[0, 2], &[&e1, &e2]).is_err(),
+        "scene index out of range"
+    );
+}
+
+#[test]
 fn training_mode_backward_reaches_new_layers() {
     let cfg = ModelConfig::tiny();
     let vm = VarMap::new();

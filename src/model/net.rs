@@ -385,16 +385,31 @@ impl SkuPatchNet {
     /// `images` `[B, 3, H, W]` raw 0..255 on the canvas; `embeddings`: one per batch item (items may
     /// share a scene).
     pub fn forward(&self, images: &Tensor, embeddings: &[&PatchEmbedding]) -> Result<Predictions> {
-        let (b, c, _, _) = images.dims4()?;
-        if c != 3 || b != embeddings.len() || b == 0 {
+        let scene_of: Vec<usize> = (0..images.dim(0)?).collect();
+        self.forward_scenes(images, &scene_of, embeddings)
+    }
+
+    /// Like [`SkuPatchNet::forward`] for items that share scenes: `scenes` `[S, 3, H, W]` holds each
+    /// distinct scene once and item `i` looks at `scenes[scene_of[i]]`. The trunk and pyramid run once
+    /// per scene (a Segment call for several SKUs of one bin pays for one trunk pass).
+    pub fn forward_scenes(
+        &self,
+        scenes: &Tensor,
+        scene_of: &[usize],
+        embeddings: &[&PatchEmbedding],
+    ) -> Result<Predictions> {
+        let (s, c, _, _) = scenes.dims4()?;
+        let b = scene_of.len();
+        if c != 3 || b != embeddings.len() || b == 0 || scene_of.iter().any(|&i| i >= s) {
             candle_core::bail!(
-                "forward: images {:?} with {} embeddings",
-                images.dims(),
+                "forward: scenes {:?}, items of scenes {scene_of:?} with {} embeddings",
+                scenes.dims(),
                 embeddings.len()
             );
         }
+        let identity = s == b && scene_of.iter().enumerate().all(|(i, &j)| i == j);
         let d = self.cfg.d_model;
-        let device = images.device();
+        let device = scenes.device();
         let levels = self.cfg.num_levels;
         let mut patch = Vec::with_capacity(levels);
         for l in 0..levels {
@@ -407,7 +422,18 @@ impl SkuPatchNet {
             }
             patch.push(Tensor::stack(&items, 0)?);
         }
-        let maps = self.pyramid(images)?;
+        let mut maps = self.pyramid(scenes)?;
+        if !identity {
+            let idx = Tensor::from_vec(
+                scene_of.iter().map(|&i| i as u32).collect::<Vec<_>>(),
+                b,
+                device,
+            )?;
+            maps = maps
+                .iter()
+                .map(|m| m.index_select(&idx, 0))
+                .collect::<Result<_>>()?;
+        }
         let mut image = Vec::with_capacity(levels);
         for (l, m) in maps.iter().enumerate() {
             let (_, _, h, w) = m.dims4()?;
