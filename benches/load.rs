@@ -131,7 +131,8 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
     let mut reg = SkuRegistryClient::new(ch.clone());
     let (scene, patches) = scene_and_patches(200);
     let mut register_ms = Vec::new();
-    let skus: Vec<String> = (0..a.skus_per_call.max(1) * 2)
+    // Ten registrations at least, so the RegisterSku median means something.
+    let skus: Vec<String> = (0..(a.skus_per_call * 2).max(10))
         .map(|i| format!("bench-{i}"))
         .collect();
     for s in &skus {
