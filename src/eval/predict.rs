@@ -112,9 +112,13 @@ pub fn predict(
             .to_rgb8();
         let cat_list: Vec<u64> = cats.into_iter().collect();
         let embs: Vec<&PatchEmbedding> = cat_list.iter().map(|c| &embeddings[c]).collect();
+        // The scene is fitted onto the canvas once; SKUs go through the model 8 at a time.
+        let scene = pipeline.prepare_scene(&rgb)?;
         for (chunk_cats, chunk_embs) in cat_list.chunks(8).zip(embs.chunks(8)) {
-            let per_sku = pipeline.segment(&rgb, chunk_embs, &pp)?;
-            for (&c, instances) in chunk_cats.iter().zip(per_sku) {
+            let items: Vec<_> = chunk_embs.iter().map(|e| (&scene, *e)).collect();
+            let raws = pipeline.infer(&items)?;
+            for (&c, raw) in chunk_cats.iter().zip(&raws) {
+                let instances = pipeline.postprocess(raw, &scene.letterbox, &pp);
                 for inst in instances {
                     out.push(CocoDetection {
                         image_id: image.id,
