@@ -400,9 +400,12 @@ fn training_mode_backward_reaches_new_layers() {
     let out = net
         .forward(&rand_images(1, h as usize, w as usize, 0.0), &[&emb])
         .unwrap();
+    let props = out.proposals.as_ref().expect("tiny is two-stage");
     let loss = (out.logits.sum_all().unwrap()
         + out.boxes.sum_all().unwrap()
-        + out.masks.sqr().unwrap().sum_all().unwrap())
+        + out.masks.sqr().unwrap().sum_all().unwrap()
+        + props.logits.sum_all().unwrap()
+        + props.boxes.sum_all().unwrap())
     .unwrap();
     let grads = loss.backward().unwrap();
     let data = vm.data().lock().unwrap();
@@ -416,7 +419,11 @@ fn training_mode_backward_reaches_new_layers() {
         .map(|(k, _)| k)
         .collect();
     for must in [
-        "ref_centre",
+        "proposals.class.weight",
+        "proposals.box.0.weight",
+        "proposals.content.weight",
+        "proposals.pos.0.weight",
+        "object_init",
         "decoder.layers.0.deformable.offsets.weight",
         "n_to_1.0.attn.q.weight",
         "input_proj.3.conv.weight",

@@ -48,6 +48,10 @@ pub struct ModelConfig {
     /// Hidden layers of the window-attention MLP, relative to d.
     pub mlp_ratio: f32,
     pub mask: MaskCodecConfig,
+    /// Two-stage query selection (`model::proposals`): the decoder starts from the top-K scored encoder
+    /// tokens instead of learned, image-independent queries. Absent in older checkpoints: off.
+    #[serde(default)]
+    pub two_stage: bool,
 }
 
 impl ModelConfig {
@@ -74,6 +78,7 @@ impl ModelConfig {
             patch_tokens: 64,
             mlp_ratio: 2.0,
             mask: MaskCodecConfig::default(),
+            two_stage: true,
         }
     }
 
@@ -97,6 +102,7 @@ impl ModelConfig {
             patch_tokens: 64,
             mlp_ratio: 4.0,
             mask: MaskCodecConfig::default(),
+            two_stage: true,
         }
     }
 
@@ -168,6 +174,11 @@ impl ModelConfig {
             return Err(
                 "num_queries, deform_points, patch_tokens and window must be positive".into(),
             );
+        }
+        if self.two_stage && !d.is_multiple_of(8) {
+            return Err(format!(
+                "two-stage selection needs d_model {d} to be a multiple of 8"
+            ));
         }
         if self.canvas[0] == 0 || self.canvas[1] == 0 || self.patch_size == 0 {
             return Err("canvas and patch_size must be positive".into());

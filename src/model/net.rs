@@ -14,6 +14,7 @@ use crate::model::decoder::{Decoder, DecoderConfig, DecoderInput};
 use crate::model::encoder::{Encoder, EncoderLayerConfig, EncoderState, ImageLevel};
 use crate::model::heads::LayerOutput;
 use crate::model::n_to_1::NToOne;
+use crate::model::proposals::{ProposalHead, ProposalOutput};
 
 /// Fused patch tokens of one SKU (N-to-1 output), per level `[T_l, d]`. The registry caches it as bytes.
 #[derive(Clone, Debug)]
@@ -123,6 +124,8 @@ pub struct Predictions {
     /// `[B, K, M]` mask coefficient vectors.
     pub masks: Tensor,
     pub aux: Vec<LayerOutput>,
+    /// Dense encoder proposals (two-stage models), for their loss.
+    pub proposals: Option<ProposalOutput>,
 }
 
 /// Maps a trunk level (or the previous pyramid level) to d-dim tokens.
@@ -145,10 +148,12 @@ pub struct SkuPatchNet {
     /// `[K, d]` initial object tokens and their position embedding.
     object_init: Tensor,
     query_pos: Tensor,
-    /// `[K, 2]` each: initial reference boxes, inverse-sigmoid space.
-    ref_centre: Tensor,
-    ref_size: Tensor,
+    /// `[K, 2]` each: learned initial reference boxes, inverse-sigmoid space (one-stage models; two-stage
+    /// ones start from their proposals).
+    reference: Option<(Tensor, Tensor)>,
     encoder: Encoder,
+    /// Two-stage query selection, when the config asks for it.
+    proposals: Option<ProposalHead>,
     decoder: Decoder,
     n_to_1: NToOne,
     /// Sine encodings per grid size: they depend only on the shape.
@@ -263,13 +268,24 @@ impl SkuPatchNet {
             object_init: vb.get_with_hints((k, d), "object_init", randn)?,
             query_pos: vb.get_with_hints((k, d), "query_pos", randn)?,
             // Centres spread over the canvas (sigmoid(±2.5) = 0.08..0.92), sizes start at ~0.1.
-            ref_centre: vb.get_with_hints(
-                (k, 2),
-                "ref_centre",
-                candle_nn::Init::Uniform { lo: -2.5, up: 2.5 },
-            )?,
-            ref_size: vb.get_with_hints((k, 2), "ref_size", candle_nn::Init::Const(-2.2))?,
+            reference: if cfg.two_stage {
+                None
+            } else {
+                Some((
+                    vb.get_with_hints(
+                        (k, 2),
+                        "ref_centre",
+                        candle_nn::Init::Uniform { lo: -2.5, up: 2.5 },
+                    )?,
+                    vb.get_with_hints((k, 2), "ref_size", candle_nn::Init::Const(-2.2))?,
+                ))
+            },
             encoder,
+            proposals: if cfg.two_stage {
+                Some(ProposalHead::new(vb.pp("proposals"), d)?)
+            } else {
+                None
+            },
             decoder,
             n_to_1: NToOne::new(vb.pp("n_to_1"), d, cfg.heads, cfg.num_levels)?,
             pos_cache: Arc::default(),
@@ -455,16 +471,28 @@ impl SkuPatchNet {
             objects,
             query_pos: self.query_pos.clone(),
         })?;
-        let reference =
-            candle_nn::ops::sigmoid(&Tensor::cat(&[&self.ref_centre, &self.ref_size], 1)?)?
-                .unsqueeze(0)?
-                .broadcast_as((b, k, 4))?
-                .contiguous()?;
+        let (reference, objects, query_pos, proposals) = match (&self.proposals, &self.reference) {
+            (Some(head), _) => {
+                let (out, memory) = head.forward(&state.image)?;
+                let sel = head.select(&out, &memory, k)?;
+                let k_sel = sel.reference.dim(1)?;
+                let objects = (state.objects.narrow(1, 0, k_sel)? + sel.content)?;
+                (sel.reference, objects, sel.query_pos, Some(out))
+            }
+            (None, Some((centre, size))) => {
+                let reference = candle_nn::ops::sigmoid(&Tensor::cat(&[centre, size], 1)?)?
+                    .unsqueeze(0)?
+                    .broadcast_as((b, k, 4))?
+                    .contiguous()?;
+                (reference, state.objects, state.query_pos, None)
+            }
+            (None, None) => candle_core::bail!("network has neither proposals nor references"),
+        };
         let mut outputs = self.decoder.forward(&DecoderInput {
             image: &state.image,
             patch: &state.patch,
-            objects: &state.objects,
-            query_pos: &state.query_pos,
+            objects: &objects,
+            query_pos: &query_pos,
             reference: &reference,
         })?;
         let last = match outputs.pop() {
@@ -476,6 +504,7 @@ impl SkuPatchNet {
             boxes: last.boxes,
             masks: last.masks,
             aux: outputs,
+            proposals,
         })
     }
 }

@@ -296,6 +296,7 @@ impl TrainData {
             let soft = crop_to_box(m.as_raw(), h, w, xyxy, self.cfg.mask.resolution);
             target.masks.push(self.codec.encode(&soft));
             target.boxes.push(self.to_canvas_cxcywh(&lb, xyxy));
+            target.shapes.push(soft);
         }
         for m in &crowds {
             if let Some(xyxy) = mask_box(m) {

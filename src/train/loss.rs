@@ -1,7 +1,8 @@
 //! The set-prediction loss (paper sec. III-E with Deformable-DETR habits): per decoder layer, match
 //! queries to GT with the Hungarian matcher, then sigmoid focal loss on the class logit (normalised by
 //! the number of GT), L1 + GIoU on matched boxes, smooth-L1 on matched mask DCT vectors. The final layer
-//! and every auxiliary layer get the same loss, each with its own matching.
+//! and every auxiliary layer get the same loss, each with its own matching. Two-stage models add a dense
+//! loss on their encoder proposals ([`proposal_loss`]): no matching, every token on an instance counts.
 
 use anyhow::{ensure, Result};
 use candle_core::{DType, Tensor};
@@ -9,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use super::boxes::{cxcywh_to_xyxy, cxcywh_to_xyxy_t, giou_xyxy_t};
 use super::matcher::MatchCost;
+use crate::model::proposals::ProposalOutput;
 
 /// Loss weights and shapes.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -25,6 +27,14 @@ pub struct LossConfig {
     /// Losses on every decoder layer, not only the last.
     pub aux: bool,
     pub matcher: MatchCost,
+    /// Weight of the dense two-stage proposal loss (class, L1 and GIoU weighted as above) relative to
+    /// one decoder layer. Absent in older run states: 1.
+    #[serde(default = "one")]
+    pub proposal: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl Default for LossConfig {
@@ -39,6 +49,7 @@ impl Default for LossConfig {
             mask_beta: 1.0,
             aux: true,
             matcher: MatchCost::default(),
+            proposal: 1.0,
         }
     }
 }
@@ -53,6 +64,9 @@ pub struct Target {
     /// Crowd regions (`cxcywh`, normalised): unmatched queries mostly inside one are not pushed
     /// towards "no object".
     pub ignore: Vec<[f32; 4]>,
+    /// Per box, its mask on a box-relative `R x R` grid (row-major, 0..1), which assigns encoder
+    /// tokens to instances for the proposal loss. Empty: tokens inside the box count.
+    pub shapes: Vec<Vec<f32>>,
 }
 
 /// One decoder layer's outputs: `logits [B, K]`, `boxes [B, K, 4]`, `masks [B, K, M]`.
@@ -80,6 +94,8 @@ pub struct LossParts {
     pub bbox_l1: f32,
     pub giou: f32,
     pub mask: f32,
+    /// Weighted proposal loss (0 without two-stage outputs).
+    pub proposal: f32,
     pub num_gt: usize,
 }
 
@@ -236,9 +252,117 @@ fn ignore_weights(
     Ok(Some(w))
 }
 
+/// Which GT (if any) each token of `centres` lies on: inside the box and on the mask (`shapes`);
+/// the smallest such instance wins. `None` for background.
+pub fn assign_tokens(centres: &[[f32; 2]], target: &Target) -> Vec<Option<usize>> {
+    centres
+        .iter()
+        .map(|&[x, y]| {
+            let mut best: Option<(usize, f32)> = None;
+            for (g, b) in target.boxes.iter().enumerate() {
+                let [x0, y0, x1, y1] = cxcywh_to_xyxy(b.map(f64::from)).map(|v| v as f32);
+                if x < x0 || x >= x1 || y < y0 || y >= y1 {
+                    continue;
+                }
+                let on_mask = match target.shapes.get(g) {
+                    Some(s) if !s.is_empty() => {
+                        let r = (s.len() as f64).sqrt() as usize;
+                        let u = (((x - x0) / (x1 - x0).max(1e-9)) * r as f32) as usize;
+                        let v = (((y - y0) / (y1 - y0).max(1e-9)) * r as f32) as usize;
+                        s.get(v.min(r - 1) * r + u.min(r - 1))
+                            .is_some_and(|&m| m >= 0.5)
+                    }
+                    _ => true,
+                };
+                let area = b[2] * b[3];
+                if on_mask && best.is_none_or(|(_, a)| area < a) {
+                    best = Some((g, area));
+                }
+            }
+            best.map(|(g, _)| g)
+        })
+        .collect()
+}
+
+/// Dense loss of the two-stage proposals: every token on an instance of the target SKU is a positive
+/// for the focal class loss and regresses that instance's box (L1 + GIoU); tokens inside crowd
+/// regions are ignored. Normalised by the number of positive tokens. Terms are unweighted.
+pub fn proposal_loss(p: &ProposalOutput, targets: &[Target]) -> Result<LayerLoss> {
+    let (b, t) = p.logits.dims2()?;
+    ensure!(
+        targets.len() == b && p.centres.len() == t,
+        "proposals: {b} items x {t} tokens, {} targets, {} centres",
+        targets.len(),
+        p.centres.len()
+    );
+    let dev = p.logits.device();
+    let mut cls_t = vec![0f32; b * t];
+    let mut weight = vec![1f32; b * t];
+    let mut idx = Vec::new();
+    let mut tgt_boxes = Vec::new();
+    for (i, target) in targets.iter().enumerate() {
+        for (j, a) in assign_tokens(&p.centres, target).into_iter().enumerate() {
+            match a {
+                Some(g) => {
+                    cls_t[i * t + j] = 1.0;
+                    idx.push((i * t + j) as u32);
+                    tgt_boxes.extend_from_slice(&target.boxes[g]);
+                }
+                None => {
+                    let [x, y] = p.centres[j];
+                    let in_crowd = target.ignore.iter().any(|c| {
+                        let [x0, y0, x1, y1] = cxcywh_to_xyxy(c.map(f64::from));
+                        let (x, y) = (f64::from(x), f64::from(y));
+                        x >= x0 && x < x1 && y >= y0 && y < y1
+                    });
+                    if in_crowd {
+                        weight[i * t + j] = 0.0;
+                    }
+                }
+            }
+        }
+    }
+    let n = idx.len();
+    let norm = n.max(1) as f64;
+    let logits = p.logits.to_dtype(DType::F32)?;
+    let cls_t = Tensor::from_vec(cls_t, (b, t), dev)?;
+    let focal = sigmoid_focal_elems(&logits, &cls_t, 0.25, 2.0)?;
+    let class = ((focal * Tensor::from_vec(weight, (b, t), dev)?)?.sum_all()? / norm)?;
+    let zero = Tensor::zeros((), DType::F32, dev)?;
+    if n == 0 {
+        return Ok(LayerLoss {
+            class,
+            bbox_l1: zero.clone(),
+            giou: zero.clone(),
+            mask: zero,
+        });
+    }
+    let idx = Tensor::from_vec(idx, n, dev)?;
+    let pb = p
+        .boxes
+        .to_dtype(DType::F32)?
+        .reshape((b * t, 4))?
+        .index_select(&idx, 0)?;
+    let tb = Tensor::from_vec(tgt_boxes, (n, 4), dev)?;
+    let bbox_l1 = ((&pb - &tb)?.abs()?.sum_all()? / norm)?;
+    let giou = giou_xyxy_t(&cxcywh_to_xyxy_t(&pb)?, &cxcywh_to_xyxy_t(&tb)?)?;
+    let giou = (giou.affine(-1.0, 1.0)?.sum_all()? / norm)?;
+    Ok(LayerLoss {
+        class,
+        bbox_l1,
+        giou,
+        mask: zero,
+    })
+}
+
 /// Full criterion: `layers` lists the final layer first, then the auxiliary ones (ignored when
 /// `!cfg.aux`). Each layer is matched on its own detached predictions.
-pub fn criterion(layers: &[LayerPreds], targets: &[Target], cfg: &LossConfig) -> Result<LossParts> {
+pub fn criterion(
+    layers: &[LayerPreds],
+    proposals: Option<&ProposalOutput>,
+    targets: &[Target],
+    cfg: &LossConfig,
+) -> Result<LossParts> {
     ensure!(!layers.is_empty(), "no decoder layer outputs");
     let num_gt_count: usize = targets.iter().map(|t| t.boxes.len()).sum();
     let num_gt = num_gt_count.max(1) as f64;
@@ -260,12 +384,22 @@ pub fn criterion(layers: &[LayerPreds], targets: &[Target], cfg: &LossConfig) ->
             last = Some(l);
         }
     }
-    let (total, l) = (
+    let (mut total, l) = (
         total.expect("at least one layer"),
         last.expect("at least one layer"),
     );
+    let mut proposal = 0f32;
+    if let Some(p) = proposals.filter(|_| cfg.proposal > 0.0) {
+        let pl = proposal_loss(p, targets)?;
+        let weighted = (((&pl.class * cfg.class)? + (&pl.bbox_l1 * cfg.bbox_l1)?)?
+            + (&pl.giou * cfg.giou)?)?
+            .affine(cfg.proposal, 0.0)?;
+        proposal = weighted.to_scalar()?;
+        total = (total + weighted)?;
+    }
     Ok(LossParts {
         total,
+        proposal,
         class: l.class.to_scalar()?,
         bbox_l1: l.bbox_l1.to_scalar()?,
         giou: l.giou.to_scalar()?,
@@ -327,7 +461,7 @@ mod tests {
         let targets = vec![Target {
             boxes: vec![[0.5, 0.5, 0.2, 0.3]],
             masks: vec![vec![1.0, 0.5]],
-            ignore: vec![],
+            ..Default::default()
         }];
         let cfg = LossConfig::default();
         let layer = LayerPreds {
@@ -335,7 +469,7 @@ mod tests {
             boxes: &boxes,
             masks: &masks,
         };
-        let parts = criterion(&[layer], &targets, &cfg)?;
+        let parts = criterion(&[layer], None, &targets, &cfg)?;
         assert!(
             parts.bbox_l1.abs() < 1e-6 && parts.giou.abs() < 1e-5 && parts.mask.abs() < 1e-6,
             "{parts:?}"
@@ -344,20 +478,20 @@ mod tests {
         assert_eq!(parts.num_gt, 1);
         // Aux layers add their own loss: two copies of the layer give twice the total.
         let one: f32 = parts.total.to_scalar()?;
-        let two: f32 = criterion(&[layer, layer], &targets, &cfg)?
+        let two: f32 = criterion(&[layer, layer], None, &targets, &cfg)?
             .total
             .to_scalar()?;
         assert!((two - 2.0 * one).abs() < 1e-6);
         // A negative sample (no GT) still yields a finite class loss and zero box terms.
         let neg = vec![Target::default()];
-        let p = criterion(&[layer], &neg, &cfg)?;
+        let p = criterion(&[layer], None, &neg, &cfg)?;
         assert!(p.class > 0.0 && p.bbox_l1 == 0.0);
         // A crowd region covering the unmatched query removes its (confidently negative) class loss.
         let crowd = vec![Target {
             ignore: vec![[0.1, 0.1, 0.2, 0.2]],
             ..targets[0].clone()
         }];
-        let with_crowd = criterion(&[layer], &crowd, &cfg)?;
+        let with_crowd = criterion(&[layer], None, &crowd, &cfg)?;
         assert!(with_crowd.class < parts.class);
         Ok(())
     }
@@ -371,7 +505,7 @@ mod tests {
         let targets = vec![Target {
             boxes: vec![[0.5, 0.5, 0.2, 0.3]],
             masks: vec![vec![0.0, 0.0]],
-            ignore: vec![],
+            ..Default::default()
         }];
         let layer = LayerPreds {
             logits: &logits,
@@ -380,6 +514,7 @@ mod tests {
         };
         let p = criterion(
             &[layer],
+            None,
             &targets,
             &LossConfig {
                 mask_beta: 1.0,
@@ -388,6 +523,92 @@ mod tests {
         )?;
         // smooth-L1(2, beta 1) = 1.5 and 0 for the other coefficient: mean 0.75.
         assert!((p.mask - 0.75).abs() < 1e-6, "{}", p.mask);
+        Ok(())
+    }
+
+    #[test]
+    fn tokens_are_assigned_by_mask_and_smallest_instance() {
+        // A big box whose mask is only its left half, and a small box inside its right half.
+        let r = 4;
+        let left_half: Vec<f32> = (0..r * r)
+            .map(|i| if i % r < r / 2 { 1.0 } else { 0.0 })
+            .collect();
+        let target = Target {
+            boxes: vec![[0.5, 0.5, 0.8, 0.8], [0.7, 0.5, 0.2, 0.2]],
+            masks: vec![vec![], vec![]],
+            ignore: vec![],
+            shapes: vec![left_half, vec![]],
+        };
+        let centres = [[0.3, 0.5], [0.6, 0.3], [0.7, 0.5], [0.95, 0.95]];
+        // On the big mask; in the big box but off its mask; on the small box (smaller wins); outside.
+        assert_eq!(
+            assign_tokens(&centres, &target),
+            vec![Some(0), None, Some(1), None]
+        );
+    }
+
+    #[test]
+    fn proposal_loss_rewards_right_tokens_and_boxes() -> Result<()> {
+        let dev = Device::Cpu;
+        let centres = vec![[0.25, 0.25], [0.75, 0.25], [0.25, 0.75], [0.75, 0.75]];
+        let target = Target {
+            boxes: vec![[0.25, 0.25, 0.4, 0.4]],
+            masks: vec![vec![0.0]],
+            ..Default::default()
+        };
+        let boxes = |b: [f32; 4]| -> Result<Tensor> {
+            let v: Vec<f32> = (0..4).flat_map(|_| b).collect();
+            Ok(Tensor::from_vec(v, (1, 4, 4), &dev)?)
+        };
+        let out = |logits: [f32; 4], b: [f32; 4]| -> Result<ProposalOutput> {
+            Ok(ProposalOutput {
+                logits: Tensor::from_slice(&logits, (1, 4), &dev)?,
+                boxes: boxes(b)?,
+                centres: centres.clone(),
+            })
+        };
+        let good = proposal_loss(
+            &out([6.0, -6.0, -6.0, -6.0], [0.25, 0.25, 0.4, 0.4])?,
+            std::slice::from_ref(&target),
+        )?;
+        let bad = proposal_loss(
+            &out([-6.0, 6.0, 6.0, 6.0], [0.6, 0.6, 0.2, 0.2])?,
+            std::slice::from_ref(&target),
+        )?;
+        let v = |t: &Tensor| -> Result<f32> { Ok(t.to_scalar::<f32>()?) };
+        assert!(v(&good.class)? < 1e-3 && v(&good.bbox_l1)? < 1e-6 && v(&good.giou)? < 1e-5);
+        assert!(v(&bad.class)? > 1.0 && v(&bad.bbox_l1)? > 0.3 && v(&bad.giou)? > 0.5);
+        // A crowd region over the confidently-positive background tokens removes their class loss.
+        let crowd = Target {
+            ignore: vec![[0.75, 0.5, 0.5, 1.0]],
+            ..target.clone()
+        };
+        let ignored = proposal_loss(
+            &out([6.0, 6.0, -6.0, 6.0], [0.25, 0.25, 0.4, 0.4])?,
+            &[crowd],
+        )?;
+        assert!(v(&ignored.class)? < 1e-3, "{}", v(&ignored.class)?);
+        // The criterion adds it, weighted, to the decoder loss.
+        let logits = Tensor::from_slice(&[0.0f32], (1, 1), &dev)?;
+        let dboxes = Tensor::from_slice(&[0.25f32, 0.25, 0.4, 0.4], (1, 1, 4), &dev)?;
+        let masks = Tensor::from_slice(&[0.0f32], (1, 1, 1), &dev)?;
+        let layer = LayerPreds {
+            logits: &logits,
+            boxes: &dboxes,
+            masks: &masks,
+        };
+        let p = out([-6.0, 6.0, 6.0, 6.0], [0.6, 0.6, 0.2, 0.2])?;
+        let cfg = LossConfig::default();
+        let without = criterion(&[layer], None, std::slice::from_ref(&target), &cfg)?;
+        let with = criterion(&[layer], Some(&p), &[target], &cfg)?;
+        let want = 2.0 * v(&bad.class)? + 5.0 * v(&bad.bbox_l1)? + 2.0 * v(&bad.giou)?;
+        assert!(
+            (with.proposal - want).abs() < 1e-4,
+            "{} vs {want}",
+            with.proposal
+        );
+        let diff = with.total.to_scalar::<f32>()? - without.total.to_scalar::<f32>()?;
+        assert!((diff - want).abs() < 1e-3);
         Ok(())
     }
 }

@@ -134,6 +134,9 @@ pub struct LossRecord {
     pub bbox_l1: f32,
     pub giou: f32,
     pub mask: f32,
+    /// Weighted two-stage proposal loss.
+    #[serde(default)]
+    pub proposal: f32,
     pub grad_norm: f32,
     pub lr: f32,
     /// Wall time of the step, and of its forward pass + loss and its backward pass.
@@ -346,7 +349,12 @@ impl Trainer {
             boxes: &a.boxes,
             masks: &a.masks,
         }));
-        criterion(&layers, &batch.targets, &self.cfg.loss)
+        criterion(
+            &layers,
+            preds.proposals.as_ref(),
+            &batch.targets,
+            &self.cfg.loss,
+        )
     }
 
     /// Loss and gradients of a batch, without updating anything.
@@ -382,6 +390,7 @@ impl Trainer {
             bbox_l1: parts.bbox_l1,
             giou: parts.giou,
             mask: parts.mask,
+            proposal: parts.proposal,
             grad_norm: norm as f32,
             lr: lr as f32,
             secs: t0.elapsed().as_secs_f32(),
@@ -624,12 +633,13 @@ impl Progress {
         let n = self.window.len() as f32;
         let avg = |f: fn(&LossRecord) -> f32| self.window.iter().map(f).sum::<f32>() / n;
         let msg = format!(
-            "loss {:.4} (cls {:.4} l1 {:.4} giou {:.4} mask {:.4}) |g| {:.3} lr {:.2e} fwd {:.2}s bwd {:.2}s",
+            "loss {:.4} (cls {:.4} l1 {:.4} giou {:.4} mask {:.4} prop {:.4}) |g| {:.3} lr {:.2e} fwd {:.2}s bwd {:.2}s",
             avg(|r| r.total),
             avg(|r| r.class),
             avg(|r| r.bbox_l1),
             avg(|r| r.giou),
             avg(|r| r.mask),
+            avg(|r| r.proposal),
             avg(|r| r.grad_norm),
             r.lr,
             avg(|r| r.forward_secs),
