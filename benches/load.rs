@@ -217,6 +217,7 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
 }
 
 fn main() {
+    skupatch::allocator::retain_freed_memory();
     let a = args();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

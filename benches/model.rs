@@ -39,6 +39,7 @@ struct Row {
 }
 
 fn main() -> anyhow::Result<()> {
+    skupatch::allocator::retain_freed_memory();
     let argv: Vec<String> = std::env::args().collect();
     let arg = |k: &str| {
         argv.iter()
@@ -132,8 +133,32 @@ fn main() -> anyhow::Result<()> {
         gflop: Some(lite0_gflop(ch, cw)),
     });
 
+    // Stages of forward batch 1 and of embed_patches, medians over the same iterations.
+    let emb_ref = [&emb];
+    let mut stage_runs: Vec<Vec<(&'static str, f64)>> = Vec::new();
+    for _ in 0..iters {
+        let (_, t) = net.forward_scenes_timed(&image1, &[0], &emb_ref)?;
+        stage_runs.push(t.stages);
+    }
+    let stages: Vec<(&'static str, f64)> = (0..stage_runs[0].len())
+        .map(|i| {
+            let mut v: Vec<f64> = stage_runs.iter().map(|r| r[i].1).collect();
+            v.sort_by(f64::total_cmp);
+            (stage_runs[0][i].0, v[v.len() / 2])
+        })
+        .collect();
+    let embed_each_ms = median_ms(iters, || {
+        net.embed_each(&patches).unwrap();
+    });
+    let each = net.embed_each(&patches)?;
+    let fuse_ms = median_ms(iters, || {
+        net.fuse(&each).unwrap();
+    });
+
     let d = cfg.d_model;
-    let (h8, w8) = (ch / 8, cw / 8);
+    // The largest pyramid level: the trunk level `trunk_levels` from the end.
+    let stride0 = net.backbone().strides()[net.backbone().strides().len() - cfg.trunk_levels];
+    let (h8, w8) = (ch.div_ceil(stride0), cw.div_ceil(stride0));
     let vm = VarMap::new();
     let wb = WindowBlock::new(
         VarBuilder::from_varmap(&vm, DType::F32, &dev),
@@ -155,7 +180,7 @@ fn main() -> anyhow::Result<()> {
     let wb_flop =
         2.0 * n * (4.0 * (d * d) as f64 + 2.0 * win * d as f64 + 2.0 * d as f64 * hidden) / 1e9;
     rows.push(Row {
-        name: format!("  window block {h8}x{w8}x{d} (stride 8)"),
+        name: format!("  window block {h8}x{w8}x{d} (stride {stride0})"),
         ms: wb_ms,
         gflop: Some(wb_flop),
     });
@@ -228,6 +253,14 @@ fn main() -> anyhow::Result<()> {
         "\nshare of forward batch 1: trunk {:.0}%, encoder+decoder+heads {:.0}%",
         100.0 * trunk_ms / b1,
         100.0 * (b1 - trunk_ms) / b1
+    );
+    let staged: f64 = stages.iter().map(|s| s.1).sum();
+    println!("\nstages of forward batch 1 (medians, sum {staged:.1} ms):");
+    for (name, ms) in &stages {
+        println!("  {name:<24} {ms:>7.2} ms {:>4.0}%", 100.0 * ms / staged);
+    }
+    println!(
+        "embed_patches (5): trunk+projections+pooling {embed_each_ms:.2} ms, N-to-1 fusion {fuse_ms:.2} ms"
     );
     for (bsz, ms) in &fwd {
         println!(

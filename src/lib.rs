@@ -4,6 +4,7 @@
 //! `model` (the network), `postprocess` + `rle` (instances out), `train`/`eval`/`synth` (reproducible
 //! checkpoint).
 
+pub mod allocator;
 pub mod api;
 pub mod batcher;
 pub mod config;

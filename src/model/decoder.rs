@@ -186,10 +186,27 @@ impl Decoder {
 
     /// Head outputs after every layer, the last one being the final prediction.
     pub fn forward(&self, x: &DecoderInput) -> Result<Vec<LayerOutput>> {
-        if x.image.len() != self.levels || x.patch.len() != self.levels {
+        let fused = self.fuse(x.image)?;
+        self.forward_fused(x, fused)
+    }
+
+    /// Step 1 alone: the top-down fused pyramid.
+    pub fn fuse(&self, image: &[ImageLevel]) -> Result<Vec<Tensor>> {
+        self.fusion.forward(image)
+    }
+
+    /// Step 2 on an already fused pyramid.
+    pub fn forward_fused(
+        &self,
+        x: &DecoderInput,
+        mut fused: Vec<Tensor>,
+    ) -> Result<Vec<LayerOutput>> {
+        if x.image.len() != self.levels
+            || x.patch.len() != self.levels
+            || fused.len() != self.levels
+        {
             candle_core::bail!("decoder: expected {} levels", self.levels);
         }
-        let mut fused = self.fusion.forward(x.image)?;
         let mut objects = x.objects.clone();
         let mut reference = x.reference.clone();
         let mut outputs = Vec::with_capacity(self.layers.len());

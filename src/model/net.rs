@@ -3,6 +3,7 @@
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
@@ -126,6 +127,39 @@ pub struct Predictions {
     pub aux: Vec<LayerOutput>,
     /// Dense encoder proposals (two-stage models), for their loss.
     pub proposals: Option<ProposalOutput>,
+}
+
+/// Wall time of each stage of one forward pass, in order (benchmarks; see
+/// [`SkuPatchNet::forward_scenes_timed`]).
+#[derive(Clone, Debug, Default)]
+pub struct StageTimes {
+    /// `(stage, milliseconds)`.
+    pub stages: Vec<(&'static str, f64)>,
+}
+
+/// Marks stage boundaries when on; free when off (the serving path).
+struct Clock {
+    last: Option<Instant>,
+    times: StageTimes,
+}
+
+impl Clock {
+    fn new(on: bool) -> Self {
+        Self {
+            last: on.then(Instant::now),
+            times: StageTimes::default(),
+        }
+    }
+
+    fn mark(&mut self, stage: &'static str) {
+        if let Some(t) = self.last {
+            let now = Instant::now();
+            self.times
+                .stages
+                .push((stage, now.duration_since(t).as_secs_f64() * 1e3));
+            self.last = Some(now);
+        }
+    }
 }
 
 /// Maps a trunk level (or the previous pyramid level) to d-dim tokens.
@@ -304,8 +338,13 @@ impl SkuPatchNet {
 
     /// Raw 0..255 images `[B, 3, H, W]` -> pyramid maps `[B, d, h_l, w_l]`, finest first.
     fn pyramid(&self, images: &Tensor) -> Result<Vec<Tensor>> {
+        self.pyramid_timed(images, &mut Clock::new(false))
+    }
+
+    fn pyramid_timed(&self, images: &Tensor, clock: &mut Clock) -> Result<Vec<Tensor>> {
         let x = self.backbone.normalize(images)?;
         let mut feats = self.backbone.forward(&x)?;
+        clock.mark("trunk");
         if !self.cfg.train_backbone {
             feats = feats.iter().map(|f| f.detach()).collect();
         }
@@ -414,6 +453,28 @@ impl SkuPatchNet {
         scene_of: &[usize],
         embeddings: &[&PatchEmbedding],
     ) -> Result<Predictions> {
+        self.forward_inner(scenes, scene_of, embeddings, &mut Clock::new(false))
+    }
+
+    /// [`SkuPatchNet::forward_scenes`] that also reports the wall time of each stage.
+    pub fn forward_scenes_timed(
+        &self,
+        scenes: &Tensor,
+        scene_of: &[usize],
+        embeddings: &[&PatchEmbedding],
+    ) -> Result<(Predictions, StageTimes)> {
+        let mut clock = Clock::new(true);
+        let p = self.forward_inner(scenes, scene_of, embeddings, &mut clock)?;
+        Ok((p, clock.times))
+    }
+
+    fn forward_inner(
+        &self,
+        scenes: &Tensor,
+        scene_of: &[usize],
+        embeddings: &[&PatchEmbedding],
+        clock: &mut Clock,
+    ) -> Result<Predictions> {
         let (s, c, _, _) = scenes.dims4()?;
         let b = scene_of.len();
         if c != 3 || b != embeddings.len() || b == 0 || scene_of.iter().any(|&i| i >= s) {
@@ -438,7 +499,7 @@ impl SkuPatchNet {
             }
             patch.push(Tensor::stack(&items, 0)?);
         }
-        let mut maps = self.pyramid(scenes)?;
+        let mut maps = self.pyramid_timed(scenes, clock)?;
         if !identity {
             let idx = Tensor::from_vec(
                 scene_of.iter().map(|&i| i as u32).collect::<Vec<_>>(),
@@ -459,6 +520,7 @@ impl SkuPatchNet {
             let tokens = m.reshape((b, d, h * w))?.transpose(1, 2)?.contiguous()?;
             image.push(ImageLevel { tokens, h, w, pos });
         }
+        clock.mark("pyramid projections");
         let k = self.cfg.num_queries;
         let objects = self
             .object_init
@@ -471,6 +533,7 @@ impl SkuPatchNet {
             objects,
             query_pos: self.query_pos.clone(),
         })?;
+        clock.mark("encoder");
         let (reference, objects, query_pos, proposals) = match (&self.proposals, &self.reference) {
             (Some(head), _) => {
                 let (out, memory) = head.forward(&state.image)?;
@@ -488,13 +551,18 @@ impl SkuPatchNet {
             }
             (None, None) => candle_core::bail!("network has neither proposals nor references"),
         };
-        let mut outputs = self.decoder.forward(&DecoderInput {
+        clock.mark("query selection");
+        let fused = self.decoder.fuse(&state.image)?;
+        clock.mark("pyramid fusion");
+        let input = DecoderInput {
             image: &state.image,
             patch: &state.patch,
             objects: &objects,
             query_pos: &query_pos,
             reference: &reference,
-        })?;
+        };
+        let mut outputs = self.decoder.forward_fused(&input, fused)?;
+        clock.mark("decoder layers + heads");
         let last = match outputs.pop() {
             Some(o) => o,
             None => candle_core::bail!("decoder produced no output"),
