@@ -15,9 +15,9 @@ pub fn retain_freed_memory() {
 }
 
 /// The current purge delay in milliseconds (-1: never), for tests and diagnostics.
-pub fn purge_delay_ms() -> i64 {
+pub fn purge_delay_ms() -> std::os::raw::c_long {
     // SAFETY: reads a process-wide integer option.
-    i64::from(unsafe { libmimalloc_sys::mi_option_get(MI_OPTION_PURGE_DELAY) })
+    unsafe { libmimalloc_sys::mi_option_get(MI_OPTION_PURGE_DELAY) }
 }
 
 #[cfg(test)]
