@@ -217,7 +217,7 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
 }
 
 fn main() {
-    skupatch::allocator::retain_freed_memory();
+    skupatch::cpu_tuning::tune_process();
     let a = args();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

@@ -39,7 +39,7 @@ struct Row {
 }
 
 fn main() -> anyhow::Result<()> {
-    skupatch::allocator::retain_freed_memory();
+    skupatch::cpu_tuning::tune_process();
     let argv: Vec<String> = std::env::args().collect();
     let arg = |k: &str| {
         argv.iter()
@@ -61,6 +61,16 @@ fn main() -> anyhow::Result<()> {
     };
     let [cw, ch] = cfg.canvas;
     let (cw, ch) = (cw as usize, ch as usize);
+    // `--loop-forward N`: only N batch-1 forward passes, for `perf record`.
+    if let Some(n) = arg("--loop-forward").and_then(|s| s.parse::<usize>().ok()) {
+        let p = cfg.patch_size as usize;
+        let emb = net.embed_patches(&Tensor::rand(0f32, 255.0, (5, 3, p, p), &dev)?)?;
+        let image = Tensor::rand(0f32, 255.0, (1, 3, ch, cw), &dev)?;
+        for _ in 0..n {
+            net.forward(&image, &[&emb])?;
+        }
+        return Ok(());
+    }
     let mut rows: Vec<Row> = Vec::new();
 
     // The machine's f32 matmul rate, same run.

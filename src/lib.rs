@@ -4,10 +4,10 @@
 //! `model` (the network), `postprocess` + `rle` (instances out), `train`/`eval`/`synth` (reproducible
 //! checkpoint).
 
-pub mod allocator;
 pub mod api;
 pub mod batcher;
 pub mod config;
+pub mod cpu_tuning;
 pub mod dataset;
 pub mod eval;
 pub mod imageio;

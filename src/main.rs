@@ -9,7 +9,7 @@ use skupatch::config::{LogFormat, ServeConfig, DEFAULT_MODEL_DIR};
 
 // Large activations are allocated and freed every step; glibc returns each >= 32 MiB block to the OS
 // and page-faults it back (a third of a training step in `perf`). mimalloc keeps and reuses them
-// (and, tuned by `allocator::retain_freed_memory`, never purges them).
+// (and, tuned by `cpu_tuning::tune_process`, never purges them).
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -165,7 +165,7 @@ fn init_logging(format: LogFormat) {
 }
 
 fn main() -> Result<()> {
-    skupatch::allocator::retain_freed_memory();
+    skupatch::cpu_tuning::tune_process();
     let cli = Cli::parse();
     match cli.command {
         Command::Serve(cfg) => {

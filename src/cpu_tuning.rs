@@ -1,4 +1,22 @@
-//! Allocator tuning for the binaries, which use mimalloc as the global allocator.
+//! Process tuning for the binaries on small CPU machines: mimalloc (their global allocator) keeps freed
+//! pages, and candle's elementwise thread pool spins less before parking. Call [`tune_process`] first
+//! thing in `main`, before any tensor work.
+
+/// Spin iterations of candle's barrier-pool workers before they park (candle's default is 25,000).
+/// On 2 cores an idle worker that spins takes the core from the rayon/gemm threads doing the next
+/// matmul. 60 forward passes (`benches/model.rs --loop-forward 60`, runs alternated) used 7.5, 7.4,
+/// 8.2 and 7.2 s of CPU with the default, 6.2, 5.9, 7.6 and 6.7 s at 2,000; wall time on this shared
+/// machine was too noisy to rank them.
+pub const CANDLE_SPIN_LIMIT: &str = "2000";
+
+/// Applies both settings; an explicit `CANDLE_BARRIER_POOL_SPIN_LIMIT` in the environment wins.
+pub fn tune_process() {
+    retain_freed_memory();
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        // Read once, when candle creates its pool on the first parallel op: still single-threaded here.
+        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", CANDLE_SPIN_LIMIT);
+    }
+}
 
 /// `mi_option_purge_delay` in mimalloc's `mi_option_t` (stable since mimalloc 2.1; the sys crate does
 /// not export the constant).
@@ -8,7 +26,7 @@ const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 /// Every forward pass frees and reallocates the same multi-megabyte activations; with purging on,
 /// the model benchmark took 67,101 page faults (the kernel zeroing each page again, 15 % of its
 /// samples in `perf`), with it off 596, and 8 % less CPU time. Memory stays bounded by the peak of
-/// one pass at the largest batch, which the batcher's `max_batch` caps. Call once at start-up.
+/// one pass at the largest batch, which the batcher's `max_batch` caps.
 pub fn retain_freed_memory() {
     // SAFETY: sets a process-wide integer option; mimalloc reads it when it next considers purging.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
