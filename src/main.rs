@@ -150,6 +150,9 @@ struct EvalArgs {
     /// Evaluate only the first N images.
     #[arg(long)]
     limit: Option<usize>,
+    /// Score rule instead of the checkpoint's: class | class_proposal_mean.
+    #[arg(long)]
+    score: Option<String>,
 }
 
 fn init_logging(format: LogFormat) {
@@ -318,7 +321,13 @@ fn train(a: TrainArgs) -> Result<()> {
 }
 
 fn eval(a: EvalArgs) -> Result<()> {
-    let pipeline = skupatch::pipeline::Pipeline::load(&a.model)?;
+    let mut pipeline = skupatch::pipeline::Pipeline::load(&a.model)?;
+    if let Some(rule) = &a.score {
+        let rule: skupatch::model::config::ScoreRule =
+            serde_json::from_value(serde_json::Value::String(rule.clone()))
+                .with_context(|| format!("unknown score rule {rule:?}"))?;
+        pipeline.set_score_rule(rule);
+    }
     let report = skupatch::eval::predict::evaluate_model(
         &pipeline,
         &skupatch::eval::predict::PredictConfig {

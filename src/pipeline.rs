@@ -64,6 +64,12 @@ impl Pipeline {
         &self.model_id
     }
 
+    /// See [`SkuPatchNet::set_score_rule`].
+    pub fn set_score_rule(&mut self, rule: crate::model::config::ScoreRule) {
+        self.net.set_score_rule(rule);
+        self.config.score = rule;
+    }
+
     pub fn config(&self) -> &ModelConfig {
         &self.config
     }
@@ -123,7 +129,7 @@ impl Pipeline {
         let images = Tensor::stack(&images, 0)?;
         let embeddings: Vec<&PatchEmbedding> = items.iter().map(|(_, e)| *e).collect();
         let pred = self.net.forward_scenes(&images, &scene_of, &embeddings)?;
-        let scores = candle_nn::ops::sigmoid(&pred.logits)?.to_vec2::<f32>()?;
+        let scores = self.net.scores(&pred)?.to_vec2::<f32>()?;
         let boxes = pred.boxes.to_vec3::<f32>()?;
         let masks = pred.masks.to_vec3::<f32>()?;
         Ok(scores

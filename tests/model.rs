@@ -7,7 +7,7 @@ use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use skupatch::model::backbone::Backbone;
 use skupatch::model::checkpoint;
-use skupatch::model::config::ModelConfig;
+use skupatch::model::config::{ModelConfig, ScoreRule};
 use skupatch::model::net::{PatchEmbedding, SkuPatchNet};
 use skupatch::model::sampling::{bilinear_sample, resize_bilinear};
 
@@ -563,4 +563,44 @@ fn max_abs(t: &Tensor) -> f32 {
         .unwrap()
         .to_scalar::<f32>()
         .unwrap()
+}
+
+#[test]
+fn two_stage_scores_follow_the_rule_and_queries_start_at_top_proposals() {
+    let cfg = ModelConfig::tiny();
+    let vm = VarMap::new();
+    let mut net = tiny_net(&vm, &cfg);
+    let p = cfg.patch_size as usize;
+    let emb = net.embed_patches(&rand_images(2, p, p, 10.0)).unwrap();
+    let [w, h] = cfg.canvas;
+    let out = net
+        .forward(&rand_images(2, h as usize, w as usize, 30.0), &[&emb, &emb])
+        .unwrap();
+    let props = out.proposals.as_ref().unwrap();
+    let sel: Vec<Vec<f32>> = out
+        .query_proposal_logits
+        .as_ref()
+        .unwrap()
+        .to_vec2()
+        .unwrap();
+    let dense: Vec<Vec<f32>> = props.logits.to_vec2().unwrap();
+    for (s, d) in sel.iter().zip(&dense) {
+        // The K queries come from the K best tokens, best first.
+        let mut best = d.clone();
+        best.sort_by(|a, b| b.total_cmp(a));
+        assert_eq!(s.len(), cfg.num_queries);
+        assert_eq!(s, &best[..cfg.num_queries]);
+    }
+    let sig = |x: f32| 1.0 / (1.0 + (-x).exp());
+    let logits: Vec<Vec<f32>> = out.logits.to_vec2().unwrap();
+    let mean: Vec<Vec<f32>> = net.scores(&out).unwrap().to_vec2().unwrap();
+    net.set_score_rule(ScoreRule::Class);
+    let class: Vec<Vec<f32>> = net.scores(&out).unwrap().to_vec2().unwrap();
+    for i in 0..2 {
+        for q in 0..cfg.num_queries {
+            assert!((class[i][q] - sig(logits[i][q])).abs() < 1e-6);
+            let want = (sig(logits[i][q]) * sig(sel[i][q])).sqrt();
+            assert!((mean[i][q] - want).abs() < 1e-6);
+        }
+    }
 }

@@ -10,7 +10,7 @@ use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
 
 use crate::model::attention::{linear, sine_position_encoding, Norm};
 use crate::model::backbone::Backbone;
-use crate::model::config::{BackboneKind, ModelConfig};
+use crate::model::config::{BackboneKind, ModelConfig, ScoreRule};
 use crate::model::decoder::{Decoder, DecoderConfig, DecoderInput};
 use crate::model::encoder::{Encoder, EncoderLayerConfig, EncoderState, ImageLevel};
 use crate::model::heads::LayerOutput;
@@ -127,6 +127,8 @@ pub struct Predictions {
     pub aux: Vec<LayerOutput>,
     /// Dense encoder proposals (two-stage models), for their loss.
     pub proposals: Option<ProposalOutput>,
+    /// `[B, K]` proposal logit of the token each query started from (two-stage models).
+    pub query_proposal_logits: Option<Tensor>,
 }
 
 /// Wall time of each stage of one forward pass, in order (benchmarks; see
@@ -332,6 +334,20 @@ impl SkuPatchNet {
         &self.cfg
     }
 
+    /// Overrides how scores are formed (evaluation compares the rules on one checkpoint).
+    pub fn set_score_rule(&mut self, rule: ScoreRule) {
+        self.cfg.score = rule;
+    }
+
+    /// `[B, K]` detection scores in [0, 1] per the config's [`ScoreRule`].
+    pub fn scores(&self, pred: &Predictions) -> Result<Tensor> {
+        let p = candle_nn::ops::sigmoid(&pred.logits)?;
+        match (&pred.query_proposal_logits, self.cfg.score) {
+            (Some(l), ScoreRule::ClassProposalMean) => (p * candle_nn::ops::sigmoid(l)?)?.sqrt(),
+            _ => Ok(p),
+        }
+    }
+
     pub fn backbone(&self) -> &dyn Backbone {
         self.backbone.as_ref()
     }
@@ -534,23 +550,30 @@ impl SkuPatchNet {
             query_pos: self.query_pos.clone(),
         })?;
         clock.mark("encoder");
-        let (reference, objects, query_pos, proposals) = match (&self.proposals, &self.reference) {
-            (Some(head), _) => {
-                let (out, memory) = head.forward(&state.image)?;
-                let sel = head.select(&out, &memory, k)?;
-                let k_sel = sel.reference.dim(1)?;
-                let objects = (state.objects.narrow(1, 0, k_sel)? + sel.content)?;
-                (sel.reference, objects, sel.query_pos, Some(out))
-            }
-            (None, Some((centre, size))) => {
-                let reference = candle_nn::ops::sigmoid(&Tensor::cat(&[centre, size], 1)?)?
-                    .unsqueeze(0)?
-                    .broadcast_as((b, k, 4))?
-                    .contiguous()?;
-                (reference, state.objects, state.query_pos, None)
-            }
-            (None, None) => candle_core::bail!("network has neither proposals nor references"),
-        };
+        let (reference, objects, query_pos, proposals, query_proposal_logits) =
+            match (&self.proposals, &self.reference) {
+                (Some(head), _) => {
+                    let (out, memory) = head.forward(&state.image)?;
+                    let sel = head.select(&out, &memory, k)?;
+                    let k_sel = sel.reference.dim(1)?;
+                    let objects = (state.objects.narrow(1, 0, k_sel)? + sel.content)?;
+                    (
+                        sel.reference,
+                        objects,
+                        sel.query_pos,
+                        Some(out),
+                        Some(sel.logits),
+                    )
+                }
+                (None, Some((centre, size))) => {
+                    let reference = candle_nn::ops::sigmoid(&Tensor::cat(&[centre, size], 1)?)?
+                        .unsqueeze(0)?
+                        .broadcast_as((b, k, 4))?
+                        .contiguous()?;
+                    (reference, state.objects, state.query_pos, None, None)
+                }
+                (None, None) => candle_core::bail!("network has neither proposals nor references"),
+            };
         clock.mark("query selection");
         let fused = self.decoder.fuse(&state.image)?;
         clock.mark("pyramid fusion");
@@ -573,6 +596,7 @@ impl SkuPatchNet {
             masks: last.masks,
             aux: outputs,
             proposals,
+            query_proposal_logits,
         })
     }
 }

@@ -40,6 +40,8 @@ pub struct Selection {
     pub content: Tensor,
     /// `[B, K, d]` position embedding of the reference boxes.
     pub query_pos: Tensor,
+    /// `[B, K]` proposal logits of the selected tokens (detached).
+    pub logits: Tensor,
 }
 
 #[derive(Clone, Debug)]
@@ -123,10 +125,17 @@ impl ProposalHead {
             .content_norm
             .forward(&self.content.forward(&gathered)?)?;
         let query_pos = self.pos.forward(&box_sine_embedding(&reference, d)?)?;
+        let logits = out
+            .logits
+            .detach()
+            .reshape(b * t)?
+            .index_select(&idx, 0)?
+            .reshape((b, k))?;
         Ok(Selection {
             reference,
             content,
             query_pos,
+            logits,
         })
     }
 }
