@@ -150,6 +150,9 @@ struct EvalArgs {
     /// Evaluate only the first N images.
     #[arg(long)]
     limit: Option<usize>,
+    /// Mask NMS IoU threshold (1 keeps every detection).
+    #[arg(long, default_value_t = 0.7)]
+    nms_iou: f32,
     /// Score rule instead of the checkpoint's: class | class_proposal_mean.
     #[arg(long)]
     score: Option<String>,
@@ -334,6 +337,7 @@ fn eval(a: EvalArgs) -> Result<()> {
             data_dir: a.data,
             patch_counts: a.patches,
             limit: a.limit,
+            nms_iou: (a.nms_iou < 1.0).then_some(a.nms_iou),
         },
     )?;
     report.save_json(&a.out)?;

@@ -21,6 +21,8 @@ pub struct PredictConfig {
     pub patch_counts: Vec<usize>,
     /// Only the first N images.
     pub limit: Option<usize>,
+    /// Mask NMS IoU (the service's default is 0.7; `None` turns NMS off).
+    pub nms_iou: Option<f32>,
 }
 
 /// Detections kept per image and category, as COCOeval's maxDets.
@@ -38,7 +40,7 @@ pub fn evaluate_model(pipeline: &Pipeline, cfg: &PredictConfig) -> Result<EvalRe
     let mut runs = Vec::new();
     for &n in &cfg.patch_counts {
         let t = std::time::Instant::now();
-        let detections = predict(pipeline, &ds, n)?;
+        let detections = predict(pipeline, &ds, n, cfg.nms_iou)?;
         tracing::info!(
             patches = n,
             detections = detections.len(),
@@ -58,6 +60,7 @@ pub fn predict(
     pipeline: &Pipeline,
     ds: &DatasetDir,
     num_patches: usize,
+    nms_iou: Option<f32>,
 ) -> Result<Vec<CocoDetection>> {
     let names: BTreeMap<u64, &str> = ds
         .coco
@@ -71,7 +74,7 @@ pub fn predict(
         score_threshold: EVAL_SCORE_THRESHOLD,
         max_instances: MAX_DETS,
         mask_threshold: 0.5,
-        nms_iou: Some(0.7),
+        nms_iou,
     };
     let mut out = Vec::new();
     for image in &ds.coco.images {
