@@ -97,6 +97,10 @@ pub struct MultiHeadAttention {
     k: Linear,
     v: Linear,
     out: Linear,
+    /// `[Wq; Wk]` stacked, for self-attention at inference (q and k read the same `x + pos`): one GEMM
+    /// instead of two. Built from the weights when they are plain tensors (a loaded checkpoint); a
+    /// training net keeps the separate layers so gradients reach its variables.
+    qk: Option<Linear>,
     heads: usize,
     head_dim: usize,
 }
@@ -106,14 +110,59 @@ impl MultiHeadAttention {
         if heads == 0 || !dim.is_multiple_of(heads) {
             candle_core::bail!("attention dim {dim} is not a multiple of heads {heads}");
         }
+        let q = linear(vb.pp("q"), dim, dim)?;
+        let k = linear(vb.pp("k"), dim, dim)?;
+        let qk = if q.weight().track_op() {
+            None
+        } else {
+            let w = Tensor::cat(&[q.weight(), k.weight()], 0)?;
+            let b = match (q.bias(), k.bias()) {
+                (Some(bq), Some(bk)) => Some(Tensor::cat(&[bq, bk], 0)?),
+                _ => None,
+            };
+            Some(Linear::new(w, b))
+        };
         Ok(Self {
-            q: linear(vb.pp("q"), dim, dim)?,
-            k: linear(vb.pp("k"), dim, dim)?,
+            q,
+            k,
             v: linear(vb.pp("v"), dim, dim)?,
             out: linear(vb.pp("out"), dim, dim)?,
+            qk,
             heads,
             head_dim: dim / heads,
         })
+    }
+
+    /// Self-attention of `x` `[B, N, d]` with one position embedding for queries and keys.
+    pub fn forward_self(&self, x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
+        let Some(qk) = self.qk.as_ref().filter(|_| !x.track_op()) else {
+            return self.forward(x, x, pos, pos);
+        };
+        let (b, n, d) = x.dims3()?;
+        let both = apply_linear(qk, &add_pos(x, pos)?)?; // [B, N, 2d]
+        let split = |t: Tensor| -> Result<Tensor> {
+            t.reshape((b, n, self.heads, self.head_dim))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        let q = split(both.narrow(2, 0, d)?)?;
+        let k = split(both.narrow(2, d, d)?)?;
+        let v = split(apply_linear(&self.v, x)?)?;
+        self.attend(&q, &k, &v, (b, n, d))
+    }
+
+    /// `softmax(q k^T / sqrt(dh)) v` on split heads `[B, H, N, dh]`, merged and projected.
+    fn attend(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        (b, nq, d): (usize, usize, usize),
+    ) -> Result<Tensor> {
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let attn = softmax(&(q.matmul(&k.t()?)? * scale)?)?;
+        let o = attn.matmul(v)?.transpose(1, 2)?.reshape((b, nq, d))?;
+        apply_linear(&self.out, &o)
     }
 
     /// `q_in` `[B, Nq, d]`, `kv_in` `[B, Nk, d]`; positions (broadcastable to them) are added to the
@@ -132,13 +181,11 @@ impl MultiHeadAttention {
                 .transpose(1, 2)?
                 .contiguous()
         };
-        let q = split(self.q.forward(&add_pos(q_in, pos_q)?)?, nq)?;
-        let k = split(self.k.forward(&add_pos(kv_in, pos_k)?)?, nk)?;
-        let v = split(self.v.forward(kv_in)?, nk)?;
-        let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let attn = softmax(&(q.matmul(&k.t()?)? * scale)?)?;
-        let o = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, nq, d))?;
-        self.out.forward(&o)
+        // 2-D GEMMs over all B*N tokens (candle's Linear runs a batched matmul per item for 3-D).
+        let q = split(apply_linear(&self.q, &add_pos(q_in, pos_q)?)?, nq)?;
+        let k = split(apply_linear(&self.k, &add_pos(kv_in, pos_k)?)?, nk)?;
+        let v = split(apply_linear(&self.v, kv_in)?, nk)?;
+        self.attend(&q, &k, &v, (b, nq, d))
     }
 }
 
@@ -170,7 +217,8 @@ impl AttentionBlock {
 
     /// Self-attention: queries, keys and values from `x`.
     pub fn forward_self(&self, x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
-        self.forward(x, x, pos, pos)
+        let y = self.attn.forward_self(x, pos)?;
+        self.norm.forward(&(x + y)?)
     }
 }
 
@@ -194,7 +242,7 @@ impl FeedForward {
 
 impl Module for FeedForward {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.fc2.forward(&self.fc1.forward(x)?.relu()?)?;
+        let y = apply_linear(&self.fc2, &apply_linear(&self.fc1, x)?.relu()?)?;
         self.norm.forward(&(x + y)?)
     }
 }
@@ -229,4 +277,35 @@ pub fn sine_position_encoding(h: usize, w: usize, dim: usize, device: &Device) -
         }
     }
     Tensor::from_vec(data, (h * w, dim), device)?.to_dtype(DType::F32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::HashMap;
+
+    #[test]
+    fn fused_self_attention_equals_separate_projections() -> Result<()> {
+        let dev = Device::Cpu;
+        let d = 16;
+        let mut weights = HashMap::new();
+        for name in ["q", "k", "v", "out"] {
+            weights.insert(
+                format!("{name}.weight"),
+                Tensor::randn(0f32, 0.3, (d, d), &dev)?,
+            );
+            weights.insert(format!("{name}.bias"), Tensor::randn(0f32, 0.1, d, &dev)?);
+        }
+        // Plain tensors, as a loaded checkpoint: the fused q/k projection is built.
+        let mha =
+            MultiHeadAttention::new(VarBuilder::from_tensors(weights, DType::F32, &dev), d, 4)?;
+        assert!(mha.qk.is_some());
+        let x = Tensor::randn(0f32, 1.0, (2, 7, d), &dev)?;
+        let pos = Tensor::randn(0f32, 1.0, (7, d), &dev)?;
+        let fused = mha.forward_self(&x, Some(&pos))?;
+        let separate = mha.forward(&x, &x, Some(&pos), Some(&pos))?;
+        let diff: f32 = (fused - separate)?.abs()?.max_all()?.to_scalar()?;
+        assert!(diff < 1e-5, "{diff}");
+        Ok(())
+    }
 }

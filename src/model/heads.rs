@@ -4,7 +4,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
-use crate::model::attention::{linear, linear_const};
+use crate::model::attention::{apply_linear, linear, linear_const};
 use crate::model::sampling::inverse_sigmoid;
 
 /// Class logit bias: sigmoid(-4.6) ≈ 0.01, the focal-loss prior (few queries are objects at first).
@@ -42,7 +42,7 @@ impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut x = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
-            x = l.forward(&x)?;
+            x = apply_linear(l, &x)?;
             if i + 1 < self.layers.len() {
                 x = x.relu()?;
             }
