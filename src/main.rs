@@ -150,6 +150,9 @@ struct EvalArgs {
     /// Evaluate only the first N images.
     #[arg(long)]
     limit: Option<usize>,
+    /// Soft-mask level at which a pixel is object.
+    #[arg(long, default_value_t = 0.5)]
+    mask_threshold: f32,
     /// Mask NMS IoU threshold (1 keeps every detection).
     #[arg(long, default_value_t = 0.7)]
     nms_iou: f32,
@@ -338,6 +341,7 @@ fn eval(a: EvalArgs) -> Result<()> {
             patch_counts: a.patches,
             limit: a.limit,
             nms_iou: (a.nms_iou < 1.0).then_some(a.nms_iou),
+            mask_threshold: a.mask_threshold,
         },
     )?;
     report.save_json(&a.out)?;

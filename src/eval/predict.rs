@@ -23,6 +23,8 @@ pub struct PredictConfig {
     pub limit: Option<usize>,
     /// Mask NMS IoU (the service's default is 0.7; `None` turns NMS off).
     pub nms_iou: Option<f32>,
+    /// Soft-mask level at which a pixel is object (the service uses 0.5).
+    pub mask_threshold: f32,
 }
 
 /// Detections kept per image and category, as COCOeval's maxDets.
@@ -40,7 +42,7 @@ pub fn evaluate_model(pipeline: &Pipeline, cfg: &PredictConfig) -> Result<EvalRe
     let mut runs = Vec::new();
     for &n in &cfg.patch_counts {
         let t = std::time::Instant::now();
-        let detections = predict(pipeline, &ds, n, cfg.nms_iou)?;
+        let detections = predict(pipeline, &ds, n, cfg)?;
         tracing::info!(
             patches = n,
             detections = detections.len(),
@@ -60,7 +62,7 @@ pub fn predict(
     pipeline: &Pipeline,
     ds: &DatasetDir,
     num_patches: usize,
-    nms_iou: Option<f32>,
+    cfg: &PredictConfig,
 ) -> Result<Vec<CocoDetection>> {
     let names: BTreeMap<u64, &str> = ds
         .coco
@@ -73,8 +75,8 @@ pub fn predict(
     let pp = PostprocessConfig {
         score_threshold: EVAL_SCORE_THRESHOLD,
         max_instances: MAX_DETS,
-        mask_threshold: 0.5,
-        nms_iou,
+        mask_threshold: cfg.mask_threshold,
+        nms_iou: cfg.nms_iou,
     };
     let mut out = Vec::new();
     for image in &ds.coco.images {
