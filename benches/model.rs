@@ -63,7 +63,9 @@ fn main() -> anyhow::Result<()> {
     let (cw, ch) = (cw as usize, ch as usize);
     // `--loop-forward N [--loop-batch B]`: only N forward passes at batch B (default 1), for `perf`.
     if let Some(n) = arg("--loop-forward").and_then(|s| s.parse::<usize>().ok()) {
-        let bsz: usize = arg("--loop-batch").and_then(|s| s.parse().ok()).unwrap_or(1);
+        let bsz: usize = arg("--loop-batch")
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(1);
         let p = cfg.patch_size as usize;
         let emb = net.embed_patches(&Tensor::rand(0f32, 255.0, (5, 3, p, p), &dev)?)?;
         let images = Tensor::rand(0f32, 255.0, (bsz, 3, ch, cw), &dev)?;

@@ -86,6 +86,19 @@ pub struct LayerLoss {
     pub mask: Tensor,
 }
 
+impl LayerLoss {
+    /// Only a class term (no positives to regress): the other terms are zero.
+    fn class_only(class: Tensor) -> Result<Self> {
+        let zero = Tensor::zeros((), DType::F32, class.device())?;
+        Ok(Self {
+            class,
+            bbox_l1: zero.clone(),
+            giou: zero.clone(),
+            mask: zero,
+        })
+    }
+}
+
 /// What a training step reports: the weighted total to back-propagate and the final layer's parts.
 #[derive(Debug, Clone)]
 pub struct LossParts {
@@ -184,24 +197,10 @@ pub fn layer_loss(
     let class = (focal.sum_all()? / num_gt)?;
     let n = idx.len();
     if n == 0 {
-        let zero = Tensor::zeros((), DType::F32, dev)?;
-        return Ok(LayerLoss {
-            class,
-            bbox_l1: zero.clone(),
-            giou: zero.clone(),
-            mask: zero,
-        });
+        return LayerLoss::class_only(class);
     }
     let idx = Tensor::from_vec(idx, n, dev)?;
-    let pb = layer
-        .boxes
-        .to_dtype(DType::F32)?
-        .reshape((b * k, 4))?
-        .index_select(&idx, 0)?;
-    let tb = Tensor::from_vec(tgt_boxes, (n, 4), dev)?;
-    let bbox_l1 = ((&pb - &tb)?.abs()?.sum_all()? / num_gt)?;
-    let giou = giou_xyxy_t(&cxcywh_to_xyxy_t(&pb)?, &cxcywh_to_xyxy_t(&tb)?)?;
-    let giou = (giou.affine(-1.0, 1.0)?.sum_all()? / num_gt)?;
+    let (bbox_l1, giou) = box_losses(layer.boxes, &idx, tgt_boxes, num_gt)?;
     let pm = layer
         .masks
         .to_dtype(DType::F32)?
@@ -252,6 +251,26 @@ fn ignore_weights(
     Ok(Some(w))
 }
 
+/// L1 and (1 - GIoU) of the boxes `[B, T, 4]` picked by flat indices `idx` against `targets`
+/// (`cxcywh`, 4 per index), each summed and divided by `norm`.
+fn box_losses(
+    boxes: &Tensor,
+    idx: &Tensor,
+    targets: Vec<f32>,
+    norm: f64,
+) -> Result<(Tensor, Tensor)> {
+    let n = idx.dim(0)?;
+    let pb = boxes
+        .to_dtype(DType::F32)?
+        .reshape(((), 4))?
+        .index_select(idx, 0)?;
+    let tb = Tensor::from_vec(targets, (n, 4), boxes.device())?;
+    let l1 = ((&pb - &tb)?.abs()?.sum_all()? / norm)?;
+    let giou = giou_xyxy_t(&cxcywh_to_xyxy_t(&pb)?, &cxcywh_to_xyxy_t(&tb)?)?;
+    let giou = (giou.affine(-1.0, 1.0)?.sum_all()? / norm)?;
+    Ok((l1, giou))
+}
+
 /// Which GT (if any) each token of `centres` lies on: inside the box and on the mask (`shapes`);
 /// the smallest such instance wins. `None` for background.
 pub fn assign_tokens(centres: &[[f32; 2]], target: &Target) -> Vec<Option<usize>> {
@@ -287,7 +306,11 @@ pub fn assign_tokens(centres: &[[f32; 2]], target: &Target) -> Vec<Option<usize>
 /// Dense loss of the two-stage proposals: every token on an instance of the target SKU is a positive
 /// for the focal class loss and regresses that instance's box (L1 + GIoU); tokens inside crowd
 /// regions are ignored. Normalised by the number of positive tokens. Terms are unweighted.
-pub fn proposal_loss(p: &ProposalOutput, targets: &[Target]) -> Result<LayerLoss> {
+pub fn proposal_loss(
+    p: &ProposalOutput,
+    targets: &[Target],
+    cfg: &LossConfig,
+) -> Result<LayerLoss> {
     let (b, t) = p.logits.dims2()?;
     ensure!(
         targets.len() == b && p.centres.len() == t,
@@ -326,32 +349,18 @@ pub fn proposal_loss(p: &ProposalOutput, targets: &[Target]) -> Result<LayerLoss
     let norm = n.max(1) as f64;
     let logits = p.logits.to_dtype(DType::F32)?;
     let cls_t = Tensor::from_vec(cls_t, (b, t), dev)?;
-    let focal = sigmoid_focal_elems(&logits, &cls_t, 0.25, 2.0)?;
+    let focal = sigmoid_focal_elems(&logits, &cls_t, cfg.focal_alpha, cfg.focal_gamma)?;
     let class = ((focal * Tensor::from_vec(weight, (b, t), dev)?)?.sum_all()? / norm)?;
-    let zero = Tensor::zeros((), DType::F32, dev)?;
     if n == 0 {
-        return Ok(LayerLoss {
-            class,
-            bbox_l1: zero.clone(),
-            giou: zero.clone(),
-            mask: zero,
-        });
+        return LayerLoss::class_only(class);
     }
     let idx = Tensor::from_vec(idx, n, dev)?;
-    let pb = p
-        .boxes
-        .to_dtype(DType::F32)?
-        .reshape((b * t, 4))?
-        .index_select(&idx, 0)?;
-    let tb = Tensor::from_vec(tgt_boxes, (n, 4), dev)?;
-    let bbox_l1 = ((&pb - &tb)?.abs()?.sum_all()? / norm)?;
-    let giou = giou_xyxy_t(&cxcywh_to_xyxy_t(&pb)?, &cxcywh_to_xyxy_t(&tb)?)?;
-    let giou = (giou.affine(-1.0, 1.0)?.sum_all()? / norm)?;
+    let (bbox_l1, giou) = box_losses(&p.boxes, &idx, tgt_boxes, norm)?;
     Ok(LayerLoss {
+        mask: Tensor::zeros((), DType::F32, dev)?,
         class,
         bbox_l1,
         giou,
-        mask: zero,
     })
 }
 
@@ -390,7 +399,7 @@ pub fn criterion(
     );
     let mut proposal = 0f32;
     if let Some(p) = proposals.filter(|_| cfg.proposal > 0.0) {
-        let pl = proposal_loss(p, targets)?;
+        let pl = proposal_loss(p, targets, cfg)?;
         let weighted = (((&pl.class * cfg.class)? + (&pl.bbox_l1 * cfg.bbox_l1)?)?
             + (&pl.giou * cfg.giou)?)?
             .affine(cfg.proposal, 0.0)?;
@@ -547,6 +556,10 @@ mod tests {
         );
     }
 
+    fn proposal_loss_default(p: &ProposalOutput, t: &[Target]) -> Result<LayerLoss> {
+        proposal_loss(p, t, &LossConfig::default())
+    }
+
     #[test]
     fn proposal_loss_rewards_right_tokens_and_boxes() -> Result<()> {
         let dev = Device::Cpu;
@@ -567,11 +580,11 @@ mod tests {
                 centres: centres.clone(),
             })
         };
-        let good = proposal_loss(
+        let good = proposal_loss_default(
             &out([6.0, -6.0, -6.0, -6.0], [0.25, 0.25, 0.4, 0.4])?,
             std::slice::from_ref(&target),
         )?;
-        let bad = proposal_loss(
+        let bad = proposal_loss_default(
             &out([-6.0, 6.0, 6.0, 6.0], [0.6, 0.6, 0.2, 0.2])?,
             std::slice::from_ref(&target),
         )?;
@@ -583,7 +596,7 @@ mod tests {
             ignore: vec![[0.75, 0.5, 0.5, 1.0]],
             ..target.clone()
         };
-        let ignored = proposal_loss(
+        let ignored = proposal_loss_default(
             &out([6.0, 6.0, -6.0, 6.0], [0.25, 0.25, 0.4, 0.4])?,
             &[crowd],
         )?;
