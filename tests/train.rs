@@ -16,7 +16,7 @@ use skupatch::model::config::ModelConfig;
 use skupatch::rle::Rle;
 use skupatch::train::data::{AugmentConfig, Batch, Pair, TrainData};
 use skupatch::train::matcher::hungarian;
-use skupatch::train::{export, train, vars_without_gradient, LossRecord, TrainConfig, Trainer};
+use skupatch::train::{export, train, vars_without_gradient, TrainConfig, Trainer};
 
 const COLOURS: [[u8; 3]; 3] = [[220, 40, 40], [40, 200, 60], [50, 70, 230]];
 
