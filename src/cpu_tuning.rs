@@ -9,9 +9,12 @@
 /// machine was too noisy to rank them.
 pub const CANDLE_SPIN_LIMIT: &str = "2000";
 
-/// Applies both settings; an explicit `CANDLE_BARRIER_POOL_SPIN_LIMIT` in the environment wins.
+/// Applies both settings; an explicit `MIMALLOC_PURGE_DELAY` or `CANDLE_BARRIER_POOL_SPIN_LIMIT` in the
+/// environment wins (mimalloc reads its variable itself).
 pub fn tune_process() {
-    retain_freed_memory();
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        retain_freed_memory();
+    }
     if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
         // Read once, when candle creates its pool on the first parallel op: still single-threaded here.
         std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", CANDLE_SPIN_LIMIT);
