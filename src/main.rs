@@ -156,9 +156,9 @@ struct EvalArgs {
     /// Mask NMS IoU threshold (1 keeps every detection).
     #[arg(long, default_value_t = 0.7)]
     nms_iou: f32,
-    /// Score rule instead of the checkpoint's: class | class_proposal_mean.
-    #[arg(long)]
-    score: Option<String>,
+    /// Score rule instead of the checkpoint's.
+    #[arg(long, value_enum)]
+    score: Option<skupatch::model::config::ScoreRule>,
 }
 
 fn init_logging(format: LogFormat) {
@@ -328,10 +328,7 @@ fn train(a: TrainArgs) -> Result<()> {
 
 fn eval(a: EvalArgs) -> Result<()> {
     let mut pipeline = skupatch::pipeline::Pipeline::load(&a.model)?;
-    if let Some(rule) = &a.score {
-        let rule: skupatch::model::config::ScoreRule =
-            serde_json::from_value(serde_json::Value::String(rule.clone()))
-                .with_context(|| format!("unknown score rule {rule:?}"))?;
+    if let Some(rule) = a.score {
         pipeline.set_score_rule(rule);
     }
     let report = skupatch::eval::predict::evaluate_model(

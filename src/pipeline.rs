@@ -25,7 +25,6 @@ pub struct Scene {
 
 pub struct Pipeline {
     net: SkuPatchNet,
-    config: ModelConfig,
     model_id: String,
     codec: MaskCodec,
     device: Device,
@@ -36,24 +35,13 @@ impl Pipeline {
         let device = Device::Cpu;
         let loaded = checkpoint::load(dir, &device)
             .with_context(|| format!("loading the checkpoint in {}", dir.display()))?;
-        Ok(Self::from_parts(
-            loaded.net,
-            loaded.config,
-            loaded.model_id,
-            device,
-        ))
+        Ok(Self::from_parts(loaded.net, loaded.model_id, device))
     }
 
-    pub fn from_parts(
-        net: SkuPatchNet,
-        config: ModelConfig,
-        model_id: String,
-        device: Device,
-    ) -> Self {
-        let codec = MaskCodec::new(config.mask);
+    pub fn from_parts(net: SkuPatchNet, model_id: String, device: Device) -> Self {
+        let codec = MaskCodec::new(net.config().mask);
         Self {
             net,
-            config,
             model_id,
             codec,
             device,
@@ -67,11 +55,10 @@ impl Pipeline {
     /// See [`SkuPatchNet::set_score_rule`].
     pub fn set_score_rule(&mut self, rule: crate::model::config::ScoreRule) {
         self.net.set_score_rule(rule);
-        self.config.score = rule;
     }
 
     pub fn config(&self) -> &ModelConfig {
-        &self.config
+        self.net.config()
     }
 
     pub fn net(&self) -> &SkuPatchNet {
@@ -85,7 +72,7 @@ impl Pipeline {
     /// N-to-1 fused embedding of one SKU's patches.
     pub fn embed_patches(&self, patches: &[RgbImage]) -> Result<PatchEmbedding> {
         anyhow::ensure!(!patches.is_empty(), "no patches to embed");
-        let size = self.config.patch_size;
+        let size = self.config().patch_size;
         let tensors: Vec<Tensor> = patches
             .iter()
             .map(|p| preprocess::patch_to_tensor(p, size))
@@ -103,7 +90,7 @@ impl Pipeline {
     }
 
     pub fn prepare_scene(&self, image: &RgbImage) -> Result<Scene> {
-        let (tensor, letterbox) = preprocess::image_to_canvas(image, self.config.canvas);
+        let (tensor, letterbox) = preprocess::image_to_canvas(image, self.config().canvas);
         Ok(Scene { tensor, letterbox })
     }
 

@@ -326,46 +326,29 @@ async fn bad_input_gets_clear_statuses_and_changes_nothing() {
         "image",
     );
 
-    expect(
-        seg.segment(segment_req(good.clone(), &[])).await,
-        Code::InvalidArgument,
-        "sku_ids",
-    );
+    // Bad SKU lists: (ids, expected code, words the message must contain).
     let many: Vec<String> = (0..17).map(|i| format!("s{i}")).collect();
-    let many: Vec<&str> = many.iter().map(|s| s.as_str()).collect();
-    expect(
-        seg.segment(segment_req(good.clone(), &many)).await,
-        Code::InvalidArgument,
-        "at most 16",
-    );
-    expect(
-        seg.segment(segment_req(good.clone(), &["ok-1", "ok-1"]))
-            .await,
-        Code::InvalidArgument,
-        "duplicate",
-    );
-    expect(
-        seg.segment(segment_req(good.clone(), &[""])).await,
-        Code::InvalidArgument,
-        "empty",
-    );
     let long = "x".repeat(129);
-    expect(
-        seg.segment(segment_req(good.clone(), &[&long])).await,
-        Code::InvalidArgument,
-        "128",
-    );
-    expect(
-        seg.segment(segment_req(good.clone(), &["bad id!"])).await,
-        Code::InvalidArgument,
-        "allowed characters",
-    );
-    expect(
-        seg.segment(segment_req(good.clone(), &["ok-1", "ghost-7"]))
-            .await,
-        Code::NotFound,
-        "ghost-7",
-    );
+    let id_cases: Vec<(Vec<&str>, Code, &str)> = vec![
+        (vec![], Code::InvalidArgument, "sku_ids"),
+        (
+            many.iter().map(String::as_str).collect(),
+            Code::InvalidArgument,
+            "at most 16",
+        ),
+        (vec!["ok-1", "ok-1"], Code::InvalidArgument, "duplicate"),
+        (vec![""], Code::InvalidArgument, "empty"),
+        (vec![long.as_str()], Code::InvalidArgument, "128"),
+        (vec!["bad id!"], Code::InvalidArgument, "allowed characters"),
+        (vec!["ok-1", "ghost-7"], Code::NotFound, "ghost-7"),
+    ];
+    for (ids, code, needle) in id_cases {
+        expect(
+            seg.segment(segment_req(good.clone(), &ids)).await,
+            code,
+            needle,
+        );
+    }
     for t in [-0.5f32, 1.5, f32::NAN] {
         let mut r = segment_req(good.clone(), &["ok-1"]);
         r.score_threshold = t;

@@ -102,6 +102,17 @@ impl RunningServer {
     }
 }
 
+/// Sets the overall health status and that of both skupatch services together.
+async fn set_health(reporter: &tonic_health::server::HealthReporter, status: ServingStatus) {
+    reporter.set_service_status("", status).await;
+    for name in [
+        <SegmenterServer<segmenter::SegmenterService> as tonic::server::NamedService>::NAME,
+        <SkuRegistryServer<registry::RegistryService> as tonic::server::NamedService>::NAME,
+    ] {
+        reporter.set_service_status(name, status).await;
+    }
+}
+
 /// Binds, opens the database, starts serving (health NOT_SERVING) and loads the model in the background.
 /// `shutdown` ends the server gracefully when it resolves.
 pub async fn start(
@@ -140,15 +151,7 @@ pub async fn start(
         engine: OnceLock::new(),
     });
     let (health, health_service) = tonic_health::server::health_reporter();
-    health
-        .set_service_status("", ServingStatus::NotServing)
-        .await;
-    health
-        .set_not_serving::<SegmenterServer<segmenter::SegmenterService>>()
-        .await;
-    health
-        .set_not_serving::<SkuRegistryServer<registry::RegistryService>>()
-        .await;
+    set_health(&health, ServingStatus::NotServing).await;
 
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
@@ -214,15 +217,7 @@ pub async fn start(
             Ok(Ok(engine)) => {
                 let engine = Arc::new(engine);
                 let _ = loader_state.engine.set(engine.clone());
-                loader_health
-                    .set_service_status("", ServingStatus::Serving)
-                    .await;
-                loader_health
-                    .set_serving::<SegmenterServer<segmenter::SegmenterService>>()
-                    .await;
-                loader_health
-                    .set_serving::<SkuRegistryServer<registry::RegistryService>>()
-                    .await;
+                set_health(&loader_health, ServingStatus::Serving).await;
                 engine.backfill(loader_state.store.clone()).await;
             }
             Ok(Err(e)) => tracing::error!(

@@ -17,8 +17,9 @@ pub enum BackboneKind {
 }
 
 /// How a detection's score is formed from the heads.
-#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
 pub enum ScoreRule {
     /// The final decoder layer's class probability.
     Class,
