@@ -106,6 +106,11 @@ struct TrainArgs {
     lr: f64,
     #[arg(long)]
     init_backbone: Option<PathBuf>,
+    /// Start from the weights of an earlier run or checkpoint (its model.safetensors): every tensor
+    /// whose name the network has is copied; layers it lacks keep their initialisation (fine-tuning a
+    /// checkpoint after a layer was added). A fresh schedule and optimiser start at step 0.
+    #[arg(long)]
+    init_weights: Option<PathBuf>,
     /// Continue the run in --out.
     #[arg(long)]
     resume: bool,
@@ -306,6 +311,7 @@ fn train(a: TrainArgs) -> Result<()> {
     cfg.batch_size = a.batch_size;
     cfg.lr = a.lr;
     cfg.init_backbone = a.init_backbone;
+    cfg.init_weights = a.init_weights;
     cfg.resume = a.resume;
     cfg.checkpoint_every = a.checkpoint_every;
     cfg.log_every = a.log_every;

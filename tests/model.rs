@@ -380,6 +380,50 @@ fn shared_scenes_equal_duplicated_scenes() {
 }
 
 #[test]
+fn similarity_prior_starts_as_the_network_without_it() {
+    // Fine-tuning a checkpoint trained without the prior must start from its predictions.
+    let on = ModelConfig::tiny();
+    assert!(on.similarity_prior);
+    let off = ModelConfig {
+        similarity_prior: false,
+        ..on.clone()
+    };
+    let vm = VarMap::new();
+    let net_off = tiny_net(&vm, &off);
+    let n_off = vm.all_vars().len();
+    let net_on = tiny_net(&vm, &on); // same VarMap: shares every weight, adds the prior's
+    assert!(vm.all_vars().len() > n_off);
+    // The heads start at zero (constant outputs); give them weights so outputs depend on the input.
+    for (name, v) in vm.data().lock().unwrap().iter() {
+        if name.contains("heads") || name.starts_with("proposals.") {
+            v.set(&Tensor::randn(0f32, 0.3, v.dims(), &Device::Cpu).unwrap())
+                .unwrap();
+        }
+    }
+    let p = on.patch_size as usize;
+    let emb = net_off.embed_patches(&rand_images(2, p, p, 7.0)).unwrap();
+    let [w, h] = on.canvas;
+    let img = rand_images(2, h as usize, w as usize, 3.0);
+    let a = net_off.forward(&img, &[&emb, &emb]).unwrap();
+    let b = net_on.forward(&img, &[&emb, &emb]).unwrap();
+    assert_eq!(max_abs_diff(&a.logits, &b.logits), 0.0);
+    assert_eq!(max_abs_diff(&a.boxes, &b.boxes), 0.0);
+    // Once its output layer is non-zero, the prior changes the predictions.
+    let out_w = vm
+        .data()
+        .lock()
+        .unwrap()
+        .get("similarity.out.weight")
+        .cloned()
+        .unwrap();
+    out_w
+        .set(&Tensor::randn(0f32, 0.5, out_w.dims(), &Device::Cpu).unwrap())
+        .unwrap();
+    let c = net_on.forward(&img, &[&emb, &emb]).unwrap();
+    assert!(max_abs_diff(&a.logits, &c.logits) > 1e-4);
+}
+
+#[test]
 fn training_mode_backward_reaches_new_layers() {
     let cfg = ModelConfig::tiny();
     let vm = VarMap::new();
@@ -418,6 +462,8 @@ fn training_mode_backward_reaches_new_layers() {
         "decoder.layers.0.deformable.offsets.weight",
         "n_to_1.0.attn.q.weight",
         "input_proj.3.conv.weight",
+        "similarity.proj.weight",
+        "similarity.out.weight",
     ] {
         assert!(
             names_with_grad.iter().any(|n| n.as_str() == must),

@@ -1,5 +1,5 @@
 //! Training: matcher against brute force, data targets, one step reaching every trainable variable,
-//! overfitting one sample, checkpoint + resume continuing exactly, f16 export. Uses a tiny synthetic
+//! overfitting one sample, fine-tuning from an earlier run's weights, checkpoint + resume continuing exactly, f16 export. Uses a tiny synthetic
 //! dataset written here (coloured, striped rectangles on a noisy background) and the `tiny` config.
 
 use std::path::Path;
@@ -370,7 +370,7 @@ fn one_step_reaches_every_trainable_variable() -> Result<()> {
         vars.len(),
         trainer.trainable_params()
     );
-    for g in ["encoder", "decoder", "n_to_1", "input_proj"] {
+    for g in ["encoder", "decoder", "n_to_1", "input_proj", "similarity"] {
         assert!(
             groups.contains(&g),
             "no trainable {g} variables in {groups:?}"
@@ -446,6 +446,53 @@ fn overfits_one_repeated_sample() -> Result<()> {
         "proposal loss {} -> {}",
         first.proposal,
         last.proposal
+    );
+    Ok(())
+}
+
+#[test]
+fn init_weights_fine_tunes_a_run_without_the_prior_and_refuses_foreign_tensors() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    write_dataset(dir.path())?;
+    // A run of the network without the similarity prior...
+    let mut old = tiny_config(dir.path(), &dir.path().join("old"));
+    old.model = Some(ModelConfig {
+        similarity_prior: false,
+        ..test_model()
+    });
+    let old_trainer = Trainer::new(old)?;
+    old_trainer.save()?;
+    let weights = dir.path().join("old").join("model.safetensors");
+    // ...starts a run of the network with it from the same predictions, hence the same loss.
+    let mut new = tiny_config(dir.path(), &dir.path().join("new"));
+    new.init_weights = Some(weights.clone());
+    let new_trainer = Trainer::new(new.clone())?;
+    let data = TrainData::open(dir.path(), new_trainer.data_config())?;
+    let sample = data.make_sample(
+        Pair {
+            image: 2,
+            category_id: 3,
+        },
+        &mut SmallRng::seed_from_u64(4),
+    )?;
+    let batch = Batch::from_samples(vec![sample])?;
+    let a: f32 = old_trainer.loss(&batch)?.total.to_scalar()?;
+    let b: f32 = new_trainer.loss(&batch)?.total.to_scalar()?;
+    assert!(a.is_finite() && a > 0.0);
+    assert_eq!(a, b, "loss of the old run {a}, of the fine-tune start {b}");
+    // A file with a tensor the network does not have is refused by name.
+    let mut tensors = candle_core::safetensors::load(&weights, &Device::Cpu)?;
+    tensors.insert(
+        "decoder.not_a_layer".into(),
+        candle_core::Tensor::zeros(3, DType::F32, &Device::Cpu)?,
+    );
+    let foreign = dir.path().join("foreign.safetensors");
+    candle_core::safetensors::save(&tensors, &foreign)?;
+    new.init_weights = Some(foreign);
+    let err = Trainer::new(new).err().expect("foreign tensor accepted");
+    assert!(
+        format!("{err:#}").contains("decoder.not_a_layer"),
+        "unexpected error: {err:#}"
     );
     Ok(())
 }

@@ -69,6 +69,10 @@ pub struct ModelConfig {
     pub two_stage: bool,
     #[serde(default)]
     pub score: ScoreRule,
+    /// Patch-similarity prior (`model::similarity`) on the image tokens before the encoder. Absent in
+    /// older checkpoints: off.
+    #[serde(default)]
+    pub similarity_prior: bool,
 }
 
 impl ModelConfig {
@@ -97,6 +101,7 @@ impl ModelConfig {
             mask: MaskCodecConfig::default(),
             two_stage: true,
             score: ScoreRule::ClassProposalMean,
+            similarity_prior: true,
         }
     }
 
@@ -122,6 +127,7 @@ impl ModelConfig {
             mask: MaskCodecConfig::default(),
             two_stage: true,
             score: ScoreRule::ClassProposalMean,
+            similarity_prior: true,
         }
     }
 

@@ -16,6 +16,7 @@ use crate::model::encoder::{Encoder, EncoderLayerConfig, EncoderState, ImageLeve
 use crate::model::heads::LayerOutput;
 use crate::model::n_to_1::NToOne;
 use crate::model::proposals::{ProposalHead, ProposalOutput};
+use crate::model::similarity::SimilarityPrior;
 
 /// Fused patch tokens of one SKU (N-to-1 output), per level `[T_l, d]`. The registry caches it as bytes.
 #[derive(Clone, Debug)]
@@ -187,6 +188,8 @@ pub struct SkuPatchNet {
     /// `[K, 2]` each: learned initial reference boxes, inverse-sigmoid space (one-stage models; two-stage
     /// ones start from their proposals).
     reference: Option<(Tensor, Tensor)>,
+    /// Patch-similarity prior on the image tokens, when the config asks for it.
+    similarity: Option<SimilarityPrior>,
     encoder: Encoder,
     /// Two-stage query selection, when the config asks for it.
     proposals: Option<ProposalHead>,
@@ -315,6 +318,15 @@ impl SkuPatchNet {
                     )?,
                     vb.get_with_hints((k, 2), "ref_size", candle_nn::Init::Const(-2.2))?,
                 ))
+            },
+            similarity: if cfg.similarity_prior {
+                Some(SimilarityPrior::new(
+                    vb.pp("similarity"),
+                    d,
+                    cfg.num_levels,
+                )?)
+            } else {
+                None
             },
             encoder,
             proposals: if cfg.two_stage {
@@ -533,7 +545,10 @@ impl SkuPatchNet {
             let pos = self
                 .position(h, w, device)?
                 .broadcast_add(&self.level_embed.get(l)?)?;
-            let tokens = m.reshape((b, d, h * w))?.transpose(1, 2)?.contiguous()?;
+            let mut tokens = m.reshape((b, d, h * w))?.transpose(1, 2)?.contiguous()?;
+            if let Some(prior) = &self.similarity {
+                tokens = prior.forward(&tokens, &patch)?;
+            }
             image.push(ImageLevel { tokens, h, w, pos });
         }
         clock.mark("pyramid projections");

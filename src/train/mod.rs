@@ -11,6 +11,7 @@ pub mod loss;
 pub mod matcher;
 pub mod optim;
 
+use std::collections::HashMap;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -59,6 +60,10 @@ pub struct TrainConfig {
     pub min_lr_factor: f64,
     /// Pretrained trunk (safetensors, original names) copied under `backbone.`.
     pub init_backbone: Option<PathBuf>,
+    /// Weights of an earlier run (safetensors, network names) copied over the initialisation; tensors
+    /// the network does not have are refused, ones the file lacks keep their initial values.
+    #[serde(default)]
+    pub init_weights: Option<PathBuf>,
     /// Continue from `out_dir` when it holds a checkpoint.
     pub resume: bool,
     /// Save every this many steps (0: only at the end).
@@ -92,6 +97,7 @@ impl TrainConfig {
             warmup_steps: 50,
             min_lr_factor: 0.1,
             init_backbone: None,
+            init_weights: None,
             resume: false,
             checkpoint_every: 500,
             log_every: 10,
@@ -217,13 +223,24 @@ impl Trainer {
             let path = cfg.out_dir.join(checkpoint::WEIGHTS_FILE);
             let n = preload(&varmap, &path, "", &device)?;
             ensure!(n > 0, "{} holds no tensors", path.display());
-        } else if let Some(p) = &cfg.init_backbone {
-            backbone_loaded = preload(&varmap, p, BACKBONE_PREFIX, &device)?;
-            ensure!(backbone_loaded > 0, "{} holds no tensors", p.display());
+        } else {
+            if let Some(p) = &cfg.init_backbone {
+                backbone_loaded = preload(&varmap, p, BACKBONE_PREFIX, &device)?;
+                ensure!(backbone_loaded > 0, "{} holds no tensors", p.display());
+            }
+            if let Some(p) = &cfg.init_weights {
+                check_init_weights(p, &model_cfg, &device)?;
+                let n = preload(&varmap, p, "", &device)?;
+                ensure!(n > 0, "{} holds no tensors", p.display());
+            }
         }
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
         let mut net = SkuPatchNet::new(&model_cfg, vb.clone()).context("building the network")?;
-        if !resuming && cfg.init_backbone.is_none() && init_random_trunk(&varmap)? > 0 {
+        if !resuming
+            && cfg.init_backbone.is_none()
+            && cfg.init_weights.is_none()
+            && init_random_trunk(&varmap)? > 0
+        {
             // The trunk folded its (zero) weights at construction: rebuild it on the random ones.
             net = SkuPatchNet::new(&model_cfg, vb).context("building the network")?;
         }
@@ -419,6 +436,44 @@ impl Trainer {
         std::fs::rename(&tmp, dir.join(STATE_FILE))?;
         Ok(())
     }
+}
+
+/// Refuses an `init_weights` file with a tensor the network lacks or shapes differently: it would
+/// otherwise sit in the VarMap as a stray variable, trained and saved, and hide a wrong file. Unused
+/// trunk tensors (the pretrained classifier that `init_backbone` also copies) are let through.
+fn check_init_weights(path: &Path, model_cfg: &ModelConfig, device: &Device) -> Result<()> {
+    let probe = VarMap::new();
+    SkuPatchNet::new(
+        model_cfg,
+        VarBuilder::from_varmap(&probe, DType::F32, device),
+    )
+    .context("building the network")?;
+    let wanted: HashMap<String, Vec<usize>> = probe
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("var map lock poisoned"))?
+        .iter()
+        .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+        .collect();
+    let tensors = candle_core::safetensors::load(path, device)
+        .with_context(|| format!("reading {}", path.display()))?;
+    for (name, t) in &tensors {
+        match wanted.get(name) {
+            None if name.starts_with(BACKBONE_PREFIX) => {}
+            None => bail!(
+                "{}: tensor {name} is not part of the {} network",
+                path.display(),
+                model_cfg.preset
+            ),
+            Some(dims) if dims.as_slice() != t.dims() => bail!(
+                "{}: tensor {name} is {:?}, the network wants {dims:?}",
+                path.display(),
+                t.dims()
+            ),
+            Some(_) => {}
+        }
+    }
+    Ok(())
 }
 
 /// Inserts every tensor of a safetensors file into `varmap` as a variable named `prefix + name`.
