@@ -164,6 +164,9 @@ struct EvalArgs {
     /// Score rule instead of the checkpoint's.
     #[arg(long, value_enum)]
     score: Option<skupatch::model::config::ScoreRule>,
+    /// Two-stage selection IoU instead of the checkpoint's (1: plain top-K).
+    #[arg(long)]
+    selection_nms: Option<f32>,
 }
 
 fn init_logging(format: LogFormat) {
@@ -336,6 +339,13 @@ fn eval(a: EvalArgs) -> Result<()> {
     let mut pipeline = skupatch::pipeline::Pipeline::load(&a.model)?;
     if let Some(rule) = a.score {
         pipeline.set_score_rule(rule);
+    }
+    if let Some(iou) = a.selection_nms {
+        anyhow::ensure!(
+            iou > 0.0 && iou <= 1.0,
+            "--selection-nms must be in (0, 1], got {iou}"
+        );
+        pipeline.set_selection_nms(iou);
     }
     let report = skupatch::eval::predict::evaluate_model(
         &pipeline,

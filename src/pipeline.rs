@@ -57,6 +57,11 @@ impl Pipeline {
         self.net.set_score_rule(rule);
     }
 
+    /// See [`SkuPatchNet::set_selection_nms`].
+    pub fn set_selection_nms(&mut self, iou: f32) {
+        self.net.set_selection_nms(iou);
+    }
+
     pub fn config(&self) -> &ModelConfig {
         self.net.config()
     }

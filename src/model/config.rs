@@ -73,6 +73,14 @@ pub struct ModelConfig {
     /// older checkpoints: off.
     #[serde(default)]
     pub similarity_prior: bool,
+    /// Two-stage selection skips a token whose proposal box overlaps a chosen one by more than this
+    /// IoU (`ProposalHead::select`); 1 keeps plain top-K, what older checkpoints were trained with.
+    #[serde(default = "no_selection_nms")]
+    pub selection_nms: f32,
+}
+
+fn no_selection_nms() -> f32 {
+    1.0
 }
 
 impl ModelConfig {
@@ -102,6 +110,7 @@ impl ModelConfig {
             two_stage: true,
             score: ScoreRule::ClassProposalMean,
             similarity_prior: true,
+            selection_nms: 1.0,
         }
     }
 
@@ -128,6 +137,7 @@ impl ModelConfig {
             two_stage: true,
             score: ScoreRule::ClassProposalMean,
             similarity_prior: true,
+            selection_nms: 1.0,
         }
     }
 

@@ -351,6 +351,11 @@ impl SkuPatchNet {
         self.cfg.score = rule;
     }
 
+    /// Overrides the two-stage selection's IoU (`ModelConfig::selection_nms`; evaluation experiments).
+    pub fn set_selection_nms(&mut self, iou: f32) {
+        self.cfg.selection_nms = iou;
+    }
+
     /// `[B, K]` detection scores in [0, 1] per the config's [`ScoreRule`].
     pub fn scores(&self, pred: &Predictions) -> Result<Tensor> {
         let p = candle_nn::ops::sigmoid(&pred.logits)?;
@@ -569,7 +574,7 @@ impl SkuPatchNet {
             match (&self.proposals, &self.reference) {
                 (Some(head), _) => {
                     let (out, memory) = head.forward(&state.image)?;
-                    let sel = head.select(&out, &memory, k)?;
+                    let sel = head.select(&out, &memory, k, self.cfg.selection_nms)?;
                     let k_sel = sel.reference.dim(1)?;
                     let objects = (state.objects.narrow(1, 0, k_sel)? + sel.content)?;
                     (

@@ -97,17 +97,36 @@ impl ProposalHead {
         ))
     }
 
-    /// The `k` highest-scoring tokens per item (fewer when the pyramid has fewer tokens).
-    pub fn select(&self, out: &ProposalOutput, memory: &Tensor, k: usize) -> Result<Selection> {
+    /// The `k` highest-scoring tokens per item (fewer when the pyramid has fewer tokens). With
+    /// `nms_iou` below 1, a token whose proposal box overlaps an already chosen one by more than that
+    /// IoU is passed over while others remain (they fill the last places when too few do): the tokens
+    /// on one item all score high, and K copies of it leave the one-to-one matched decoder to learn
+    /// that all but one are negatives.
+    pub fn select(
+        &self,
+        out: &ProposalOutput,
+        memory: &Tensor,
+        k: usize,
+        nms_iou: f32,
+    ) -> Result<Selection> {
         let (b, t) = out.logits.dims2()?;
         let k = k.min(t);
         let scores: Vec<Vec<f32>> = out.logits.detach().to_dtype(DType::F32)?.to_vec2()?;
+        let boxes: Option<Vec<Vec<Vec<f32>>>> = if nms_iou < 1.0 {
+            Some(out.boxes.detach().to_dtype(DType::F32)?.to_vec3()?)
+        } else {
+            None
+        };
         let mut idx = Vec::with_capacity(b * k);
         for (i, row) in scores.iter().enumerate() {
             let mut order: Vec<usize> = (0..t).collect();
             // NaN-safe descending order; ties keep the token order (deterministic).
             order.sort_by(|&x, &y| row[y].total_cmp(&row[x]));
-            idx.extend(order[..k].iter().map(|&j| (i * t + j) as u32));
+            let chosen = match &boxes {
+                Some(bx) => greedy_distinct(&order, &bx[i], k, nms_iou),
+                None => order[..k].to_vec(),
+            };
+            idx.extend(chosen.iter().map(|&j| (i * t + j) as u32));
         }
         let idx = Tensor::from_vec(idx, b * k, memory.device())?;
         let d = self.dim;
@@ -137,6 +156,54 @@ impl ProposalHead {
             query_pos,
             logits,
         })
+    }
+}
+
+/// The first `k` of `order` whose boxes overlap no earlier pick by more than `iou`, topped up with the
+/// best of those passed over when fewer than `k` qualify. Keeps score order within each group.
+fn greedy_distinct(order: &[usize], boxes: &[Vec<f32>], k: usize, iou: f32) -> Vec<usize> {
+    let mut kept: Vec<usize> = Vec::with_capacity(k);
+    let mut passed = Vec::new();
+    for &j in order {
+        if kept.len() == k {
+            break;
+        }
+        if kept
+            .iter()
+            .all(|&q| cxcywh_iou(&boxes[q], &boxes[j]) <= iou)
+        {
+            kept.push(j);
+        } else {
+            passed.push(j);
+        }
+    }
+    let missing = k - kept.len();
+    kept.extend(passed.into_iter().take(missing));
+    kept
+}
+
+/// IoU of two `(cx, cy, w, h)` boxes.
+fn cxcywh_iou(a: &[f32], b: &[f32]) -> f32 {
+    let (ax0, ax1, ay0, ay1) = (
+        a[0] - a[2] / 2.0,
+        a[0] + a[2] / 2.0,
+        a[1] - a[3] / 2.0,
+        a[1] + a[3] / 2.0,
+    );
+    let (bx0, bx1, by0, by1) = (
+        b[0] - b[2] / 2.0,
+        b[0] + b[2] / 2.0,
+        b[1] - b[3] / 2.0,
+        b[1] + b[3] / 2.0,
+    );
+    let iw = (ax1.min(bx1) - ax0.max(bx0)).max(0.0);
+    let ih = (ay1.min(by1) - ay0.max(by0)).max(0.0);
+    let inter = iw * ih;
+    let union = a[2] * a[3] + b[2] * b[3] - inter;
+    if union > 0.0 {
+        inter / union
+    } else {
+        0.0
     }
 }
 
@@ -244,7 +311,7 @@ mod tests {
             centres: vec![[0.5, 0.5]; t],
         };
         let memory = Tensor::randn(0f32, 1.0, (2, t, 16), &dev)?;
-        let sel = head.select(&out, &memory, 2)?;
+        let sel = head.select(&out, &memory, 2, 1.0)?;
         let r: Vec<Vec<Vec<f32>>> = sel.reference.to_vec3()?;
         // Item 0: tokens 1 (3.0) then 3 (2.0); item 1: tokens 0 (5.0) then 5 (4.0).
         let cx: Vec<Vec<f32>> = r.iter().map(|q| q.iter().map(|b| b[0]).collect()).collect();
@@ -256,10 +323,28 @@ mod tests {
         assert_eq!(sel.query_pos.dims3()?, (2, 2, 16));
         // Asking for more than there are gives all tokens.
         assert_eq!(
-            head.select(&out, &memory, 50)?.reference.dims3()?,
+            head.select(&out, &memory, 50, 1.0)?.reference.dims3()?,
             (2, t, 4)
         );
         Ok(())
+    }
+
+    #[test]
+    fn distinct_selection_skips_overlapping_boxes_then_tops_up() {
+        // Tokens 0-2 share one box, 3 is elsewhere, 4 overlaps 3 a little (IoU 1/3).
+        let boxes: Vec<Vec<f32>> = vec![
+            vec![0.2, 0.2, 0.1, 0.1],
+            vec![0.2, 0.2, 0.1, 0.1],
+            vec![0.21, 0.2, 0.1, 0.1],
+            vec![0.7, 0.7, 0.2, 0.2],
+            vec![0.8, 0.7, 0.2, 0.2],
+        ];
+        let order = [0, 1, 2, 3, 4];
+        assert_eq!(greedy_distinct(&order, &boxes, 3, 0.5), vec![0, 3, 4]);
+        // Too few distinct boxes: the best passed-over ones fill the rest, in score order.
+        assert_eq!(greedy_distinct(&order, &boxes, 4, 0.5), vec![0, 3, 4, 1]);
+        assert_eq!(greedy_distinct(&order, &boxes, 3, 0.2), vec![0, 3, 1]);
+        assert!((cxcywh_iou(&boxes[3], &boxes[4]) - 1.0 / 3.0).abs() < 1e-6);
     }
 
     #[test]
