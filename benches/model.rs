@@ -173,17 +173,25 @@ fn main() -> anyhow::Result<()> {
     // The largest pyramid level: the trunk level `trunk_levels` from the end.
     let stride0 = net.backbone().strides()[net.backbone().strides().len() - cfg.trunk_levels];
     let (h8, w8) = (ch.div_ceil(stride0), cw.div_ceil(stride0));
+    let wb_cfg = WindowBlockConfig {
+        dim: d,
+        heads: cfg.heads,
+        window: cfg.window,
+        shift: true,
+        mlp_ratio: cfg.mlp_ratio,
+    };
+    // Built on plain tensors, as a loaded checkpoint is: VarMap-backed weights track gradients, which
+    // sends layer norm and softmax down their slower differentiable paths (11.7 vs ~7 ms here).
     let vm = VarMap::new();
-    let wb = WindowBlock::new(
-        VarBuilder::from_varmap(&vm, DType::F32, &dev),
-        WindowBlockConfig {
-            dim: d,
-            heads: cfg.heads,
-            window: cfg.window,
-            shift: true,
-            mlp_ratio: cfg.mlp_ratio,
-        },
-    )?;
+    WindowBlock::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), wb_cfg)?;
+    let plain: std::collections::HashMap<String, Tensor> = vm
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("var map lock poisoned"))?
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect();
+    let wb = WindowBlock::new(VarBuilder::from_tensors(plain, DType::F32, &dev), wb_cfg)?;
     let tokens = Tensor::randn(0f32, 1.0, (1, h8, w8, d), &dev)?;
     let wb_ms = median_ms(iters, || {
         wb.forward(&tokens).unwrap();

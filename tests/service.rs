@@ -256,6 +256,102 @@ async fn segment_returns_decodable_instances() {
     server.shutdown().await.unwrap();
 }
 
+/// End to end on a synthetic auto-store bin of SKUs the model never saw: register one SKU's photos,
+/// ask for it, and some answer must cover one of its visible instances (mask IoU >= 0.5). Guards the
+/// whole path (decode, letterbox, forward, mask paste-back, RLE) against geometry slips that the
+/// format checks above would pass. Deterministic: the scene comes from a fixed synth seed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn segment_finds_an_unseen_sku_in_a_synthetic_bin() {
+    use skupatch::dataset::DatasetDir;
+    use skupatch::synth::{generate, Split, SynthConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("bin");
+    generate(&SynthConfig {
+        out_dir: data.clone(),
+        scenes: 1,
+        skus: 4,
+        patches_per_sku: 5,
+        seed: 11,
+        split: Split::Test,
+        hard_fraction: 0.0,
+        ..SynthConfig::default()
+    })
+    .unwrap();
+    let ds = DatasetDir::open(&data).unwrap();
+    let image = &ds.coco.images[0];
+    // The SKU with the largest visible instance.
+    let target = ds
+        .coco
+        .annotations
+        .iter()
+        .filter(|a| a.iscrowd == 0)
+        .max_by(|a, b| a.area.total_cmp(&b.area))
+        .unwrap();
+    let sku = &ds
+        .coco
+        .categories
+        .iter()
+        .find(|c| c.id == target.category_id)
+        .unwrap()
+        .name;
+    let gts: Vec<Rle> = ds
+        .coco
+        .annotations
+        .iter()
+        .filter(|a| a.category_id == target.category_id && a.iscrowd == 0)
+        .map(|a| {
+            let [h, w] = a.segmentation.size;
+            Rle::from_compressed(&a.segmentation.counts, h, w).unwrap()
+        })
+        .collect();
+
+    let server = start(config(&dir.path().join("t.db"))).await;
+    let (mut reg, mut seg) = clients(&server).await;
+    let patches = ds
+        .patch_paths(sku)
+        .unwrap()
+        .iter()
+        .map(|p| std::fs::read(p).unwrap())
+        .collect();
+    reg.register_sku(RegisterSkuRequest {
+        sku_id: sku.clone(),
+        patches,
+        display_name: String::new(),
+    })
+    .await
+    .unwrap();
+    let resp = seg
+        .segment(segment_req(
+            std::fs::read(ds.image_path(image)).unwrap(),
+            &[sku.as_str()],
+        ))
+        .await
+        .unwrap()
+        .into_inner();
+    let best = resp
+        .instances
+        .iter()
+        .map(|inst| {
+            let m = inst.mask.as_ref().unwrap();
+            let rle = Rle::from_compressed(&m.counts, m.height, m.width).unwrap();
+            gts.iter()
+                .map(|g| skupatch::rle::iou(&rle, g, false))
+                .fold(0.0, f64::max)
+        })
+        .fold(0.0, f64::max);
+    eprintln!(
+        "{} answers, best mask IoU with one of {} visible {sku} instances: {best:.3}",
+        resp.instances.len(),
+        gts.len()
+    );
+    assert!(
+        best >= 0.5,
+        "best mask IoU with a visible {sku} instance: {best:.3} over {} answers",
+        resp.instances.len()
+    );
+    server.shutdown().await.unwrap();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_gets_clear_statuses_and_changes_nothing() {
     let dir = tempfile::tempdir().unwrap();
