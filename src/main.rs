@@ -167,6 +167,9 @@ struct EvalArgs {
     /// Two-stage selection IoU instead of the checkpoint's (1: plain top-K).
     #[arg(long)]
     selection_nms: Option<f32>,
+    /// Folder to write each run's detections to (COCO results JSON, `detections_<N>patches.json`).
+    #[arg(long)]
+    detections: Option<PathBuf>,
 }
 
 fn init_logging(format: LogFormat) {
@@ -355,6 +358,7 @@ fn eval(a: EvalArgs) -> Result<()> {
             limit: a.limit,
             nms_iou: (a.nms_iou < 1.0).then_some(a.nms_iou),
             mask_threshold: a.mask_threshold,
+            detections_dir: a.detections,
         },
     )?;
     report.save_json(&a.out)?;

@@ -25,6 +25,9 @@ pub struct PredictConfig {
     pub nms_iou: Option<f32>,
     /// Soft-mask level at which a pixel is object (the service uses 0.5).
     pub mask_threshold: f32,
+    /// Also write each run's detections in COCO results format (pycocotools' `loadRes`) to
+    /// `<dir>/detections_<N>patches.json`, for error analysis.
+    pub detections_dir: Option<PathBuf>,
 }
 
 /// Detections kept per image and category, as COCOeval's maxDets.
@@ -43,6 +46,12 @@ pub fn evaluate_model(pipeline: &Pipeline, cfg: &PredictConfig) -> Result<EvalRe
     for &n in &cfg.patch_counts {
         let t = std::time::Instant::now();
         let detections = predict(pipeline, &ds, n, cfg)?;
+        if let Some(dir) = &cfg.detections_dir {
+            std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+            let path = dir.join(format!("detections_{n}patches.json"));
+            std::fs::write(&path, serde_json::to_vec(&detections)?)
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
         tracing::info!(
             patches = n,
             detections = detections.len(),

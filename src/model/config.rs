@@ -110,7 +110,7 @@ impl ModelConfig {
             two_stage: true,
             score: ScoreRule::ClassProposalMean,
             similarity_prior: true,
-            selection_nms: 1.0,
+            selection_nms: 0.5,
         }
     }
 
