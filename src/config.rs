@@ -58,9 +58,10 @@ pub struct ServeConfig {
     /// Largest decoded image, in megapixels (a decompression bomb is refused before it is decoded).
     #[arg(long, env = "SKUPATCH_MAX_IMAGE_MEGAPIXELS", default_value_t = 40.0)]
     pub max_image_megapixels: f64,
-    /// Score threshold when a request leaves it 0.
-    #[arg(long, env = "SKUPATCH_DEFAULT_SCORE_THRESHOLD", default_value_t = 0.3)]
-    pub default_score_threshold: f32,
+    /// Score threshold when a request leaves it 0 (unset: the checkpoint's measured operating
+    /// threshold, `score_threshold` in its config.json, else 0.3).
+    #[arg(long, env = "SKUPATCH_DEFAULT_SCORE_THRESHOLD")]
+    pub default_score_threshold: Option<f32>,
     /// Instances per request when a request leaves max_instances 0.
     #[arg(long, env = "SKUPATCH_DEFAULT_MAX_INSTANCES", default_value_t = 100)]
     pub default_max_instances: u32,

@@ -56,8 +56,9 @@ struct SegmentArgs {
     /// The SKU id written into the result.
     #[arg(long, default_value = "sku")]
     sku_id: String,
-    #[arg(long, default_value_t = 0.3)]
-    score_threshold: f32,
+    /// Keep instances scoring at least this (default: the checkpoint's operating threshold, else 0.3).
+    #[arg(long)]
+    score_threshold: Option<f32>,
     #[arg(long, default_value_t = 100)]
     max_instances: usize,
 }
@@ -170,6 +171,10 @@ struct EvalArgs {
     /// Folder to write each run's detections to (COCO results JSON, `detections_<N>patches.json`).
     #[arg(long)]
     detections: Option<PathBuf>,
+    /// Store the measured operating threshold (best F1 at mask IoU 0.5, all images, the largest
+    /// patch count) as `score_threshold` in the model's config.json: the service's default cut.
+    #[arg(long)]
+    write_threshold: bool,
 }
 
 fn init_logging(format: LogFormat) {
@@ -261,7 +266,9 @@ fn segment(a: SegmentArgs) -> Result<()> {
     let t = std::time::Instant::now();
     let emb = pipeline.embed_patches(&patches)?;
     let pp = skupatch::postprocess::PostprocessConfig {
-        score_threshold: a.score_threshold,
+        score_threshold: a
+            .score_threshold
+            .unwrap_or_else(|| pipeline.config().default_score_threshold()),
         max_instances: a.max_instances,
         mask_threshold: 0.5,
         nms_iou: Some(0.7),
@@ -338,6 +345,41 @@ fn train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// `eval --write-threshold`: the operating point of the largest patch count, all images, masks.
+fn write_operating_threshold(
+    model_dir: &std::path::Path,
+    report: &skupatch::eval::EvalReport,
+) -> Result<()> {
+    let (patches, op) = report
+        .by_patches
+        .iter()
+        .filter_map(|(n, subsets)| {
+            Some((
+                n.parse::<usize>().ok()?,
+                subsets.get("all")?.segm.operating?,
+            ))
+        })
+        .max_by_key(|(n, _)| *n)
+        .context("--write-threshold: the report has no operating point (no ground truth?)")?;
+    let path = model_dir.join(skupatch::model::checkpoint::CONFIG_FILE);
+    let mut cfg: skupatch::model::config::ModelConfig = serde_json::from_slice(
+        &std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?,
+    )
+    .with_context(|| format!("parsing {}", path.display()))?;
+    cfg.score_threshold = Some(op.score_threshold as f32);
+    std::fs::write(&path, serde_json::to_vec_pretty(&cfg)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    eprintln!(
+        "{}: score_threshold {:.4} ({patches} patches: precision {:.3}, recall {:.3}, F1 {:.3} at mask IoU 0.5)",
+        path.display(),
+        op.score_threshold,
+        op.precision,
+        op.recall,
+        op.f1
+    );
+    Ok(())
+}
+
 fn eval(a: EvalArgs) -> Result<()> {
     let mut pipeline = skupatch::pipeline::Pipeline::load(&a.model)?;
     if let Some(rule) = a.score {
@@ -362,6 +404,9 @@ fn eval(a: EvalArgs) -> Result<()> {
         },
     )?;
     report.save_json(&a.out)?;
+    if a.write_threshold {
+        write_operating_threshold(&a.model, &report)?;
+    }
     println!("{}", report.to_json_pretty()?);
     Ok(())
 }

@@ -30,8 +30,7 @@ impl SegmenterService {
         let started = Instant::now();
         let cfg = &self.state.config;
         validate::segment_sku_ids(&req.sku_ids)?;
-        let score_threshold =
-            validate::score_threshold(req.score_threshold, cfg.default_score_threshold)?;
+        let asked_threshold = validate::score_threshold(req.score_threshold)?;
         if req.max_instances > MAX_INSTANCES {
             return Err(ApiError::invalid(format!(
                 "max_instances {} is over {MAX_INSTANCES}",
@@ -49,6 +48,10 @@ impl SegmenterService {
             ));
         }
         let engine = self.state.engine()?;
+        let score_threshold = asked_threshold.unwrap_or_else(|| {
+            cfg.default_score_threshold
+                .unwrap_or_else(|| engine.pipeline.config().default_score_threshold())
+        });
         // Unknown SKUs are answered before the image is decoded.
         let embeddings = engine.embeddings(&self.state.store, &req.sku_ids).await?;
 

@@ -88,14 +88,14 @@ pub fn display_name(name: &str) -> Result<(), ApiError> {
     Ok(())
 }
 
-/// `score_threshold`: 0 means the server default; otherwise in (0, 1].
-pub fn score_threshold(t: f32, default: f32) -> Result<f32, ApiError> {
+/// `score_threshold`: 0 means the server default (`None`); otherwise in (0, 1].
+pub fn score_threshold(t: f32) -> Result<Option<f32>, ApiError> {
     if !t.is_finite() || !(0.0..=1.0).contains(&t) {
         return Err(ApiError::invalid(format!(
             "score_threshold {t} is outside [0, 1]"
         )));
     }
-    Ok(if t == 0.0 { default } else { t })
+    Ok((t != 0.0).then_some(t))
 }
 
 pub fn page_size(n: u32) -> Result<u32, ApiError> {
@@ -153,10 +153,10 @@ mod tests {
 
     #[test]
     fn thresholds_and_tokens() {
-        assert_eq!(score_threshold(0.0, 0.3).unwrap(), 0.3);
-        assert_eq!(score_threshold(0.7, 0.3).unwrap(), 0.7);
+        assert_eq!(score_threshold(0.0).unwrap(), None);
+        assert_eq!(score_threshold(0.7).unwrap(), Some(0.7));
         for bad in [f32::NAN, -0.1, 1.5, f32::INFINITY] {
-            assert!(score_threshold(bad, 0.3).is_err());
+            assert!(score_threshold(bad).is_err());
         }
         let t = encode_page_token("sku-9");
         assert_eq!(decode_page_token(&t).unwrap().as_deref(), Some("sku-9"));

@@ -11,7 +11,7 @@ use anyhow::{ensure, Result};
 use rayon::prelude::*;
 
 use super::iou::{box64, box_matrix, decode_rle, json_f64, mask_matrix, IouMatrix};
-use super::{EvalParams, IouType, Metrics};
+use super::{EvalParams, IouType, Metrics, OperatingPoint};
 use crate::dataset::{CocoAnnotation, CocoDataset, CocoDetection};
 
 /// Number of IoU thresholds (0.50:0.05:0.95).
@@ -140,16 +140,63 @@ pub(crate) fn evaluate(
     let mut categories: Vec<CategoryEval> = Vec::new();
     let mut current: Option<u64> = None;
     let mut per_image: Vec<ImageEval> = Vec::new();
+    // (score, true positive) at IoU 0.5 of every counted detection, and the ground truth that counts.
+    let mut pooled: Vec<(f64, bool)> = Vec::new();
+    let mut pooled_gt = 0;
     for (((cat, _), _), ev) in cells.iter().zip(evals) {
         if current != Some(*cat) {
             categories.extend(accumulate(&per_image));
             per_image.clear();
             current = Some(*cat);
         }
-        per_image.extend(ev?);
+        if let Some(e) = ev? {
+            pooled_gt += e.num_gt;
+            pooled.extend(
+                (0..e.scores.len())
+                    .filter(|&d| !e.ignored[0][d])
+                    .map(|d| (e.scores[d], e.matched[0][d])),
+            );
+            per_image.push(e);
+        }
     }
     categories.extend(accumulate(&per_image));
-    Ok(summarize(&categories))
+    let mut metrics = summarize(&categories);
+    metrics.operating = best_f1(&mut pooled, pooled_gt);
+    Ok(metrics)
+}
+
+/// The score threshold with the best F1 over `dets` (score, true positive) against `num_gt` ground
+/// truths. Thresholds are taken at detection scores, keeping every detection tied at the threshold.
+/// `None` without ground truth or detections.
+pub fn best_f1(dets: &mut [(f64, bool)], num_gt: usize) -> Option<OperatingPoint> {
+    if num_gt == 0 || dets.is_empty() {
+        return None;
+    }
+    dets.sort_by(|a, b| desc(a.0, b.0));
+    let mut best: Option<OperatingPoint> = None;
+    let mut tp = 0usize;
+    for (i, &(score, hit)) in dets.iter().enumerate() {
+        tp += usize::from(hit);
+        if dets.get(i + 1).is_some_and(|n| n.0 == score) {
+            continue; // not the end of a tie group
+        }
+        let precision = tp as f64 / (i + 1) as f64;
+        let recall = tp as f64 / num_gt as f64;
+        let f1 = if tp == 0 {
+            0.0
+        } else {
+            2.0 * precision * recall / (precision + recall)
+        };
+        if best.is_none_or(|b| f1 > b.f1) {
+            best = Some(OperatingPoint {
+                score_threshold: score,
+                precision,
+                recall,
+                f1,
+            });
+        }
+    }
+    best
 }
 
 fn cell<'c, 'a>(
@@ -357,6 +404,7 @@ fn summarize(categories: &[CategoryEval]) -> Metrics {
             map50: -1.0,
             map75: -1.0,
             ar100: -1.0,
+            operating: None,
         };
     }
     let k = categories.len() as f64;
@@ -378,12 +426,32 @@ fn summarize(categories: &[CategoryEval]) -> Metrics {
         map50: mean_at(0),
         map75: mean_at(T75),
         ar100,
+        operating: None,
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn best_f1_picks_the_threshold_by_hand() {
+        // 3 ground truths. Sorted: 0.9 hit, 0.8 miss, 0.7 hit, 0.7 hit (tie), 0.2 miss.
+        let mut d = vec![
+            (0.7, true),
+            (0.9, true),
+            (0.2, false),
+            (0.8, false),
+            (0.7, true),
+        ];
+        let op = best_f1(&mut d, 3).unwrap();
+        // At 0.7: 3 of 4 kept are hits, all 3 found: P 0.75, R 1, F1 6/7 (0.9 alone: P 1, R 1/3).
+        assert_eq!(op.score_threshold, 0.7);
+        assert!((op.precision - 0.75).abs() < 1e-12 && (op.recall - 1.0).abs() < 1e-12);
+        assert!((op.f1 - 6.0 / 7.0).abs() < 1e-12);
+        assert!(best_f1(&mut [], 3).is_none());
+        assert!(best_f1(&mut [(0.5, false)], 0).is_none());
+    }
 
     #[test]
     fn thresholds_match_numpy_linspace() {

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::dataset::{CocoDataset, CocoDetection};
 
-pub use coco::{iou_thresholds, recall_thresholds, NUM_IOU_THRS, NUM_REC_THRS};
+pub use coco::{best_f1, iou_thresholds, recall_thresholds, NUM_IOU_THRS, NUM_REC_THRS};
 pub use report::{subset_image_ids, EvalReport, PatchRun, SubsetMetrics};
 
 /// Which geometry the IoU is computed on (pycocotools' `iouType`).
@@ -38,6 +38,20 @@ pub struct Metrics {
     pub map75: f64,
     /// AR@100 averaged over IoU thresholds and categories (`stats[8]`).
     pub ar100: f64,
+    /// Best-F1 score threshold at IoU 0.5 (not a pycocotools figure): where a client that keeps every
+    /// answer above one threshold does best. `None` when nothing was evaluated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub operating: Option<OperatingPoint>,
+}
+
+/// Precision, recall and F1 at IoU 0.5 of the detections scoring at least `score_threshold`, pooled
+/// over all images and categories (crowd matches ignored, as in COCOeval).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct OperatingPoint {
+    pub score_threshold: f64,
+    pub precision: f64,
+    pub recall: f64,
+    pub f1: f64,
 }
 
 /// What to evaluate.

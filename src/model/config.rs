@@ -77,13 +77,27 @@ pub struct ModelConfig {
     /// IoU (`ProposalHead::select`); 1 keeps plain top-K, what older checkpoints were trained with.
     #[serde(default = "no_selection_nms")]
     pub selection_nms: f32,
+    /// Operating score threshold measured on held-out data (`eval --write-threshold`: best F1 at mask
+    /// IoU 0.5 with the most patches evaluated). Scores are not probabilities a client can guess a cut
+    /// for, so the service uses this when a request leaves `score_threshold` 0 and no
+    /// `--default-score-threshold` is set.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub score_threshold: Option<f32>,
 }
+
+/// Default score threshold for a checkpoint that carries none.
+pub const FALLBACK_SCORE_THRESHOLD: f32 = 0.3;
 
 fn no_selection_nms() -> f32 {
     1.0
 }
 
 impl ModelConfig {
+    /// The threshold a request that leaves it 0 gets, unless the server overrides it.
+    pub fn default_score_threshold(&self) -> f32 {
+        self.score_threshold.unwrap_or(FALLBACK_SCORE_THRESHOLD)
+    }
+
     /// The CPU default we train and ship: frozen EfficientNet-Lite0 at 384x384, d = 128, K = 50.
     /// Levels at strides 16, 32 (trunk) and 64 (extra conv); no stride-8 level: with it a training step
     /// at batch 2 took 7-8 s here against 1.5 s without (`benches/model.rs`, `train` logs), and 2 CPU
@@ -111,6 +125,7 @@ impl ModelConfig {
             score: ScoreRule::ClassProposalMean,
             similarity_prior: true,
             selection_nms: 0.5,
+            score_threshold: None,
         }
     }
 
@@ -138,6 +153,7 @@ impl ModelConfig {
             score: ScoreRule::ClassProposalMean,
             similarity_prior: true,
             selection_nms: 1.0,
+            score_threshold: None,
         }
     }
 
