@@ -101,6 +101,9 @@ struct TrainArgs {
     out: PathBuf,
     #[arg(long, default_value_t = 1000)]
     steps: u64,
+    /// Stop after this step (checkpoint saved) without changing the --steps schedule.
+    #[arg(long)]
+    stop_at: Option<u64>,
     #[arg(long, default_value_t = 4)]
     batch_size: usize,
     #[arg(long, default_value_t = 1e-4)]
@@ -321,6 +324,7 @@ fn synth(a: SynthArgs) -> Result<()> {
 fn train(a: TrainArgs) -> Result<()> {
     let mut cfg = skupatch::train::TrainConfig::new(&a.preset, &a.data, &a.out);
     cfg.steps = a.steps;
+    cfg.stop_at = a.stop_at;
     cfg.batch_size = a.batch_size;
     cfg.lr = a.lr;
     cfg.init_backbone = a.init_backbone;

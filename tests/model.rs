@@ -380,12 +380,14 @@ fn shared_scenes_equal_duplicated_scenes() {
 }
 
 #[test]
-fn similarity_prior_starts_as_the_network_without_it() {
-    // Fine-tuning a checkpoint trained without the prior must start from its predictions.
+fn prior_and_colour_tokens_start_as_the_network_without_them() {
+    // Fine-tuning a checkpoint trained without the similarity prior and colour tokens must start from
+    // its predictions.
     let on = ModelConfig::tiny();
-    assert!(on.similarity_prior);
+    assert!(on.similarity_prior && on.colour_tokens);
     let off = ModelConfig {
         similarity_prior: false,
+        colour_tokens: false,
         ..on.clone()
     };
     let vm = VarMap::new();
@@ -408,19 +410,17 @@ fn similarity_prior_starts_as_the_network_without_it() {
     let b = net_on.forward(&img, &[&emb, &emb]).unwrap();
     assert_eq!(max_abs_diff(&a.logits, &b.logits), 0.0);
     assert_eq!(max_abs_diff(&a.boxes, &b.boxes), 0.0);
-    // Once its output layer is non-zero, the prior changes the predictions.
-    let out_w = vm
-        .data()
-        .lock()
-        .unwrap()
-        .get("similarity.out.weight")
-        .cloned()
-        .unwrap();
-    out_w
-        .set(&Tensor::randn(0f32, 0.5, out_w.dims(), &Device::Cpu).unwrap())
-        .unwrap();
-    let c = net_on.forward(&img, &[&emb, &emb]).unwrap();
-    assert!(max_abs_diff(&a.logits, &c.logits) > 1e-4);
+    // Once their output layers are non-zero, each changes the predictions.
+    for name in ["similarity.out.weight", "colour.0.out.weight"] {
+        let w = vm.data().lock().unwrap().get(name).cloned().unwrap();
+        let before = w.as_tensor().copy().unwrap();
+        w.set(&Tensor::randn(0f32, 0.5, w.dims(), &Device::Cpu).unwrap())
+            .unwrap();
+        let emb_on = net_on.embed_patches(&rand_images(2, p, p, 7.0)).unwrap();
+        let c = net_on.forward(&img, &[&emb_on, &emb_on]).unwrap();
+        assert!(max_abs_diff(&a.logits, &c.logits) > 1e-4, "{name}");
+        w.set(&before).unwrap();
+    }
 }
 
 #[test]
@@ -464,6 +464,8 @@ fn training_mode_backward_reaches_new_layers() {
         "input_proj.3.conv.weight",
         "similarity.proj.weight",
         "similarity.out.weight",
+        "colour.0.out.weight",
+        "colour.3.hidden.weight",
     ] {
         assert!(
             names_with_grad.iter().any(|n| n.as_str() == must),

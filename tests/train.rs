@@ -370,7 +370,14 @@ fn one_step_reaches_every_trainable_variable() -> Result<()> {
         vars.len(),
         trainer.trainable_params()
     );
-    for g in ["encoder", "decoder", "n_to_1", "input_proj", "similarity"] {
+    for g in [
+        "encoder",
+        "decoder",
+        "n_to_1",
+        "input_proj",
+        "similarity",
+        "colour",
+    ] {
         assert!(
             groups.contains(&g),
             "no trainable {g} variables in {groups:?}"
@@ -454,10 +461,11 @@ fn overfits_one_repeated_sample() -> Result<()> {
 fn init_weights_fine_tunes_a_run_without_the_prior_and_refuses_foreign_tensors() -> Result<()> {
     let dir = tempfile::tempdir()?;
     write_dataset(dir.path())?;
-    // A run of the network without the similarity prior...
+    // A run of the network without the similarity prior and colour tokens...
     let mut old = tiny_config(dir.path(), &dir.path().join("old"));
     old.model = Some(ModelConfig {
         similarity_prior: false,
+        colour_tokens: false,
         ..test_model()
     });
     let old_trainer = Trainer::new(old)?;

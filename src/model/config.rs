@@ -83,6 +83,10 @@ pub struct ModelConfig {
     /// `--default-score-threshold` is set.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub score_threshold: Option<f32>,
+    /// Colour tokens (`model::colour`): pooled RGB statistics added to every level's tokens. Absent in
+    /// older checkpoints: off.
+    #[serde(default)]
+    pub colour_tokens: bool,
 }
 
 /// Default score threshold for a checkpoint that carries none.
@@ -126,6 +130,7 @@ impl ModelConfig {
             similarity_prior: true,
             selection_nms: 0.5,
             score_threshold: None,
+            colour_tokens: true,
         }
     }
 
@@ -154,6 +159,7 @@ impl ModelConfig {
             similarity_prior: true,
             selection_nms: 1.0,
             score_threshold: None,
+            colour_tokens: true,
         }
     }
 

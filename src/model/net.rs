@@ -10,6 +10,7 @@ use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
 
 use crate::model::attention::{linear, sine_position_encoding, Norm};
 use crate::model::backbone::Backbone;
+use crate::model::colour::ColourTokens;
 use crate::model::config::{BackboneKind, ModelConfig, ScoreRule};
 use crate::model::decoder::{Decoder, DecoderConfig, DecoderInput};
 use crate::model::encoder::{Encoder, EncoderLayerConfig, EncoderState, ImageLevel};
@@ -180,6 +181,10 @@ pub struct SkuPatchNet {
     /// Which trunk outputs feed the pyramid.
     trunk_start: usize,
     projections: Vec<LevelProjection>,
+    /// Stride of each pyramid level in input pixels.
+    level_strides: Vec<usize>,
+    /// Colour tokens added to every level, when the config asks for them.
+    colour: Option<ColourTokens>,
     /// `[L, d]`, added to the image tokens' sine encodings.
     level_embed: Tensor,
     /// `[K, d]` initial object tokens and their position embedding.
@@ -303,6 +308,12 @@ impl SkuPatchNet {
         Ok(Self {
             trunk_start,
             projections,
+            colour: if cfg.colour_tokens {
+                Some(ColourTokens::new(vb.pp("colour"), d, cfg.num_levels)?)
+            } else {
+                None
+            },
+            level_strides,
             level_embed: vb.get_with_hints((cfg.num_levels, d), "level_embed", randn)?,
             object_init: vb.get_with_hints((k, d), "object_init", randn)?,
             query_pos: vb.get_with_hints((k, d), "query_pos", randn)?,
@@ -403,6 +414,10 @@ impl SkuPatchNet {
                     let t = norm.forward(&f.reshape((b, c, h * w))?.transpose(1, 2)?)?;
                     t.transpose(1, 2)?.reshape((b, c, h, w))?
                 }
+            };
+            let map = match &self.colour {
+                Some(colour) => colour.add(l, &map, &x, self.level_strides[l])?,
+                None => map,
             };
             out.push(map);
         }

@@ -47,6 +47,9 @@ pub struct TrainConfig {
     pub out_dir: PathBuf,
     /// Total steps of the run (a resumed run stops at the same total).
     pub steps: u64,
+    /// Stop (and save) after this step, keeping the schedule of `steps` (a stage cut short on purpose).
+    #[serde(default)]
+    pub stop_at: Option<u64>,
     pub batch_size: usize,
     /// Peak learning rate of the new layers.
     pub lr: f64,
@@ -89,6 +92,7 @@ impl TrainConfig {
             data_dir: data_dir.into(),
             out_dir: out_dir.into(),
             steps: 1000,
+            stop_at: None,
             batch_size: 4,
             lr: 1e-4,
             backbone_lr_mult: 0.1,
@@ -579,21 +583,15 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainSummary> {
         .with_context(|| format!("creating {}", cfg.out_dir.display()))?;
     let data = Arc::new(TrainData::open(&cfg.data_dir, trainer.data_config())?);
     let start = trainer.step();
-    if start >= cfg.steps {
+    let end = cfg.stop_at.map_or(cfg.steps, |s| s.min(cfg.steps));
+    if start >= end {
         return Ok(summary(&trainer, start, 0, 0.0));
     }
-    let prefetch = Prefetcher::spawn(
-        data,
-        cfg.seed,
-        start,
-        cfg.steps,
-        cfg.batch_size,
-        cfg.prefetch,
-    );
-    let mut progress = Progress::new(start, cfg.steps, cfg.log_every);
+    let prefetch = Prefetcher::spawn(data, cfg.seed, start, end, cfg.batch_size, cfg.prefetch);
+    let mut progress = Progress::new(start, end, cfg.log_every);
     let t0 = Instant::now();
     let mut warm = None;
-    while trainer.step() < cfg.steps {
+    while trainer.step() < end {
         let (step, batch) = prefetch.next()?;
         ensure!(
             step == trainer.step(),
@@ -605,7 +603,7 @@ pub fn train(cfg: &TrainConfig) -> Result<TrainSummary> {
             warm = Some((Instant::now(), trainer.step()));
         }
         progress.update(&rec);
-        let done = trainer.step() == cfg.steps;
+        let done = trainer.step() == end;
         if done || (cfg.checkpoint_every > 0 && trainer.step().is_multiple_of(cfg.checkpoint_every))
         {
             trainer.save()?;

@@ -1,0 +1,122 @@
+//! Colour tokens: the mean and spread of the input's RGB under each pyramid token, embedded and added to
+//! the projected trunk tokens of scenes and patches alike.
+//!
+//! Why: recoloured look-alike SKUs (same artwork and shape, another hue) were the model's strongest
+//! false positives: ImageNet features are largely hue-invariant at strides 16-64, and after projection
+//! and layer norm little colour is left for the encoder to match. Pooling the raw pixels keeps it. The
+//! output layer starts at zero, so a checkpoint trained without colour tokens starts unchanged.
+
+use candle_core::{Result, Tensor};
+use candle_nn::{Linear, VarBuilder};
+
+use crate::model::attention::{apply_linear, linear, linear_const};
+
+/// Per token: mean R, G, B and their standard deviations.
+const FEATURES: usize = 6;
+
+#[derive(Clone, Debug)]
+struct LevelColour {
+    hidden: Linear,
+    out: Linear,
+}
+
+#[derive(Clone, Debug)]
+pub struct ColourTokens {
+    levels: Vec<LevelColour>,
+}
+
+impl ColourTokens {
+    pub fn new(vb: VarBuilder, dim: usize, levels: usize) -> Result<Self> {
+        let levels = (0..levels)
+            .map(|l| {
+                let vb = vb.pp(l);
+                Ok(LevelColour {
+                    hidden: linear(vb.pp("hidden"), FEATURES, dim)?,
+                    out: linear_const(vb.pp("out"), dim, dim, 0.0, 0.0)?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self { levels })
+    }
+
+    /// Colour statistics `[B, 6, h, w]` of the normalised input `x` `[B, 3, H, W]` over `stride` x
+    /// `stride` cells, cropped or edge-padded to the level's `h` x `w` grid.
+    pub fn features(x: &Tensor, stride: usize, h: usize, w: usize) -> Result<Tensor> {
+        let (_, _, ih, iw) = x.dims4()?;
+        // A level coarser than the input (a small patch's extra level) pools the whole input.
+        let k = (stride.min(ih).max(1), stride.min(iw).max(1));
+        let mean = x.avg_pool2d_with_stride(k, k)?;
+        let sq = x.sqr()?.avg_pool2d_with_stride(k, k)?;
+        let std = ((sq - mean.sqr()?)?.relu()? + 1e-6)?.sqrt()?;
+        let f = Tensor::cat(&[mean, std], 1)?;
+        fit(&fit(&f, 2, h)?, 3, w)
+    }
+
+    /// `map` `[B, d, h, w]` of level `l` plus the embedding of its colour features.
+    pub fn add(&self, l: usize, map: &Tensor, x: &Tensor, stride: usize) -> Result<Tensor> {
+        let Some(lc) = self.levels.get(l) else {
+            candle_core::bail!("colour tokens: no level {l}");
+        };
+        let (b, d, h, w) = map.dims4()?;
+        let f = Self::features(x, stride, h, w)?
+            .reshape((b, FEATURES, h * w))?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let e = apply_linear(&lc.out, &apply_linear(&lc.hidden, &f)?.relu()?)?;
+        map + e.transpose(1, 2)?.reshape((b, d, h, w))?
+    }
+}
+
+/// `t` with dimension `dim` cropped to `n` or padded by repeating its last entry.
+fn fit(t: &Tensor, dim: usize, n: usize) -> Result<Tensor> {
+    let have = t.dim(dim)?;
+    if have >= n {
+        t.narrow(dim, 0, n)
+    } else if have == 0 {
+        candle_core::bail!("colour tokens: input smaller than one cell")
+    } else {
+        t.pad_with_same(dim, 0, n - have)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn features_are_cell_mean_and_spread() -> Result<()> {
+        let dev = Device::Cpu;
+        // One 4x4 image, channel 0 = [0, 1] stripes, channels 1, 2 constant 0.5.
+        let mut v = vec![0f32; 3 * 16];
+        for i in 0..16 {
+            v[i] = (i % 2) as f32;
+            v[16 + i] = 0.5;
+            v[32 + i] = 0.5;
+        }
+        let x = Tensor::from_vec(v, (1, 3, 4, 4), &dev)?;
+        let f: Vec<f32> = ColourTokens::features(&x, 4, 1, 1)?
+            .flatten_all()?
+            .to_vec1()?;
+        let want = [0.5, 0.5, 0.5, 0.5, 0.0, 0.0];
+        for (a, b) in f.iter().zip(want) {
+            assert!((a - b).abs() < 2e-3, "{f:?}");
+        }
+        // A grid one cell larger than the pooled map is edge-padded.
+        assert_eq!(ColourTokens::features(&x, 2, 3, 2)?.dims4()?, (1, 6, 3, 2));
+        Ok(())
+    }
+
+    #[test]
+    fn zero_output_layer_leaves_the_map_unchanged() -> Result<()> {
+        let dev = Device::Cpu;
+        let vm = candle_nn::VarMap::new();
+        let c = ColourTokens::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), 8, 1)?;
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 16, 16), &dev)?;
+        let map = Tensor::randn(0f32, 1.0, (2, 8, 4, 4), &dev)?;
+        let out = c.add(0, &map, &x, 4)?;
+        let diff: f32 = (out - &map)?.abs()?.max_all()?.to_scalar()?;
+        assert_eq!(diff, 0.0);
+        Ok(())
+    }
+}
