@@ -349,6 +349,26 @@ async fn segment_finds_an_unseen_sku_in_a_synthetic_bin() {
         "best mask IoU with a visible {sku} instance: {best:.3} over {} answers",
         resp.instances.len()
     );
+    // Leaving the threshold 0 applies the checkpoint's measured operating threshold: fewer answers,
+    // all above it, and still one on a visible instance.
+    let shipped = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/cpu/config.json");
+    let cut = serde_json::from_slice::<skupatch::model::config::ModelConfig>(
+        &std::fs::read(shipped).unwrap(),
+    )
+    .unwrap()
+    .default_score_threshold();
+    let mut req = segment_req(
+        std::fs::read(ds.image_path(image)).unwrap(),
+        &[sku.as_str()],
+    );
+    req.score_threshold = 0.0;
+    let kept = seg.segment(req).await.unwrap().into_inner().instances;
+    assert!(
+        !kept.is_empty(),
+        "nothing above the operating threshold {cut}"
+    );
+    assert!(kept.len() <= resp.instances.len());
+    assert!(kept.iter().all(|i| i.score >= cut), "{cut}: {kept:?}");
     server.shutdown().await.unwrap();
 }
 
