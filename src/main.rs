@@ -57,7 +57,7 @@ struct SegmentArgs {
     #[arg(long, default_value = "sku")]
     sku_id: String,
     /// Keep instances scoring at least this (default: the checkpoint's operating threshold, else 0.3).
-    #[arg(long)]
+    #[arg(long, value_parser = skupatch::config::parse_score_threshold)]
     score_threshold: Option<f32>,
     #[arg(long, default_value_t = 100)]
     max_instances: usize,

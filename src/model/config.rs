@@ -237,9 +237,46 @@ impl ModelConfig {
                 "two-stage selection needs d_model {d} to be a multiple of 8"
             ));
         }
+        if !(self.selection_nms > 0.0 && self.selection_nms <= 1.0) {
+            return Err(format!(
+                "selection_nms {} must be in (0, 1]",
+                self.selection_nms
+            ));
+        }
+        if let Some(t) = self.score_threshold {
+            if !(t > 0.0 && t <= 1.0) {
+                return Err(format!("score_threshold {t} must be in (0, 1]"));
+            }
+        }
         if self.canvas[0] == 0 || self.canvas[1] == 0 || self.patch_size == 0 {
             return Err("canvas and patch_size must be positive".into());
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_bad_thresholds_are_refused() {
+        for p in ["cpu", "swin-t", "tiny"] {
+            ModelConfig::preset(p).unwrap().validate().unwrap();
+        }
+        let bad_nms = ModelConfig {
+            selection_nms: 0.0,
+            ..ModelConfig::cpu()
+        };
+        assert!(bad_nms.validate().unwrap_err().contains("selection_nms"));
+        let bad_cut = ModelConfig {
+            score_threshold: Some(1.5),
+            ..ModelConfig::cpu()
+        };
+        assert!(bad_cut.validate().unwrap_err().contains("score_threshold"));
+        assert_eq!(
+            ModelConfig::cpu().default_score_threshold(),
+            FALLBACK_SCORE_THRESHOLD
+        );
     }
 }
