@@ -184,13 +184,7 @@ fn main() -> anyhow::Result<()> {
     // sends layer norm and softmax down their slower differentiable paths (11.7 vs ~7 ms here).
     let vm = VarMap::new();
     WindowBlock::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), wb_cfg)?;
-    let plain: std::collections::HashMap<String, Tensor> = vm
-        .data()
-        .lock()
-        .map_err(|_| anyhow::anyhow!("var map lock poisoned"))?
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-        .collect();
+    let plain = skupatch::model::checkpoint::frozen_tensors(&vm)?;
     let wb = WindowBlock::new(VarBuilder::from_tensors(plain, DType::F32, &dev), wb_cfg)?;
     let tokens = Tensor::randn(0f32, 1.0, (1, h8, w8, d), &dev)?;
     let wb_ms = median_ms(iters, || {

@@ -60,7 +60,7 @@ pub struct ServeConfig {
     pub max_image_megapixels: f64,
     /// Score threshold when a request leaves it 0 (unset: the checkpoint's measured operating
     /// threshold, `score_threshold` in its config.json, else 0.3).
-    #[arg(long, env = "SKUPATCH_DEFAULT_SCORE_THRESHOLD", value_parser = parse_score_threshold)]
+    #[arg(long, env = "SKUPATCH_DEFAULT_SCORE_THRESHOLD", value_parser = parse_unit_interval)]
     pub default_score_threshold: Option<f32>,
     /// Instances per request when a request leaves max_instances 0.
     #[arg(long, env = "SKUPATCH_DEFAULT_MAX_INSTANCES", default_value_t = 100)]
@@ -70,8 +70,8 @@ pub struct ServeConfig {
     pub threads: usize,
 }
 
-/// A score threshold flag: a number in (0, 1] (0 would keep every query, above 1 nothing).
-pub fn parse_score_threshold(s: &str) -> Result<f32, String> {
+/// A flag in (0, 1]: score thresholds (0 would keep every query, above 1 nothing) and IoUs.
+pub fn parse_unit_interval(s: &str) -> Result<f32, String> {
     let t: f32 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
     if t > 0.0 && t <= 1.0 {
         Ok(t)
@@ -113,11 +113,11 @@ mod tests {
     use super::*;
 
     #[test]
-    fn score_threshold_flag_is_in_the_unit_interval() {
-        assert_eq!(parse_score_threshold("0.33"), Ok(0.33));
-        assert_eq!(parse_score_threshold("1"), Ok(1.0));
+    fn unit_interval_flags() {
+        assert_eq!(parse_unit_interval("0.33"), Ok(0.33));
+        assert_eq!(parse_unit_interval("1"), Ok(1.0));
         for bad in ["0", "-0.1", "1.5", "NaN", "x"] {
-            assert!(parse_score_threshold(bad).is_err(), "{bad}");
+            assert!(parse_unit_interval(bad).is_err(), "{bad}");
         }
     }
 }

@@ -57,7 +57,7 @@ struct SegmentArgs {
     #[arg(long, default_value = "sku")]
     sku_id: String,
     /// Keep instances scoring at least this (default: the checkpoint's operating threshold, else 0.3).
-    #[arg(long, value_parser = skupatch::config::parse_score_threshold)]
+    #[arg(long, value_parser = skupatch::config::parse_unit_interval)]
     score_threshold: Option<f32>,
     #[arg(long, default_value_t = 100)]
     max_instances: usize,
@@ -110,9 +110,9 @@ struct TrainArgs {
     lr: f64,
     #[arg(long)]
     init_backbone: Option<PathBuf>,
-    /// Start from the weights of an earlier run or checkpoint (its model.safetensors): every tensor
-    /// whose name the network has is copied; layers it lacks keep their initialisation (fine-tuning a
-    /// checkpoint after a layer was added). A fresh schedule and optimiser start at step 0.
+    /// Start from the weights of an earlier run or checkpoint (its model.safetensors): every tensor is
+    /// copied; layers the file lacks keep their initialisation (fine-tuning after a layer was added);
+    /// a tensor the network does not have is refused. A fresh schedule and optimiser start at step 0.
     #[arg(long)]
     init_weights: Option<PathBuf>,
     /// Continue the run in --out.
@@ -169,7 +169,7 @@ struct EvalArgs {
     #[arg(long, value_enum)]
     score: Option<skupatch::model::config::ScoreRule>,
     /// Two-stage selection IoU instead of the checkpoint's (1: plain top-K).
-    #[arg(long)]
+    #[arg(long, value_parser = skupatch::config::parse_unit_interval)]
     selection_nms: Option<f32>,
     /// Folder to write each run's detections to (COCO results JSON, `detections_<N>patches.json`).
     #[arg(long)]
@@ -360,7 +360,7 @@ fn write_operating_threshold(
         .filter_map(|(n, subsets)| {
             Some((
                 n.parse::<usize>().ok()?,
-                subsets.get("all")?.segm.operating?,
+                subsets.get(skupatch::eval::ALL)?.segm.operating?,
             ))
         })
         .max_by_key(|(n, _)| *n)
@@ -390,10 +390,6 @@ fn eval(a: EvalArgs) -> Result<()> {
         pipeline.set_score_rule(rule);
     }
     if let Some(iou) = a.selection_nms {
-        anyhow::ensure!(
-            iou > 0.0 && iou <= 1.0,
-            "--selection-nms must be in (0, 1], got {iou}"
-        );
         pipeline.set_selection_nms(iou);
     }
     let report = skupatch::eval::predict::evaluate_model(

@@ -485,13 +485,7 @@ fn checkpoint_round_trip_identical_outputs() {
     SkuPatchNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
     // The same weights as plain tensors: the inference path, like a loaded checkpoint (Vars take the
     // differentiable kernels, which round differently).
-    let tensors = vm
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect();
+    let tensors = checkpoint::frozen_tensors(&vm).unwrap();
     let net = SkuPatchNet::new(
         &cfg,
         VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu),

@@ -12,13 +12,7 @@ use skupatch::model::swin::{gelu, SwinConfig, SwinT, WindowBlock, WindowBlockCon
 /// The variables as plain tensors: a model built from these runs the inference path (fused LayerNorm and
 /// softmax), as one loaded from a checkpoint does; one built on the VarMap runs the differentiable path.
 fn freeze(vm: &VarMap) -> VarBuilder<'static> {
-    let map = vm
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-        .collect();
+    let map = skupatch::model::checkpoint::frozen_tensors(vm).unwrap();
     VarBuilder::from_tensors(map, DType::F32, &Device::Cpu)
 }
 

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::dataset::{CocoDataset, CocoDetection};
 
 pub use coco::{best_f1, iou_thresholds, recall_thresholds, NUM_IOU_THRS, NUM_REC_THRS};
-pub use report::{subset_image_ids, EvalReport, PatchRun, SubsetMetrics};
+pub use report::{subset_image_ids, EvalReport, PatchRun, SubsetMetrics, ALL};
 
 /// Which geometry the IoU is computed on (pycocotools' `iouType`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -22,6 +22,20 @@ pub struct LoadedModel {
 }
 
 /// `preset + "-" +` the first 12 hex digits of sha256(config bytes || weight bytes).
+/// The variables of `vars` as plain (detached) tensors. A network built on these runs the inference
+/// path (fused layer norm and softmax), like one loaded from a checkpoint; one built on the VarMap runs
+/// the slower differentiable path.
+pub fn frozen_tensors(vars: &VarMap) -> candle_core::Result<HashMap<String, Tensor>> {
+    let data = vars
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("var map lock poisoned".into()))?;
+    Ok(data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect())
+}
+
 pub fn model_id(config_json: &[u8], weights: &[u8]) -> String {
     let preset = serde_json::from_slice::<ModelConfig>(config_json)
         .map(|c| c.preset)

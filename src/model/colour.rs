@@ -39,26 +39,33 @@ impl ColourTokens {
         Ok(Self { levels })
     }
 
-    /// Colour statistics `[B, 6, h, w]` of the normalised input `x` `[B, 3, H, W]` over `stride` x
-    /// `stride` cells, cropped or edge-padded to the level's `h` x `w` grid.
-    pub fn features(x: &Tensor, stride: usize, h: usize, w: usize) -> Result<Tensor> {
-        let (_, _, ih, iw) = x.dims4()?;
+    /// What the levels pool, built once per forward: the normalised input `x` `[B, 3, H, W]` and its
+    /// square, `[B, 6, H, W]` (one pooling per level then gives means and mean squares).
+    pub fn input(x: &Tensor) -> Result<Tensor> {
+        Tensor::cat(&[x, &x.sqr()?], 1)
+    }
+
+    /// Colour statistics `[B, 6, h, w]` of [`ColourTokens::input`] over `stride` x `stride` cells,
+    /// cropped or edge-padded to the level's `h` x `w` grid.
+    pub fn features(input: &Tensor, stride: usize, h: usize, w: usize) -> Result<Tensor> {
+        let (_, _, ih, iw) = input.dims4()?;
         // A level coarser than the input (a small patch's extra level) pools the whole input.
         let k = (stride.min(ih).max(1), stride.min(iw).max(1));
-        let mean = x.avg_pool2d_with_stride(k, k)?;
-        let sq = x.sqr()?.avg_pool2d_with_stride(k, k)?;
+        let pooled = input.avg_pool2d_with_stride(k, k)?;
+        let mean = pooled.narrow(1, 0, 3)?;
+        let sq = pooled.narrow(1, 3, 3)?;
         let std = ((sq - mean.sqr()?)?.relu()? + 1e-6)?.sqrt()?;
         let f = Tensor::cat(&[mean, std], 1)?;
         fit(&fit(&f, 2, h)?, 3, w)
     }
 
     /// `map` `[B, d, h, w]` of level `l` plus the embedding of its colour features.
-    pub fn add(&self, l: usize, map: &Tensor, x: &Tensor, stride: usize) -> Result<Tensor> {
+    pub fn add(&self, l: usize, map: &Tensor, input: &Tensor, stride: usize) -> Result<Tensor> {
         let Some(lc) = self.levels.get(l) else {
             candle_core::bail!("colour tokens: no level {l}");
         };
         let (b, d, h, w) = map.dims4()?;
-        let f = Self::features(x, stride, h, w)?
+        let f = Self::features(input, stride, h, w)?
             .reshape((b, FEATURES, h * w))?
             .transpose(1, 2)?
             .contiguous()?;
@@ -95,7 +102,8 @@ mod tests {
             v[32 + i] = 0.5;
         }
         let x = Tensor::from_vec(v, (1, 3, 4, 4), &dev)?;
-        let f: Vec<f32> = ColourTokens::features(&x, 4, 1, 1)?
+        let input = ColourTokens::input(&x)?;
+        let f: Vec<f32> = ColourTokens::features(&input, 4, 1, 1)?
             .flatten_all()?
             .to_vec1()?;
         let want = [0.5, 0.5, 0.5, 0.5, 0.0, 0.0];
@@ -103,7 +111,10 @@ mod tests {
             assert!((a - b).abs() < 2e-3, "{f:?}");
         }
         // A grid one cell larger than the pooled map is edge-padded.
-        assert_eq!(ColourTokens::features(&x, 2, 3, 2)?.dims4()?, (1, 6, 3, 2));
+        assert_eq!(
+            ColourTokens::features(&input, 2, 3, 2)?.dims4()?,
+            (1, 6, 3, 2)
+        );
         Ok(())
     }
 
@@ -114,7 +125,7 @@ mod tests {
         let c = ColourTokens::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), 8, 1)?;
         let x = Tensor::randn(0f32, 1.0, (2, 3, 16, 16), &dev)?;
         let map = Tensor::randn(0f32, 1.0, (2, 8, 4, 4), &dev)?;
-        let out = c.add(0, &map, &x, 4)?;
+        let out = c.add(0, &map, &ColourTokens::input(&x)?, 4)?;
         let diff: f32 = (out - &map)?.abs()?.max_all()?.to_scalar()?;
         assert_eq!(diff, 0.0);
         Ok(())

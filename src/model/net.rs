@@ -392,6 +392,11 @@ impl SkuPatchNet {
         if !self.cfg.train_backbone {
             feats = feats.iter().map(|f| f.detach()).collect();
         }
+        let colour_input = self
+            .colour
+            .as_ref()
+            .map(|_| ColourTokens::input(&x))
+            .transpose()?;
         let mut out: Vec<Tensor> = Vec::with_capacity(self.projections.len());
         for (l, p) in self.projections.iter().enumerate() {
             let map = match p {
@@ -415,9 +420,9 @@ impl SkuPatchNet {
                     t.transpose(1, 2)?.reshape((b, c, h, w))?
                 }
             };
-            let map = match &self.colour {
-                Some(colour) => colour.add(l, &map, &x, self.level_strides[l])?,
-                None => map,
+            let map = match (&self.colour, &colour_input) {
+                (Some(colour), Some(input)) => colour.add(l, &map, input, self.level_strides[l])?,
+                _ => map,
             };
             out.push(map);
         }
@@ -559,6 +564,11 @@ impl SkuPatchNet {
                 .map(|m| m.index_select(&idx, 0))
                 .collect::<Result<_>>()?;
         }
+        let keys = self
+            .similarity
+            .as_ref()
+            .map(|p| p.keys(&patch))
+            .transpose()?;
         let mut image = Vec::with_capacity(levels);
         for (l, m) in maps.iter().enumerate() {
             let (_, _, h, w) = m.dims4()?;
@@ -566,8 +576,8 @@ impl SkuPatchNet {
                 .position(h, w, device)?
                 .broadcast_add(&self.level_embed.get(l)?)?;
             let mut tokens = m.reshape((b, d, h * w))?.transpose(1, 2)?.contiguous()?;
-            if let Some(prior) = &self.similarity {
-                tokens = prior.forward(&tokens, &patch)?;
+            if let (Some(prior), Some(keys)) = (&self.similarity, &keys) {
+                tokens = prior.forward(&tokens, keys)?;
             }
             image.push(ImageLevel { tokens, h, w, pos });
         }

@@ -45,9 +45,9 @@ impl SimilarityPrior {
         })
     }
 
-    /// Per-token features `[B, T, 2 * levels]`: max and mean cosine similarity of each image token
-    /// `[B, T, d]` to the patch tokens of each level (`patch[m]`: `[B, T_m, d]`).
-    pub fn features(&self, image: &Tensor, patch: &[Tensor]) -> Result<Tensor> {
+    /// The patch tokens of each level (`patch[m]`: `[B, T_m, d]`) in the shared space, unit length and
+    /// transposed (`[B, S, T_m]`): computed once per forward, shared by every image level.
+    pub fn keys(&self, patch: &[Tensor]) -> Result<PatchKeys> {
         if patch.len() != self.patch_levels {
             candle_core::bail!(
                 "similarity prior: {} patch levels, built for {}",
@@ -55,11 +55,24 @@ impl SimilarityPrior {
                 self.patch_levels
             );
         }
+        patch
+            .iter()
+            .map(|p| {
+                l2_normalize(&apply_linear(&self.proj, p)?)?
+                    .transpose(1, 2)?
+                    .contiguous()
+            })
+            .collect::<Result<_>>()
+            .map(PatchKeys)
+    }
+
+    /// Per-token features `[B, T, 2 * levels]`: max and mean cosine similarity of each image token
+    /// `[B, T, d]` to the patch tokens of each level.
+    pub fn features(&self, image: &Tensor, keys: &PatchKeys) -> Result<Tensor> {
         let q = l2_normalize(&apply_linear(&self.proj, image)?)?;
-        let mut feats = Vec::with_capacity(2 * patch.len());
-        for p in patch {
-            let k = l2_normalize(&apply_linear(&self.proj, p)?)?;
-            let s = q.matmul(&k.transpose(1, 2)?.contiguous()?)?;
+        let mut feats = Vec::with_capacity(2 * keys.0.len());
+        for k in &keys.0 {
+            let s = q.matmul(k)?;
             feats.push(s.max_keepdim(D::Minus1)?);
             feats.push(s.mean_keepdim(D::Minus1)?);
         }
@@ -67,12 +80,16 @@ impl SimilarityPrior {
     }
 
     /// `image` tokens plus the prior's embedding of their similarity features.
-    pub fn forward(&self, image: &Tensor, patch: &[Tensor]) -> Result<Tensor> {
-        let f = self.features(image, patch)?;
+    pub fn forward(&self, image: &Tensor, keys: &PatchKeys) -> Result<Tensor> {
+        let f = self.features(image, keys)?;
         let delta = apply_linear(&self.out, &apply_linear(&self.hidden, &f)?.relu()?)?;
         image + delta
     }
 }
+
+/// See [`SimilarityPrior::keys`].
+#[derive(Clone, Debug)]
+pub struct PatchKeys(Vec<Tensor>);
 
 #[cfg(test)]
 mod tests {
@@ -98,7 +115,8 @@ mod tests {
             ],
             1,
         )?;
-        let f: Vec<Vec<f32>> = prior.features(&image, &[patch])?.squeeze(0)?.to_vec2()?;
+        let keys = prior.keys(&[patch])?;
+        let f: Vec<Vec<f32>> = prior.features(&image, &keys)?.squeeze(0)?.to_vec2()?;
         for t in [0, 2] {
             assert!((f[t][0] - 1.0).abs() < 1e-4, "token {t}: max {}", f[t][0]);
         }
@@ -107,13 +125,11 @@ mod tests {
             assert!(f[t][1] <= f[t][0]);
         }
         // The zero-initialised output layer leaves the tokens unchanged.
-        let out = prior.forward(&image, &[patch_like(&image)?])?;
+        let out = prior.forward(&image, &keys)?;
         let diff: f32 = (out - &image)?.abs()?.max_all()?.to_scalar()?;
         assert_eq!(diff, 0.0);
+        // Keys of the wrong number of levels are refused.
+        assert!(prior.keys(&[]).is_err());
         Ok(())
-    }
-
-    fn patch_like(image: &Tensor) -> Result<Tensor> {
-        image.narrow(1, 0, 2)
     }
 }

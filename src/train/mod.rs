@@ -64,7 +64,8 @@ pub struct TrainConfig {
     /// Pretrained trunk (safetensors, original names) copied under `backbone.`.
     pub init_backbone: Option<PathBuf>,
     /// Weights of an earlier run (safetensors, network names) copied over the initialisation; tensors
-    /// the network does not have are refused, ones the file lacks keep their initial values.
+    /// the network does not have are refused (unused trunk tensors excepted), ones the file lacks keep
+    /// their initial values.
     #[serde(default)]
     pub init_weights: Option<PathBuf>,
     /// Continue from `out_dir` when it holds a checkpoint.
@@ -233,8 +234,9 @@ impl Trainer {
                 ensure!(backbone_loaded > 0, "{} holds no tensors", p.display());
             }
             if let Some(p) = &cfg.init_weights {
-                check_init_weights(p, &model_cfg, &device)?;
-                let n = preload(&varmap, p, "", &device)?;
+                let tensors = load_tensors(p, &device)?;
+                check_init_weights(p, &tensors, &model_cfg, &device)?;
+                let n = insert_vars(&varmap, tensors, "")?;
                 ensure!(n > 0, "{} holds no tensors", p.display());
             }
         }
@@ -442,26 +444,23 @@ impl Trainer {
     }
 }
 
-/// Refuses an `init_weights` file with a tensor the network lacks or shapes differently: it would
-/// otherwise sit in the VarMap as a stray variable, trained and saved, and hide a wrong file. Unused
-/// trunk tensors (the pretrained classifier that `init_backbone` also copies) are let through.
-fn check_init_weights(path: &Path, model_cfg: &ModelConfig, device: &Device) -> Result<()> {
+/// Refuses `init_weights` tensors the network lacks or shapes differently: they would otherwise sit in
+/// the VarMap as stray variables, trained and saved, and hide a wrong file. Unused trunk tensors (the
+/// pretrained classifier that `init_backbone` also copies) are let through.
+fn check_init_weights(
+    path: &Path,
+    tensors: &HashMap<String, Tensor>,
+    model_cfg: &ModelConfig,
+    device: &Device,
+) -> Result<()> {
     let probe = VarMap::new();
     SkuPatchNet::new(
         model_cfg,
         VarBuilder::from_varmap(&probe, DType::F32, device),
     )
     .context("building the network")?;
-    let wanted: HashMap<String, Vec<usize>> = probe
-        .data()
-        .lock()
-        .map_err(|_| anyhow::anyhow!("var map lock poisoned"))?
-        .iter()
-        .map(|(k, v)| (k.clone(), v.dims().to_vec()))
-        .collect();
-    let tensors = candle_core::safetensors::load(path, device)
-        .with_context(|| format!("reading {}", path.display()))?;
-    for (name, t) in &tensors {
+    let wanted = checkpoint::frozen_tensors(&probe)?;
+    for (name, t) in tensors {
         match wanted.get(name) {
             None if name.starts_with(BACKBONE_PREFIX) => {}
             None => bail!(
@@ -469,10 +468,11 @@ fn check_init_weights(path: &Path, model_cfg: &ModelConfig, device: &Device) -> 
                 path.display(),
                 model_cfg.preset
             ),
-            Some(dims) if dims.as_slice() != t.dims() => bail!(
-                "{}: tensor {name} is {:?}, the network wants {dims:?}",
+            Some(w) if w.dims() != t.dims() => bail!(
+                "{}: tensor {name} is {:?}, the network wants {:?}",
                 path.display(),
-                t.dims()
+                t.dims(),
+                w.dims()
             ),
             Some(_) => {}
         }
@@ -480,11 +480,20 @@ fn check_init_weights(path: &Path, model_cfg: &ModelConfig, device: &Device) -> 
     Ok(())
 }
 
+/// The tensors of a safetensors file.
+fn load_tensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+    candle_core::safetensors::load(path, device)
+        .with_context(|| format!("reading {}", path.display()))
+}
+
 /// Inserts every tensor of a safetensors file into `varmap` as a variable named `prefix + name`.
 /// Returns how many were inserted.
 fn preload(varmap: &VarMap, path: &Path, prefix: &str, device: &Device) -> Result<usize> {
-    let tensors = candle_core::safetensors::load(path, device)
-        .with_context(|| format!("reading {}", path.display()))?;
+    insert_vars(varmap, load_tensors(path, device)?, prefix)
+}
+
+/// Inserts `tensors` (as f32) into `varmap` under `prefix + name`; returns how many.
+fn insert_vars(varmap: &VarMap, tensors: HashMap<String, Tensor>, prefix: &str) -> Result<usize> {
     let mut data = varmap
         .data()
         .lock()
