@@ -163,8 +163,27 @@ fn embedding_bytes_round_trip_and_garbage() {
             .collect();
         assert_eq!(a, b, "bit-exact");
     }
+    let (pa, pb) = (
+        emb.palette.as_ref().unwrap(),
+        back.palette.as_ref().unwrap(),
+    );
+    assert_eq!(pa.dims(), pb.dims());
+    assert_eq!(max_abs_diff(pa, pb), 0.0, "palette");
     assert_eq!(back.to_bytes(), bytes);
     let dev = Device::Cpu;
+    // Version-1 bytes (before palettes) still load, without a palette.
+    let rows = pa.dim(0).unwrap();
+    let mut v1 = bytes[..bytes.len() - 4 - rows * 12].to_vec();
+    v1[4..8].copy_from_slice(&1u32.to_le_bytes());
+    let old = PatchEmbedding::from_bytes(&v1, &dev).unwrap();
+    assert!(old.palette.is_none() && old.levels.len() == emb.levels.len());
+    // A palette row count past the cap is refused before allocating.
+    let mut big = bytes[..bytes.len() - 4 - rows * 12].to_vec();
+    big.extend_from_slice(&u32::MAX.to_le_bytes());
+    assert!(
+        PatchEmbedding::from_bytes(&big, &dev).is_err(),
+        "absurd palette"
+    );
     assert!(PatchEmbedding::from_bytes(&[], &dev).is_err());
     assert!(PatchEmbedding::from_bytes(b"hello world, not an embedding", &dev).is_err());
     assert!(
@@ -380,14 +399,15 @@ fn shared_scenes_equal_duplicated_scenes() {
 }
 
 #[test]
-fn prior_and_colour_tokens_start_as_the_network_without_them() {
-    // Fine-tuning a checkpoint trained without the similarity prior and colour tokens must start from
-    // its predictions.
+fn prior_colour_tokens_and_colour_match_start_as_the_network_without_them() {
+    // Fine-tuning a checkpoint trained without the similarity prior, colour tokens and colour match
+    // must start from its predictions.
     let on = ModelConfig::tiny();
-    assert!(on.similarity_prior && on.colour_tokens);
+    assert!(on.similarity_prior && on.colour_tokens && on.colour_match);
     let off = ModelConfig {
         similarity_prior: false,
         colour_tokens: false,
+        colour_match: false,
         ..on.clone()
     };
     let vm = VarMap::new();
@@ -403,15 +423,31 @@ fn prior_and_colour_tokens_start_as_the_network_without_them() {
         }
     }
     let p = on.patch_size as usize;
-    let emb = net_off.embed_patches(&rand_images(2, p, p, 7.0)).unwrap();
+    let patches = rand_images(2, p, p, 7.0);
+    let emb = net_off.embed_patches(&patches).unwrap();
+    assert!(emb.palette.is_none());
+    let emb_on = net_on.embed_patches(&patches).unwrap();
+    // The palette is the union of both patches' colours (40 cells each at 128 px, fewer here).
+    let one = net_on
+        .embed_patches(&patches.narrow(0, 0, 1).unwrap())
+        .unwrap();
+    let rows = |e: &PatchEmbedding| e.palette.as_ref().unwrap().dim(0).unwrap();
+    assert_eq!(rows(&emb_on), 2 * rows(&one));
     let [w, h] = on.canvas;
     let img = rand_images(2, h as usize, w as usize, 3.0);
     let a = net_off.forward(&img, &[&emb, &emb]).unwrap();
-    let b = net_on.forward(&img, &[&emb, &emb]).unwrap();
+    let b = net_on.forward(&img, &[&emb_on, &emb_on]).unwrap();
     assert_eq!(max_abs_diff(&a.logits, &b.logits), 0.0);
     assert_eq!(max_abs_diff(&a.boxes, &b.boxes), 0.0);
+    // An embedding without a palette (another model's) is refused, not silently matched.
+    let err = net_on.forward(&img, &[&emb, &emb]).unwrap_err().to_string();
+    assert!(err.contains("palette"), "{err}");
     // Once their output layers are non-zero, each changes the predictions.
-    for name in ["similarity.out.weight", "colour.0.out.weight"] {
+    for name in [
+        "similarity.out.weight",
+        "colour.0.out.weight",
+        "colour_match.out.weight",
+    ] {
         let w = vm.data().lock().unwrap().get(name).cloned().unwrap();
         let before = w.as_tensor().copy().unwrap();
         w.set(&Tensor::randn(0f32, 0.5, w.dims(), &Device::Cpu).unwrap())
@@ -466,6 +502,8 @@ fn training_mode_backward_reaches_new_layers() {
         "similarity.out.weight",
         "colour.0.out.weight",
         "colour.3.hidden.weight",
+        "colour_match.hidden.weight",
+        "colour_match.out.weight",
     ] {
         assert!(
             names_with_grad.iter().any(|n| n.as_str() == must),

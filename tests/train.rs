@@ -466,6 +466,7 @@ fn init_weights_fine_tunes_a_run_without_the_prior_and_refuses_foreign_tensors()
     old.model = Some(ModelConfig {
         similarity_prior: false,
         colour_tokens: false,
+        colour_match: false,
         ..test_model()
     });
     let old_trainer = Trainer::new(old)?;

@@ -75,7 +75,7 @@ impl ColourTokens {
 }
 
 /// `t` with dimension `dim` cropped to `n` or padded by repeating its last entry.
-fn fit(t: &Tensor, dim: usize, n: usize) -> Result<Tensor> {
+pub(crate) fn fit(t: &Tensor, dim: usize, n: usize) -> Result<Tensor> {
     let have = t.dim(dim)?;
     if have >= n {
         t.narrow(dim, 0, n)

@@ -87,6 +87,10 @@ pub struct ModelConfig {
     /// older checkpoints: off.
     #[serde(default)]
     pub colour_tokens: bool,
+    /// Colour match (`model::colour_match`): each image token's colour against the union palette of
+    /// the SKU's patches. Absent in older checkpoints: off.
+    #[serde(default)]
+    pub colour_match: bool,
 }
 
 /// Default score threshold for a checkpoint that carries none.
@@ -131,6 +135,7 @@ impl ModelConfig {
             selection_nms: 0.5,
             score_threshold: None,
             colour_tokens: true,
+            colour_match: true,
         }
     }
 
@@ -160,6 +165,7 @@ impl ModelConfig {
             selection_nms: 1.0,
             score_threshold: None,
             colour_tokens: true,
+            colour_match: true,
         }
     }
 

@@ -2,13 +2,15 @@
 //!
 //! `backbone` (trait) with `efficientnet` (the pretrained CPU trunk, `depthwise` kernel) and `swin`
 //! (the paper's Swin-T); `encoder` (patch-image correlation, eqs. 1-3), `decoder` (pyramid fusion, eq. 4,
-//! `deformable` attention eq. 5 on `sampling`), `heads`, `proposals` (two-stage query selection), `similarity` (patch-similarity prior), `colour` (colour tokens), `n_to_1` (eq. 6), `dct` (UQR mask codec),
+//! `deformable` attention eq. 5 on `sampling`), `heads`, `proposals` (two-stage query selection), `similarity` (patch-similarity prior), `colour` (colour tokens), `colour_match`
+//! (scene colours against the patches' palette), `n_to_1` (eq. 6), `dct` (UQR mask codec),
 //! `net` (the whole model), `checkpoint` (load/save, model id), `config` (presets).
 
 pub mod attention;
 pub mod backbone;
 pub mod checkpoint;
 pub mod colour;
+pub mod colour_match;
 pub mod config;
 pub mod dct;
 pub mod decoder;

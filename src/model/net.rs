@@ -11,6 +11,7 @@ use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
 use crate::model::attention::{linear, sine_position_encoding, Norm};
 use crate::model::backbone::Backbone;
 use crate::model::colour::ColourTokens;
+use crate::model::colour_match::{self, ColourMatch};
 use crate::model::config::{BackboneKind, ModelConfig, ScoreRule};
 use crate::model::decoder::{Decoder, DecoderConfig, DecoderInput};
 use crate::model::encoder::{Encoder, EncoderLayerConfig, EncoderState, ImageLevel};
@@ -19,20 +20,23 @@ use crate::model::n_to_1::NToOne;
 use crate::model::proposals::{ProposalHead, ProposalOutput};
 use crate::model::similarity::SimilarityPrior;
 
-/// Fused patch tokens of one SKU (N-to-1 output), per level `[T_l, d]`. The registry caches it as bytes.
+/// Fused patch tokens of one SKU (N-to-1 output), per level `[T_l, d]`, and the union colour palette
+/// `[C, 3]` of its patches (models with colour match). The registry caches it as bytes.
 #[derive(Clone, Debug)]
 pub struct PatchEmbedding {
     pub levels: Vec<Tensor>,
+    pub palette: Option<Tensor>,
 }
 
 const EMBEDDING_MAGIC: &[u8; 4] = b"SKPE";
-const EMBEDDING_VERSION: u32 = 1;
+/// 2 added the palette; version 1 bytes (no palette) still load.
+const EMBEDDING_VERSION: u32 = 2;
 /// Guards `from_bytes` against absurd headers before it allocates.
 const MAX_LEVELS: usize = 16;
 
 impl PatchEmbedding {
-    /// `"SKPE"`, version u32, level count u32, then per level `T u32, d u32` and `T*d` f32, all
-    /// little-endian. Bit-exact round trip.
+    /// `"SKPE"`, version u32, level count u32, then per level `T u32, d u32` and `T*d` f32, then the
+    /// palette's row count u32 (0: none) and `rows*3` f32, all little-endian. Bit-exact round trip.
     pub fn to_bytes(&self) -> Vec<u8> {
         let mut out = Vec::new();
         out.extend_from_slice(EMBEDDING_MAGIC);
@@ -52,6 +56,17 @@ impl PatchEmbedding {
                 out.extend_from_slice(&v.to_le_bytes());
             }
         }
+        let palette: Vec<f32> = self
+            .palette
+            .as_ref()
+            .and_then(|p| p.to_dtype(DType::F32).ok())
+            .and_then(|p| p.flatten_all().ok())
+            .and_then(|p| p.to_vec1().ok())
+            .unwrap_or_default();
+        out.extend_from_slice(&((palette.len() / 3) as u32).to_le_bytes());
+        for v in &palette[..palette.len() / 3 * 3] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
         out
     }
 
@@ -61,7 +76,7 @@ impl PatchEmbedding {
             candle_core::bail!("patch embedding: bad magic");
         }
         let version = r.u32()?;
-        if version != EMBEDDING_VERSION {
+        if version != 1 && version != EMBEDDING_VERSION {
             candle_core::bail!("patch embedding: unsupported version {version}");
         }
         let n = r.u32()? as usize;
@@ -72,24 +87,26 @@ impl PatchEmbedding {
         for _ in 0..n {
             let t = r.u32()? as usize;
             let d = r.u32()? as usize;
-            let len = t.checked_mul(d).and_then(|x| x.checked_mul(4));
-            let raw = match len {
-                Some(len) if t > 0 && d > 0 => r.take(len)?,
-                _ => candle_core::bail!("patch embedding: bad level shape {t}x{d}"),
-            };
-            let data: Vec<f32> = raw
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect();
-            if data.iter().any(|v| !v.is_finite()) {
-                candle_core::bail!("patch embedding: non-finite value");
+            if t == 0 || d == 0 {
+                candle_core::bail!("patch embedding: bad level shape {t}x{d}");
             }
-            levels.push(Tensor::from_vec(data, (t, d), device)?);
+            levels.push(Tensor::from_vec(r.f32s(t, d)?, (t, d), device)?);
         }
+        let palette = if version >= 2 {
+            match r.u32()? as usize {
+                0 => None,
+                rows if rows <= colour_match::MAX_PALETTE => {
+                    Some(Tensor::from_vec(r.f32s(rows, 3)?, (rows, 3), device)?)
+                }
+                rows => candle_core::bail!("patch embedding: palette of {rows} colours"),
+            }
+        } else {
+            None
+        };
         if r.pos != bytes.len() {
             candle_core::bail!("patch embedding: {} trailing bytes", bytes.len() - r.pos);
         }
-        Ok(Self { levels })
+        Ok(Self { levels, palette })
     }
 }
 
@@ -114,6 +131,23 @@ impl<'a> ByteReader<'a> {
     fn u32(&mut self) -> Result<u32> {
         let b = self.take(4)?;
         Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+
+    /// `rows * cols` finite f32s (the size is checked before anything is allocated).
+    fn f32s(&mut self, rows: usize, cols: usize) -> Result<Vec<f32>> {
+        let len = rows.checked_mul(cols).and_then(|x| x.checked_mul(4));
+        let raw = match len {
+            Some(len) => self.take(len)?,
+            None => candle_core::bail!("patch embedding: bad shape {rows}x{cols}"),
+        };
+        let data: Vec<f32> = raw
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        if data.iter().any(|v| !v.is_finite()) {
+            candle_core::bail!("patch embedding: non-finite value");
+        }
+        Ok(data)
     }
 }
 
@@ -195,6 +229,8 @@ pub struct SkuPatchNet {
     reference: Option<(Tensor, Tensor)>,
     /// Patch-similarity prior on the image tokens, when the config asks for it.
     similarity: Option<SimilarityPrior>,
+    /// Colour match of the image tokens against the SKU's palette, when the config asks for it.
+    colour_match: Option<ColourMatch>,
     encoder: Encoder,
     /// Two-stage query selection, when the config asks for it.
     proposals: Option<ProposalHead>,
@@ -339,6 +375,11 @@ impl SkuPatchNet {
             } else {
                 None
             },
+            colour_match: if cfg.colour_match {
+                Some(ColourMatch::new(vb.pp("colour_match"), d)?)
+            } else {
+                None
+            },
             encoder,
             proposals: if cfg.two_stage {
                 Some(ProposalHead::new(vb.pp("proposals"), d)?)
@@ -473,20 +514,40 @@ impl SkuPatchNet {
                     .contiguous()?,
             );
         }
+        let mut palettes = match self.colour_match {
+            Some(_) => ColourMatch::palettes(patches)?
+                .into_iter()
+                .map(Some)
+                .collect(),
+            None => vec![None; n],
+        }
+        .into_iter();
         (0..n)
             .map(|j| {
                 Ok(PatchEmbedding {
                     levels: per_level.iter().map(|t| t.get(j)).collect::<Result<_>>()?,
+                    palette: palettes.next().flatten(),
                 })
             })
             .collect()
     }
 
     /// N-to-1 (eq. 6) over per-patch embeddings, in the given order (the first one is the anchor).
+    /// Palettes are joined: every patch's colours count.
     pub fn fuse(&self, each: &[PatchEmbedding]) -> Result<PatchEmbedding> {
         let sets: Vec<Vec<Tensor>> = each.iter().map(|e| e.levels.clone()).collect();
+        let palettes: Option<Vec<Tensor>> = each.iter().map(|e| e.palette.clone()).collect();
+        let palette = match palettes {
+            Some(p) if !p.is_empty() => {
+                let p = Tensor::cat(&p, 0)?;
+                // Keep the stored size bounded however many patches a SKU has.
+                Some(p.narrow(0, 0, p.dim(0)?.min(colour_match::MAX_PALETTE))?)
+            }
+            _ => None,
+        };
         Ok(PatchEmbedding {
             levels: self.n_to_1.forward(&sets)?,
+            palette,
         })
     }
 
@@ -569,6 +630,28 @@ impl SkuPatchNet {
             .as_ref()
             .map(|p| p.keys(&patch))
             .transpose()?;
+        let (palettes, scene_cells) = if self.colour_match.is_some() {
+            let palettes = embeddings
+                .iter()
+                .map(|e| match &e.palette {
+                    Some(p) if p.rank() == 2 && p.dim(1)? == 3 && p.dim(0)? > 0 => {
+                        p.to_device(device)
+                    }
+                    _ => candle_core::bail!(
+                        "forward: this model matches colours and the embedding has no palette \
+                         (embedded by another model: embed the patches again)"
+                    ),
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let grids: Vec<(usize, usize, usize)> = maps
+                .iter()
+                .zip(&self.level_strides)
+                .map(|(m, &stride)| Ok((stride, m.dim(2)?, m.dim(3)?)))
+                .collect::<Result<_>>()?;
+            (palettes, ColourMatch::scene_cells(scenes, &grids)?)
+        } else {
+            (Vec::new(), Vec::new())
+        };
         let mut image = Vec::with_capacity(levels);
         for (l, m) in maps.iter().enumerate() {
             let (_, _, h, w) = m.dims4()?;
@@ -578,6 +661,13 @@ impl SkuPatchNet {
             let mut tokens = m.reshape((b, d, h * w))?.transpose(1, 2)?.contiguous()?;
             if let (Some(prior), Some(keys)) = (&self.similarity, &keys) {
                 tokens = prior.forward(&tokens, keys)?;
+            }
+            if let (Some(cm), Some(cells)) = (&self.colour_match, scene_cells.get(l)) {
+                let cells: Vec<Tensor> = scene_of
+                    .iter()
+                    .map(|&i| cells.get(i))
+                    .collect::<Result<_>>()?;
+                tokens = cm.forward(&tokens, &cells, &palettes)?;
             }
             image.push(ImageLevel { tokens, h, w, pos });
         }
