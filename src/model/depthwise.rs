@@ -15,6 +15,7 @@ use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
 };
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// Zero padding on each side of a feature map (TF "same" padding is asymmetric).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -217,6 +218,13 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]>
 }
 
 /// A raw output pointer shared by rayon tasks that write disjoint tiles.
+/// A fully written buffer as plain floats.
+fn assume_init(v: Vec<MaybeUninit<f32>>) -> Vec<f32> {
+    let mut v = std::mem::ManuallyDrop::new(v);
+    // SAFETY: the caller wrote every element; MaybeUninit<f32> has f32's size and alignment.
+    unsafe { Vec::from_raw_parts(v.as_mut_ptr().cast::<f32>(), v.len(), v.capacity()) }
+}
+
 #[derive(Clone, Copy)]
 struct SharedMut(*mut f32);
 // SAFETY: every task writes a distinct region of the buffer, which outlives the parallel loop.
@@ -279,8 +287,20 @@ impl PointwiseOp {
         if res.is_some_and(|r| r.len() != total) {
             candle_core::bail!("pointwise residual has the wrong size");
         }
-        let mut out = vec![0f32; total];
-        if total > 0 {
+        if cin == 0 || total == 0 {
+            // Empty sum: zeros, then the epilogue's bias, residual and activation.
+            let mut out = vec![0f32; total];
+            for (i, o) in out.chunks_exact_mut(hw.max(1)).enumerate() {
+                let bias = self.bias.as_ref().map_or(0.0, |v| v[i % cout]);
+                let r = res.map(|r| &r[i * hw..(i + 1) * hw]);
+                epilogue(o, bias, r, self.activation, self.simd);
+            }
+            return Ok((CpuStorage::F32(out), Shape::from((b, cout, h, w))));
+        }
+        // Every element is written by gemm (read_dst false) before the epilogue reads it, so the
+        // buffer is not zero-filled first (that memset was ~3 % of a forward pass in `perf`).
+        let mut out: Vec<f32> = Vec::with_capacity(total);
+        {
             let nt = hw.min(TILE_MAX_COLS);
             let mut mt = (TILE_ELEMS / nt).clamp(8, cout.max(8)).min(cout);
             let n_chunks = hw.div_ceil(nt);
@@ -302,9 +322,7 @@ impl PointwiseOp {
                 // describe row-major [m, n] views with row stride hw (dst, rhs) and cin (lhs).
                 unsafe {
                     let d = dst.ptr().add(tile);
-                    if cin == 0 {
-                        // empty sum: the buffer is already zero
-                    } else {
+                    {
                         gemm::gemm(
                             m,
                             n,
@@ -336,6 +354,8 @@ impl PointwiseOp {
                 }
             });
         }
+        // SAFETY: the tiles cover [0, total) (every (batch, row tile, column tile)), each written in full.
+        unsafe { out.set_len(total) };
         Ok((CpuStorage::F32(out), Shape::from((b, cout, h, w))))
     }
 }
@@ -453,8 +473,12 @@ impl PlaneGeometry {
     /// Fills `buf` with the zero-padded plane split into polyphase components.
     fn components(&self, plane: &[f32], buf: &mut Vec<f32>, simd: bool) {
         let (s, w, hc, wc) = (self.stride, self.w, self.hc, self.wc);
-        buf.clear();
-        buf.resize(self.components_len(), 0.0);
+        // The same geometry writes the same cells for every plane: the padding cells stay zero from
+        // the first fill, so a reused buffer is only overwritten.
+        if buf.len() != self.components_len() {
+            buf.clear();
+            buf.resize(self.components_len(), 0.0);
+        }
         for (y, row) in plane.chunks_exact(w).enumerate() {
             let yp = y + self.pad.top;
             let (py, i) = (yp % s, yp / s);
@@ -499,11 +523,11 @@ impl PlaneGeometry {
         bias: f32,
         (act, simd): (Activation, bool),
         lin: &mut Vec<f32>,
-        out: &mut [f32],
+        out: &mut [MaybeUninit<f32>],
     ) {
         let (wc, ow) = (self.wc, self.ow);
         let n = (self.oh - 1) * wc + ow;
-        lin.clear();
+        // dw_interior writes all n values.
         lin.resize(n, 0.0);
         let ptrs: Vec<*const f32> = self
             .tap_offsets
@@ -512,7 +536,11 @@ impl PlaneGeometry {
             .collect();
         dw_interior(lin, &ptrs, wk, bias, act, simd);
         for (oy, orow) in out.chunks_exact_mut(ow).enumerate() {
-            orow.copy_from_slice(&lin[oy * wc..oy * wc + ow]);
+            let src = &lin[oy * wc..oy * wc + ow];
+            // SAFETY: `orow` and `src` both hold `ow` floats and do not overlap.
+            unsafe {
+                std::ptr::copy_nonoverlapping(src.as_ptr(), orow.as_mut_ptr().cast::<f32>(), ow)
+            };
         }
     }
 
@@ -603,8 +631,13 @@ impl CustomOp3 for DepthwiseOp {
         }
         let geo = PlaneGeometry::new(h, w, k, self.cfg.stride, self.cfg.padding)?;
         let (oh, ow) = (geo.oh, geo.ow);
-        let mut out = vec![0f32; b * c * oh * ow];
-        if !out.is_empty() && h * w > 0 {
+        // Every output plane is written in full by `depthwise`: no zero fill first.
+        let mut out: Vec<MaybeUninit<f32>> = Vec::with_capacity(b * c * oh * ow);
+        // SAFETY: MaybeUninit needs no initialisation.
+        unsafe { out.set_len(b * c * oh * ow) };
+        if h * w == 0 {
+            out.fill(MaybeUninit::new(0.0));
+        } else if !out.is_empty() {
             let (act, simd) = (self.cfg.activation, self.simd);
             out.par_chunks_mut(oh * ow).enumerate().for_each_init(
                 || (Vec::new(), Vec::new()),
@@ -616,7 +649,10 @@ impl CustomOp3 for DepthwiseOp {
                 },
             );
         }
-        Ok((CpuStorage::F32(out), Shape::from((b, c, oh, ow))))
+        Ok((
+            CpuStorage::F32(assume_init(out)),
+            Shape::from((b, c, oh, ow)),
+        ))
     }
 
     fn bwd(
