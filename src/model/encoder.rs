@@ -91,6 +91,13 @@ impl EncoderLayer {
         objects: &Tensor,
         query_pos: &Tensor,
     ) -> Result<(Tensor, Tensor, Tensor)> {
+        let (z_i, z_p) = self.update_image(image, patch)?;
+        let z_o = self.update_objects(objects, &z_i, &image.pos, query_pos)?;
+        Ok((z_i, z_p, z_o))
+    }
+
+    /// Steps 1-3: the new image and patch tokens of this level (they do not read the objects).
+    pub fn update_image(&self, image: &ImageLevel, patch: &Tensor) -> Result<(Tensor, Tensor)> {
         let pos = Some(&image.pos);
         // eq. 1: highlight image regions that look like the patch.
         let z_i = self
@@ -105,13 +112,22 @@ impl EncoderLayer {
             .window
             .forward(&z_i.reshape((b, image.h, image.w, d))?)?
             .reshape((b, n, d))?;
-        // eq. 3, then object self-attention and FFN.
-        let z_o = self
-            .objects_from_image
-            .forward(objects, &z_i, Some(query_pos), pos)?;
+        Ok((z_i, z_p))
+    }
+
+    /// Steps 4-5: eq. 3 on the updated image tokens `z_i`, then object self-attention and FFN.
+    pub fn update_objects(
+        &self,
+        objects: &Tensor,
+        z_i: &Tensor,
+        image_pos: &Tensor,
+        query_pos: &Tensor,
+    ) -> Result<Tensor> {
+        let z_o =
+            self.objects_from_image
+                .forward(objects, z_i, Some(query_pos), Some(image_pos))?;
         let z_o = self.objects_self.forward_self(&z_o, Some(query_pos))?;
-        let z_o = self.objects_ffn.forward(&z_o)?;
-        Ok((z_i, z_p, z_o))
+        self.objects_ffn.forward(&z_o)
     }
 }
 
@@ -141,16 +157,32 @@ impl Encoder {
                 self.layers.len()
             );
         }
-        for (l, layer) in self.layers.iter().enumerate() {
-            let (z_i, z_p, z_o) = layer.forward(
-                &state.image[l],
-                &state.patch[l],
+        // Steps 1-3 of a level read only that level, so they run for all levels at once: the finest
+        // level (most tokens) on one side, the coarser ones on the other. At batch 1 a forward pass
+        // keeps ~1.2 of 2 cores busy (many small ops); this overlaps them.
+        let run = |range: std::ops::Range<usize>| -> Result<Vec<(Tensor, Tensor)>> {
+            range
+                .map(|l| self.layers[l].update_image(&state.image[l], &state.patch[l]))
+                .collect()
+        };
+        let n = self.layers.len();
+        let updates = if n > 1 {
+            let (first, rest) = rayon::join(|| run(0..1), || run(1..n));
+            let mut u = first?;
+            u.extend(rest?);
+            u
+        } else {
+            run(0..n)?
+        };
+        for (l, (layer, (z_i, z_p))) in self.layers.iter().zip(updates).enumerate() {
+            state.objects = layer.update_objects(
                 &state.objects,
+                &z_i,
+                &state.image[l].pos,
                 &state.query_pos,
             )?;
             state.image[l].tokens = z_i;
             state.patch[l] = z_p;
-            state.objects = z_o;
         }
         Ok(state)
     }
