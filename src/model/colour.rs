@@ -45,9 +45,9 @@ impl ColourTokens {
         Tensor::cat(&[x, &x.sqr()?], 1)
     }
 
-    /// Colour statistics `[B, 6, h, w]` of [`ColourTokens::input`] over `stride` x `stride` cells,
-    /// cropped or edge-padded to the level's `h` x `w` grid.
-    pub fn features(input: &Tensor, stride: usize, h: usize, w: usize) -> Result<Tensor> {
+    /// Colour statistics `[B, 6, h', w']` of [`ColourTokens::input`] over `stride` x `stride` cells
+    /// (the grid the pooling gives; [`ColourTokens::add`] fits it to the level's).
+    pub fn pool(input: &Tensor, stride: usize) -> Result<Tensor> {
         let (_, _, ih, iw) = input.dims4()?;
         // A level coarser than the input (a small patch's extra level) pools the whole input.
         let k = (stride.min(ih).max(1), stride.min(iw).max(1));
@@ -55,17 +55,22 @@ impl ColourTokens {
         let mean = pooled.narrow(1, 0, 3)?;
         let sq = pooled.narrow(1, 3, 3)?;
         let std = ((sq - mean.sqr()?)?.relu()? + 1e-6)?.sqrt()?;
-        let f = Tensor::cat(&[mean, std], 1)?;
-        fit(&fit(&f, 2, h)?, 3, w)
+        Tensor::cat(&[mean, std], 1)
     }
 
-    /// `map` `[B, d, h, w]` of level `l` plus the embedding of its colour features.
-    pub fn add(&self, l: usize, map: &Tensor, input: &Tensor, stride: usize) -> Result<Tensor> {
+    /// [`ColourTokens::pool`] cropped or edge-padded to the level's `h` x `w` grid.
+    pub fn features(input: &Tensor, stride: usize, h: usize, w: usize) -> Result<Tensor> {
+        fit_grid(&Self::pool(input, stride)?, h, w)
+    }
+
+    /// `map` `[B, d, h, w]` of level `l` plus the embedding of its colour statistics `pooled`
+    /// ([`ColourTokens::pool`] at the level's stride).
+    pub fn add(&self, l: usize, map: &Tensor, pooled: &Tensor) -> Result<Tensor> {
         let Some(lc) = self.levels.get(l) else {
             candle_core::bail!("colour tokens: no level {l}");
         };
         let (b, d, h, w) = map.dims4()?;
-        let f = Self::features(input, stride, h, w)?
+        let f = fit_grid(pooled, h, w)?
             .reshape((b, FEATURES, h * w))?
             .transpose(1, 2)?
             .contiguous()?;
@@ -74,8 +79,13 @@ impl ColourTokens {
     }
 }
 
+/// `[B, C, h', w']` cropped or edge-padded to `h` x `w`.
+pub(crate) fn fit_grid(t: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+    fit(&fit(t, 2, h)?, 3, w)
+}
+
 /// `t` with dimension `dim` cropped to `n` or padded by repeating its last entry.
-pub(crate) fn fit(t: &Tensor, dim: usize, n: usize) -> Result<Tensor> {
+fn fit(t: &Tensor, dim: usize, n: usize) -> Result<Tensor> {
     let have = t.dim(dim)?;
     if have >= n {
         t.narrow(dim, 0, n)
@@ -125,7 +135,7 @@ mod tests {
         let c = ColourTokens::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), 8, 1)?;
         let x = Tensor::randn(0f32, 1.0, (2, 3, 16, 16), &dev)?;
         let map = Tensor::randn(0f32, 1.0, (2, 8, 4, 4), &dev)?;
-        let out = c.add(0, &map, &ColourTokens::input(&x)?, 4)?;
+        let out = c.add(0, &map, &ColourTokens::pool(&ColourTokens::input(&x)?, 4)?)?;
         let diff: f32 = (out - &map)?.abs()?.max_all()?.to_scalar()?;
         assert_eq!(diff, 0.0);
         Ok(())

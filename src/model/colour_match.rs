@@ -16,6 +16,7 @@ use candle_core::{DType, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
 use crate::model::attention::{apply_linear, linear, linear_const};
+use crate::model::colour::fit_grid;
 
 /// Per token: min RGB distance, min chromaticity distance, two soft counts of near chromaticities,
 /// the token's own saturation (distance of its chromaticity from grey) and brightness.
@@ -90,22 +91,21 @@ impl ColourMatch {
         (0..n).map(|j| all.get(j)).collect()
     }
 
-    /// Scene cell colours per level: raw 0..255 scenes `[S, 3, H, W]` -> `[S, h*w, 3]` for each
-    /// `(stride, h, w)` grid (cropped or edge-padded to it).
-    pub fn scene_cells(scenes: &Tensor, grids: &[(usize, usize, usize)]) -> Result<Vec<Tensor>> {
+    /// Mean scene colours per level: raw 0..255 scenes `[S, 3, H, W]` -> `[S, 3, h', w']` (0..1) for
+    /// each stride; [`ColourMatch::cells`] fits them to the level grids.
+    pub fn scene_means(scenes: &Tensor, strides: &[usize]) -> Result<Vec<Tensor>> {
         let rgb = (scenes.to_dtype(DType::F32)? / 255.0)?;
-        let s = rgb.dim(0)?;
-        grids
-            .iter()
-            .map(|&(stride, h, w)| {
-                let m = crate::model::colour::fit(
-                    &crate::model::colour::fit(&cell_means(&rgb, stride)?, 2, h)?,
-                    3,
-                    w,
-                )?;
-                m.reshape((s, 3, h * w))?.transpose(1, 2)?.contiguous()
-            })
-            .collect()
+        strides.iter().map(|&s| cell_means(&rgb, s)).collect()
+    }
+
+    /// [`ColourMatch::scene_means`] of one level cropped or edge-padded to its `h` x `w` grid, as
+    /// `[S, h*w, 3]` rows.
+    pub fn cells(means: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+        let s = means.dim(0)?;
+        fit_grid(means, h, w)?
+            .reshape((s, 3, h * w))?
+            .transpose(1, 2)?
+            .contiguous()
     }
 
     /// Features `[T, FEATURES]` of cells `[T, 3]` against one palette `[P, 3]`.
@@ -206,9 +206,9 @@ mod tests {
             );
         }
         let scenes = Tensor::zeros((2, 3, 40, 40), DType::F32, &dev)?;
-        let cells = ColourMatch::scene_cells(&scenes, &[(16, 3, 3), (32, 1, 2)])?;
-        assert_eq!(cells[0].dims3()?, (2, 9, 3));
-        assert_eq!(cells[1].dims3()?, (2, 2, 3));
+        let means = ColourMatch::scene_means(&scenes, &[16, 32])?;
+        assert_eq!(ColourMatch::cells(&means[0], 3, 3)?.dims3()?, (2, 9, 3));
+        assert_eq!(ColourMatch::cells(&means[1], 1, 2)?.dims3()?, (2, 2, 3));
         Ok(())
     }
 

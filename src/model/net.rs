@@ -428,16 +428,24 @@ impl SkuPatchNet {
 
     fn pyramid_timed(&self, images: &Tensor, clock: &mut Clock) -> Result<Vec<Tensor>> {
         let x = self.backbone.normalize(images)?;
-        let mut feats = self.backbone.forward(&x)?;
+        // The colour statistics need only the input: pooled beside the trunk.
+        let colour_pools = || -> Result<Option<Vec<Tensor>>> {
+            if self.colour.is_none() {
+                return Ok(None);
+            }
+            let input = ColourTokens::input(&x)?;
+            self.level_strides
+                .iter()
+                .map(|&s| ColourTokens::pool(&input, s))
+                .collect::<Result<Vec<_>>>()
+                .map(Some)
+        };
+        let (feats, colour_pools) = rayon::join(|| self.backbone.forward(&x), colour_pools);
+        let (mut feats, colour_pools) = (feats?, colour_pools?);
         clock.mark("trunk");
         if !self.cfg.train_backbone {
             feats = feats.iter().map(|f| f.detach()).collect();
         }
-        let colour_input = self
-            .colour
-            .as_ref()
-            .map(|_| ColourTokens::input(&x))
-            .transpose()?;
         let mut out: Vec<Tensor> = Vec::with_capacity(self.projections.len());
         for (l, p) in self.projections.iter().enumerate() {
             let map = match p {
@@ -461,8 +469,8 @@ impl SkuPatchNet {
                     t.transpose(1, 2)?.reshape((b, c, h, w))?
                 }
             };
-            let map = match (&self.colour, &colour_input) {
-                (Some(colour), Some(input)) => colour.add(l, &map, input, self.level_strides[l])?,
+            let map = match (&self.colour, colour_pools.as_ref().and_then(|p| p.get(l))) {
+                (Some(colour), Some(pooled)) => colour.add(l, &map, pooled)?,
                 _ => map,
             };
             out.push(map);
@@ -613,7 +621,16 @@ impl SkuPatchNet {
             }
             patch.push(Tensor::stack(&items, 0)?);
         }
-        let mut maps = self.pyramid_timed(scenes, clock)?;
+        // Scene colours for colour match, pooled beside the trunk.
+        let match_strides: &[usize] = match self.colour_match {
+            Some(_) => &self.level_strides,
+            None => &[],
+        };
+        let (maps, scene_means) = rayon::join(
+            || self.pyramid_timed(scenes, clock),
+            || ColourMatch::scene_means(scenes, match_strides),
+        );
+        let (mut maps, scene_means) = (maps?, scene_means?);
         if !identity {
             let idx = Tensor::from_vec(
                 scene_of.iter().map(|&i| i as u32).collect::<Vec<_>>(),
@@ -643,12 +660,12 @@ impl SkuPatchNet {
                     ),
                 })
                 .collect::<Result<Vec<_>>>()?;
-            let grids: Vec<(usize, usize, usize)> = maps
+            let cells = maps
                 .iter()
-                .zip(&self.level_strides)
-                .map(|(m, &stride)| Ok((stride, m.dim(2)?, m.dim(3)?)))
-                .collect::<Result<_>>()?;
-            (palettes, ColourMatch::scene_cells(scenes, &grids)?)
+                .zip(&scene_means)
+                .map(|(m, means)| ColourMatch::cells(means, m.dim(2)?, m.dim(3)?))
+                .collect::<Result<Vec<_>>>()?;
+            (palettes, cells)
         } else {
             (Vec::new(), Vec::new())
         };
@@ -685,8 +702,8 @@ impl SkuPatchNet {
             query_pos: self.query_pos.clone(),
         })?;
         clock.mark("encoder");
-        let (reference, objects, query_pos, proposals, query_proposal_logits) =
-            match (&self.proposals, &self.reference) {
+        let select_queries = || -> Result<_> {
+            Ok(match (&self.proposals, &self.reference) {
                 (Some(head), _) => {
                     let (out, memory) = head.forward(&state.image)?;
                     let sel = head.select(&out, &memory, k, self.cfg.selection_nms)?;
@@ -705,13 +722,22 @@ impl SkuPatchNet {
                         .unsqueeze(0)?
                         .broadcast_as((b, k, 4))?
                         .contiguous()?;
-                    (reference, state.objects, state.query_pos, None, None)
+                    (
+                        reference,
+                        state.objects.clone(),
+                        state.query_pos.clone(),
+                        None,
+                        None,
+                    )
                 }
                 (None, None) => candle_core::bail!("network has neither proposals nor references"),
-            };
-        clock.mark("query selection");
-        let fused = self.decoder.fuse(&state.image)?;
-        clock.mark("pyramid fusion");
+            })
+        };
+        // Independent of each other: both read only the encoder's image tokens.
+        let (selected, fused) = rayon::join(select_queries, || self.decoder.fuse(&state.image));
+        let (reference, objects, query_pos, proposals, query_proposal_logits) = selected?;
+        let fused = fused?;
+        clock.mark("query selection + pyramid fusion");
         let input = DecoderInput {
             image: &state.image,
             patch: &state.patch,
