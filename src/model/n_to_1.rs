@@ -4,6 +4,7 @@
 
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
 use crate::model::attention::AttentionBlock;
 
@@ -33,18 +34,21 @@ impl NToOne {
                 self.levels.len()
             );
         }
-        let mut fused = Vec::with_capacity(self.levels.len());
-        for (l, block) in self.levels.iter().enumerate() {
-            let mut z = first[l].unsqueeze(0)?;
-            for p in &patches[1..] {
-                let other = match p.get(l) {
-                    Some(t) => t.unsqueeze(0)?,
-                    None => candle_core::bail!("N-to-1: a patch lacks level {l}"),
-                };
-                z = block.forward(&z, &other, None, None)?;
-            }
-            fused.push(z.squeeze(0)?);
-        }
-        Ok(fused)
+        // Levels are independent chains: run them side by side (each is many small ops).
+        self.levels
+            .par_iter()
+            .enumerate()
+            .map(|(l, block)| {
+                let mut z = first[l].unsqueeze(0)?;
+                for p in &patches[1..] {
+                    let other = match p.get(l) {
+                        Some(t) => t.unsqueeze(0)?,
+                        None => candle_core::bail!("N-to-1: a patch lacks level {l}"),
+                    };
+                    z = block.forward(&z, &other, None, None)?;
+                }
+                z.squeeze(0)
+            })
+            .collect()
     }
 }
