@@ -3,7 +3,8 @@
 //! `backbone` (trait) with `efficientnet` (the pretrained CPU trunk, `depthwise` kernel) and `swin`
 //! (the paper's Swin-T); `encoder` (patch-image correlation, eqs. 1-3), `decoder` (pyramid fusion, eq. 4,
 //! `deformable` attention eq. 5 on `sampling`), `heads`, `proposals` (two-stage query selection), `similarity` (patch-similarity prior), `colour` (colour tokens), `colour_match`
-//! (scene colours against the patches' palette), `n_to_1` (eq. 6), `dct` (UQR mask codec),
+//! (scene colours against the patches' palette), `n_to_1` (eq. 6), `embedding` (a SKU's stored
+//! embedding and its bytes), `dct` (UQR mask codec),
 //! `net` (the whole model), `checkpoint` (load/save, model id), `config` (presets).
 
 pub mod attention;
@@ -17,6 +18,7 @@ pub mod decoder;
 pub mod deformable;
 pub mod depthwise;
 pub mod efficientnet;
+pub mod embedding;
 pub mod encoder;
 pub mod heads;
 pub mod n_to_1;
