@@ -83,19 +83,6 @@ impl EncoderLayer {
         })
     }
 
-    /// Updates `image` and `patch` (one level) and `objects`; returns the new (image, patch, objects).
-    pub fn forward(
-        &self,
-        image: &ImageLevel,
-        patch: &Tensor,
-        objects: &Tensor,
-        query_pos: &Tensor,
-    ) -> Result<(Tensor, Tensor, Tensor)> {
-        let (z_i, z_p) = self.update_image(image, patch)?;
-        let z_o = self.update_objects(objects, &z_i, &image.pos, query_pos)?;
-        Ok((z_i, z_p, z_o))
-    }
-
     /// Steps 1-3: the new image and patch tokens of this level (they do not read the objects).
     pub fn update_image(&self, image: &ImageLevel, patch: &Tensor) -> Result<(Tensor, Tensor)> {
         let pos = Some(&image.pos);
