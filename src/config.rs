@@ -70,10 +70,10 @@ pub struct ServeConfig {
     pub threads: usize,
 }
 
-/// A flag in (0, 1]: score thresholds (0 would keep every query, above 1 nothing) and IoUs.
+/// A flag in (0, 1] ([`crate::model::config::in_unit_interval`]): score thresholds and IoUs.
 pub fn parse_unit_interval(s: &str) -> Result<f32, String> {
     let t: f32 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
-    if t > 0.0 && t <= 1.0 {
+    if crate::model::config::in_unit_interval(t) {
         Ok(t)
     } else {
         Err(format!("{t} is outside (0, 1]"))

@@ -21,7 +21,6 @@ pub struct LoadedModel {
     pub model_id: String,
 }
 
-/// `preset + "-" +` the first 12 hex digits of sha256(config bytes || weight bytes).
 /// The variables of `vars` as plain (detached) tensors. A network built on these runs the inference
 /// path (fused layer norm and softmax), like one loaded from a checkpoint; one built on the VarMap runs
 /// the slower differentiable path.
@@ -36,6 +35,7 @@ pub fn frozen_tensors(vars: &VarMap) -> candle_core::Result<HashMap<String, Tens
         .collect())
 }
 
+/// `preset + "-" +` the first 12 hex digits of sha256(config bytes || weight bytes).
 pub fn model_id(config_json: &[u8], weights: &[u8]) -> String {
     let preset = serde_json::from_slice::<ModelConfig>(config_json)
         .map(|c| c.preset)

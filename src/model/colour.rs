@@ -48,19 +48,11 @@ impl ColourTokens {
     /// Colour statistics `[B, 6, h', w']` of [`ColourTokens::input`] over `stride` x `stride` cells
     /// (the grid the pooling gives; [`ColourTokens::add`] fits it to the level's).
     pub fn pool(input: &Tensor, stride: usize) -> Result<Tensor> {
-        let (_, _, ih, iw) = input.dims4()?;
-        // A level coarser than the input (a small patch's extra level) pools the whole input.
-        let k = (stride.min(ih).max(1), stride.min(iw).max(1));
-        let pooled = input.avg_pool2d_with_stride(k, k)?;
+        let pooled = cell_mean(input, stride)?;
         let mean = pooled.narrow(1, 0, 3)?;
         let sq = pooled.narrow(1, 3, 3)?;
         let std = ((sq - mean.sqr()?)?.relu()? + 1e-6)?.sqrt()?;
         Tensor::cat(&[mean, std], 1)
-    }
-
-    /// [`ColourTokens::pool`] cropped or edge-padded to the level's `h` x `w` grid.
-    pub fn features(input: &Tensor, stride: usize, h: usize, w: usize) -> Result<Tensor> {
-        fit_grid(&Self::pool(input, stride)?, h, w)
     }
 
     /// `map` `[B, d, h, w]` of level `l` plus the embedding of its colour statistics `pooled`
@@ -77,6 +69,14 @@ impl ColourTokens {
         let e = apply_linear(&lc.out, &apply_linear(&lc.hidden, &f)?.relu()?)?;
         map + e.transpose(1, 2)?.reshape((b, d, h, w))?
     }
+}
+
+/// Mean of `t` `[B, C, H, W]` over `stride` x `stride` cells, `[B, C, H / stride, W / stride]` (floor).
+/// A stride coarser than the input (a small patch's extra level) averages the whole input.
+pub(crate) fn cell_mean(t: &Tensor, stride: usize) -> Result<Tensor> {
+    let (_, _, ih, iw) = t.dims4()?;
+    let k = (stride.min(ih).max(1), stride.min(iw).max(1));
+    t.avg_pool2d_with_stride(k, k)
 }
 
 /// `[B, C, h', w']` cropped or edge-padded to `h` x `w`.
@@ -113,7 +113,7 @@ mod tests {
         }
         let x = Tensor::from_vec(v, (1, 3, 4, 4), &dev)?;
         let input = ColourTokens::input(&x)?;
-        let f: Vec<f32> = ColourTokens::features(&input, 4, 1, 1)?
+        let f: Vec<f32> = fit_grid(&ColourTokens::pool(&input, 4)?, 1, 1)?
             .flatten_all()?
             .to_vec1()?;
         let want = [0.5, 0.5, 0.5, 0.5, 0.0, 0.0];
@@ -122,7 +122,7 @@ mod tests {
         }
         // A grid one cell larger than the pooled map is edge-padded.
         assert_eq!(
-            ColourTokens::features(&input, 2, 3, 2)?.dims4()?,
+            fit_grid(&ColourTokens::pool(&input, 2)?, 3, 2)?.dims4()?,
             (1, 6, 3, 2)
         );
         Ok(())

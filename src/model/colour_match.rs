@@ -16,7 +16,7 @@ use candle_core::{DType, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
 use crate::model::attention::{apply_linear, linear, linear_const};
-use crate::model::colour::fit_grid;
+use crate::model::colour::{cell_mean, fit_grid};
 
 /// Per token: min RGB distance, min chromaticity distance, two soft counts of near chromaticities,
 /// the token's own saturation (distance of its chromaticity from grey) and brightness.
@@ -39,13 +39,6 @@ pub const MAX_PALETTE: usize = 4096;
 pub struct ColourMatch {
     hidden: Linear,
     out: Linear,
-}
-
-/// Mean colour of `rgb` `[B, 3, H, W]` (0..1) over `stride` cells, `[B, 3, h, w]` (floor).
-fn cell_means(rgb: &Tensor, stride: usize) -> Result<Tensor> {
-    let (_, _, ih, iw) = rgb.dims4()?;
-    let k = (stride.min(ih).max(1), stride.min(iw).max(1));
-    rgb.avg_pool2d_with_stride(k, k)
 }
 
 /// `[.., 3]` colours -> chromaticities `[.., 3]`.
@@ -76,7 +69,7 @@ impl ColourMatch {
         let n = rgb.dim(0)?;
         let mut per_stride = Vec::with_capacity(PALETTE_STRIDES.len());
         for s in PALETTE_STRIDES {
-            let m = cell_means(&rgb, s)?;
+            let m = cell_mean(&rgb, s)?;
             let (_, _, h, w) = m.dims4()?;
             // Drop the outer ring when something is left inside it.
             let m = if h > 2 && w > 2 {
@@ -95,7 +88,7 @@ impl ColourMatch {
     /// each stride; [`ColourMatch::cells`] fits them to the level grids.
     pub fn scene_means(scenes: &Tensor, strides: &[usize]) -> Result<Vec<Tensor>> {
         let rgb = (scenes.to_dtype(DType::F32)? / 255.0)?;
-        strides.iter().map(|&s| cell_means(&rgb, s)).collect()
+        strides.iter().map(|&s| cell_mean(&rgb, s)).collect()
     }
 
     /// [`ColourMatch::scene_means`] of one level cropped or edge-padded to its `h` x `w` grid, as

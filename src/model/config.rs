@@ -93,6 +93,12 @@ pub struct ModelConfig {
     pub colour_match: bool,
 }
 
+/// Whether `t` lies in (0, 1], the range of score thresholds (0 would keep every query, above 1
+/// nothing) and IoUs.
+pub fn in_unit_interval(t: f32) -> bool {
+    t > 0.0 && t <= 1.0
+}
+
 /// Default score threshold for a checkpoint that carries none.
 pub const FALLBACK_SCORE_THRESHOLD: f32 = 0.3;
 
@@ -243,14 +249,14 @@ impl ModelConfig {
                 "two-stage selection needs d_model {d} to be a multiple of 8"
             ));
         }
-        if !(self.selection_nms > 0.0 && self.selection_nms <= 1.0) {
+        if !in_unit_interval(self.selection_nms) {
             return Err(format!(
                 "selection_nms {} must be in (0, 1]",
                 self.selection_nms
             ));
         }
         if let Some(t) = self.score_threshold {
-            if !(t > 0.0 && t <= 1.0) {
+            if !in_unit_interval(t) {
                 return Err(format!("score_threshold {t} must be in (0, 1]"));
             }
         }

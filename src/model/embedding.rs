@@ -30,24 +30,14 @@ impl PatchEmbedding {
         for l in &self.levels {
             // A level that is not [T, d] f32 cannot come from embed_patches; encode it flattened.
             let (t, d) = l.dims2().unwrap_or((1, l.elem_count()));
-            let data: Vec<f32> = l
-                .to_dtype(DType::F32)
-                .and_then(|x| x.flatten_all())
-                .and_then(|x| x.to_vec1())
-                .unwrap_or_default();
+            let data = f32_values(l);
             out.extend_from_slice(&(t as u32).to_le_bytes());
             out.extend_from_slice(&(d as u32).to_le_bytes());
             for v in data {
                 out.extend_from_slice(&v.to_le_bytes());
             }
         }
-        let palette: Vec<f32> = self
-            .palette
-            .as_ref()
-            .and_then(|p| p.to_dtype(DType::F32).ok())
-            .and_then(|p| p.flatten_all().ok())
-            .and_then(|p| p.to_vec1().ok())
-            .unwrap_or_default();
+        let palette = self.palette.as_ref().map(f32_values).unwrap_or_default();
         out.extend_from_slice(&((palette.len() / 3) as u32).to_le_bytes());
         for v in &palette[..palette.len() / 3 * 3] {
             out.extend_from_slice(&v.to_le_bytes());
@@ -93,6 +83,14 @@ impl PatchEmbedding {
         }
         Ok(Self { levels, palette })
     }
+}
+
+/// All values of `t` as f32, row-major (empty if it cannot be read: nothing embed_patches makes).
+fn f32_values(t: &Tensor) -> Vec<f32> {
+    t.to_dtype(DType::F32)
+        .and_then(|x| x.flatten_all())
+        .and_then(|x| x.to_vec1())
+        .unwrap_or_default()
 }
 
 struct ByteReader<'a> {
