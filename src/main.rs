@@ -129,6 +129,10 @@ struct TrainArgs {
     /// Warm-up steps of the learning rate.
     #[arg(long)]
     warmup_steps: Option<u64>,
+    /// Weight of the Dice loss on decoded masks (0: off, as in stages 1-4 of the recipe). Give it again
+    /// with --resume: the loss weights come from the command line.
+    #[arg(long, default_value_t = 0.0)]
+    mask_dice: f64,
     /// A ModelConfig JSON file to train instead of the preset (experiments).
     #[arg(long)]
     model_config: Option<PathBuf>,
@@ -337,6 +341,11 @@ fn train(a: TrainArgs) -> Result<()> {
     if let Some(w) = a.warmup_steps {
         cfg.warmup_steps = w;
     }
+    anyhow::ensure!(
+        a.mask_dice >= 0.0 && a.mask_dice.is_finite(),
+        "--mask-dice must be a non-negative weight"
+    );
+    cfg.loss.mask_dice = a.mask_dice;
     if let Some(path) = &a.model_config {
         let text =
             std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;

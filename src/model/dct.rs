@@ -125,6 +125,24 @@ impl MaskCodec {
             .collect()
     }
 
+    /// The decoder as a matrix, M x R*R row-major: row m is the basis image `A[i]ᵀ A[j]` of the m-th
+    /// kept coefficient (i, j), so `coeffs · basis` equals [`MaskCodec::decode`]. Training uses it to
+    /// put a pixel-space loss on predicted coefficients.
+    pub fn basis(&self) -> Vec<f32> {
+        let r = self.cfg.resolution;
+        let mut out = Vec::with_capacity(self.zigzag.len() * r * r);
+        for &(i, j) in &self.zigzag {
+            let (ai, aj) = (
+                &self.a_low[i * r..(i + 1) * r],
+                &self.a_low[j * r..(j + 1) * r],
+            );
+            for &x in ai {
+                out.extend(aj.iter().map(|&y| x * y));
+            }
+        }
+        out
+    }
+
     /// M coefficients -> R*R row-major soft mask `Aᵀ F A` (missing coefficients count as zero).
     pub fn decode(&self, coeffs: &[f32]) -> Vec<f32> {
         let (r, b) = (self.cfg.resolution, self.band);
@@ -235,6 +253,27 @@ mod tests {
     use super::*;
     use rand::rngs::SmallRng;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn basis_matrix_equals_decode() {
+        let codec = MaskCodec::new(MaskCodecConfig {
+            resolution: 16,
+            coefficients: 40,
+        });
+        let mut rng = SmallRng::seed_from_u64(5);
+        let coeffs: Vec<f32> = (0..40).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let basis = codec.basis();
+        assert_eq!(basis.len(), 40 * 256);
+        let direct = codec.decode(&coeffs);
+        for p in 0..256 {
+            let v: f32 = (0..40).map(|m| coeffs[m] * basis[m * 256 + p]).sum();
+            assert!(
+                (v - direct[p]).abs() < 1e-5,
+                "pixel {p}: {v} vs {}",
+                direct[p]
+            );
+        }
+    }
 
     #[test]
     fn basis_is_orthonormal() {

@@ -31,6 +31,11 @@ pub struct LossConfig {
     /// one decoder layer. Absent in older run states: 1.
     #[serde(default = "one")]
     pub proposal: f64,
+    /// Weight of a Dice loss on the matched masks decoded to the R x R box grid. Smooth-L1 on DCT
+    /// coefficients weighs every frequency alike; Dice weighs what IoU (the metric) weighs: the overlap.
+    /// 0 (older runs and the first stages of the recipe): off.
+    #[serde(default)]
+    pub mask_dice: f64,
 }
 
 fn one() -> f64 {
@@ -50,6 +55,7 @@ impl Default for LossConfig {
             aux: true,
             matcher: MatchCost::default(),
             proposal: 1.0,
+            mask_dice: 0.0,
         }
     }
 }
@@ -84,6 +90,8 @@ pub struct LayerLoss {
     pub bbox_l1: Tensor,
     pub giou: Tensor,
     pub mask: Tensor,
+    /// Dice loss of the decoded masks (zero without a decoder basis).
+    pub mask_dice: Tensor,
 }
 
 impl LayerLoss {
@@ -94,7 +102,8 @@ impl LayerLoss {
             class,
             bbox_l1: zero.clone(),
             giou: zero.clone(),
-            mask: zero,
+            mask: zero.clone(),
+            mask_dice: zero,
         })
     }
 }
@@ -107,6 +116,7 @@ pub struct LossParts {
     pub bbox_l1: f32,
     pub giou: f32,
     pub mask: f32,
+    pub mask_dice: f32,
     /// Weighted proposal loss (0 without two-stage outputs).
     pub proposal: f32,
     pub num_gt: usize,
@@ -153,13 +163,15 @@ pub fn smooth_l1(pred: &Tensor, target: &Tensor, beta: f64) -> Result<Tensor> {
     Ok((quad + (d - small)?)?.sum_all()?)
 }
 
-/// Loss of one layer for given matches (`(query, gt)` per image); `num_gt` normalises.
+/// Loss of one layer for given matches (`(query, gt)` per image); `num_gt` normalises. `mask_basis`
+/// (`[M, R*R]`, [`crate::model::dct::MaskCodec::basis`]) turns on the Dice term.
 pub fn layer_loss(
     layer: LayerPreds,
     targets: &[Target],
     matches: &[Vec<(usize, usize)>],
     num_gt: f64,
     cfg: &LossConfig,
+    mask_basis: Option<&Tensor>,
 ) -> Result<LayerLoss> {
     let (b, k) = layer.logits.dims2()?;
     let m = layer.masks.dim(2)?;
@@ -173,6 +185,7 @@ pub fn layer_loss(
     let mut idx = Vec::new();
     let mut tgt_boxes = Vec::new();
     let mut tgt_masks = Vec::new();
+    let mut tgt_shapes = Vec::new();
     for (i, (t, ms)) in targets.iter().zip(matches).enumerate() {
         for &(q, g) in ms {
             cls_t[i * k + q] = 1.0;
@@ -184,6 +197,16 @@ pub fn layer_loss(
                 t.masks[g].len()
             );
             tgt_masks.extend_from_slice(&t.masks[g]);
+            if let Some(b) = mask_basis {
+                let shape = t.shapes.get(g).map_or(&[][..], |s| &s[..]);
+                ensure!(
+                    shape.len() == b.dim(1)?,
+                    "target mask grid has {} cells, the codec decodes {}",
+                    shape.len(),
+                    b.dim(1)?
+                );
+                tgt_shapes.extend_from_slice(shape);
+            }
         }
     }
     let logits = layer.logits.to_dtype(DType::F32)?;
@@ -209,12 +232,30 @@ pub fn layer_loss(
     let tm = Tensor::from_vec(tgt_masks, (n, m), dev)?;
     // Mean over the M coefficients so the term's scale does not grow with M.
     let mask = (smooth_l1(&pm, &tm, cfg.mask_beta)? / (num_gt * m as f64))?;
+    let mask_dice = match mask_basis {
+        Some(b) => {
+            let soft = pm.matmul(b)?.clamp(0f32, 1f32)?;
+            let ts = Tensor::from_vec(tgt_shapes, (n, b.dim(1)?), dev)?;
+            (dice_loss(&soft, &ts)? / num_gt)?
+        }
+        None => Tensor::zeros((), DType::F32, dev)?,
+    };
     Ok(LayerLoss {
         class,
         bbox_l1,
         giou,
         mask,
+        mask_dice,
     })
+}
+
+/// Sum over rows of `1 - (2 p·t + 1) / (|p| + |t| + 1)` for soft masks `[n, P]` (the +1 keeps an empty
+/// target and prediction at zero loss).
+pub fn dice_loss(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
+    let inter = (pred * target)?.sum(1)?;
+    let total = (pred.sum(1)? + target.sum(1)?)?;
+    let ratio = ((inter * 2.0)? + 1.0)?.div(&(total + 1.0)?)?;
+    Ok(ratio.affine(-1.0, 1.0)?.sum_all()?)
 }
 
 /// Class-loss weights that drop unmatched queries whose (detached) box lies at least half inside a
@@ -358,6 +399,7 @@ pub fn proposal_loss(
     let (bbox_l1, giou) = box_losses(&p.boxes, &idx, tgt_boxes, norm)?;
     Ok(LayerLoss {
         mask: Tensor::zeros((), DType::F32, dev)?,
+        mask_dice: Tensor::zeros((), DType::F32, dev)?,
         class,
         bbox_l1,
         giou,
@@ -365,13 +407,16 @@ pub fn proposal_loss(
 }
 
 /// Full criterion: `layers` lists the final layer first, then the auxiliary ones (ignored when
-/// `!cfg.aux`). Each layer is matched on its own detached predictions.
+/// `!cfg.aux`). Each layer is matched on its own detached predictions. `mask_basis`: see
+/// [`layer_loss`]; used only when `cfg.mask_dice > 0`.
 pub fn criterion(
     layers: &[LayerPreds],
     proposals: Option<&ProposalOutput>,
     targets: &[Target],
     cfg: &LossConfig,
+    mask_basis: Option<&Tensor>,
 ) -> Result<LossParts> {
+    let mask_basis = mask_basis.filter(|_| cfg.mask_dice > 0.0);
     ensure!(!layers.is_empty(), "no decoder layer outputs");
     let num_gt_count: usize = targets.iter().map(|t| t.boxes.len()).sum();
     let num_gt = num_gt_count.max(1) as f64;
@@ -381,10 +426,13 @@ pub fn criterion(
     let mut last = None;
     for (li, layer) in layers.iter().take(used).enumerate() {
         let matches = cfg.matcher.match_batch(layer.logits, layer.boxes, &gt)?;
-        let l = layer_loss(*layer, targets, &matches, num_gt, cfg)?;
-        let weighted = ((((&l.class * cfg.class)? + (&l.bbox_l1 * cfg.bbox_l1)?)?
+        let l = layer_loss(*layer, targets, &matches, num_gt, cfg, mask_basis)?;
+        let mut weighted = ((((&l.class * cfg.class)? + (&l.bbox_l1 * cfg.bbox_l1)?)?
             + (&l.giou * cfg.giou)?)?
             + (&l.mask * cfg.mask)?)?;
+        if mask_basis.is_some() {
+            weighted = (weighted + (&l.mask_dice * cfg.mask_dice)?)?;
+        }
         total = Some(match total {
             None => weighted,
             Some(t) => (t + weighted)?,
@@ -413,6 +461,7 @@ pub fn criterion(
         bbox_l1: l.bbox_l1.to_scalar()?,
         giou: l.giou.to_scalar()?,
         mask: l.mask.to_scalar()?,
+        mask_dice: l.mask_dice.to_scalar()?,
         num_gt: num_gt_count,
     })
 }
@@ -478,7 +527,7 @@ mod tests {
             boxes: &boxes,
             masks: &masks,
         };
-        let parts = criterion(&[layer], None, &targets, &cfg)?;
+        let parts = criterion(&[layer], None, &targets, &cfg, None)?;
         assert!(
             parts.bbox_l1.abs() < 1e-6 && parts.giou.abs() < 1e-5 && parts.mask.abs() < 1e-6,
             "{parts:?}"
@@ -487,20 +536,20 @@ mod tests {
         assert_eq!(parts.num_gt, 1);
         // Aux layers add their own loss: two copies of the layer give twice the total.
         let one: f32 = parts.total.to_scalar()?;
-        let two: f32 = criterion(&[layer, layer], None, &targets, &cfg)?
+        let two: f32 = criterion(&[layer, layer], None, &targets, &cfg, None)?
             .total
             .to_scalar()?;
         assert!((two - 2.0 * one).abs() < 1e-6);
         // A negative sample (no GT) still yields a finite class loss and zero box terms.
         let neg = vec![Target::default()];
-        let p = criterion(&[layer], None, &neg, &cfg)?;
+        let p = criterion(&[layer], None, &neg, &cfg, None)?;
         assert!(p.class > 0.0 && p.bbox_l1 == 0.0);
         // A crowd region covering the unmatched query removes its (confidently negative) class loss.
         let crowd = vec![Target {
             ignore: vec![[0.1, 0.1, 0.2, 0.2]],
             ..targets[0].clone()
         }];
-        let with_crowd = criterion(&[layer], None, &crowd, &cfg)?;
+        let with_crowd = criterion(&[layer], None, &crowd, &cfg, None)?;
         assert!(with_crowd.class < parts.class);
         Ok(())
     }
@@ -529,9 +578,72 @@ mod tests {
                 mask_beta: 1.0,
                 ..Default::default()
             },
+            None,
         )?;
         // smooth-L1(2, beta 1) = 1.5 and 0 for the other coefficient: mean 0.75.
         assert!((p.mask - 0.75).abs() < 1e-6, "{}", p.mask);
+        Ok(())
+    }
+
+    #[test]
+    fn dice_term_scores_decoded_overlap_and_trains_the_coefficients() -> Result<()> {
+        use crate::model::dct::{MaskCodec, MaskCodecConfig};
+        use candle_core::Var;
+        let dev = Device::Cpu;
+        let (r, m) = (16, 64);
+        let codec = MaskCodec::new(MaskCodecConfig {
+            resolution: r,
+            coefficients: m,
+        });
+        let basis = Tensor::from_vec(codec.basis(), (m, r * r), &dev)?;
+        // Target: the left half of the box; one prediction exact, one the right half.
+        let left: Vec<f32> = (0..r * r).map(|p| f32::from(p % r < r / 2)).collect();
+        let right: Vec<f32> = left.iter().map(|v| 1.0 - v).collect();
+        let target = Target {
+            boxes: vec![[0.5, 0.5, 0.2, 0.3]],
+            masks: vec![codec.encode(&left)],
+            shapes: vec![left.clone()],
+            ..Default::default()
+        };
+        let cfg = LossConfig {
+            mask_dice: 1.0,
+            ..Default::default()
+        };
+        let boxes = Tensor::from_slice(&[0.5f32, 0.5, 0.2, 0.3], (1, 1, 4), &dev)?;
+        let logits = Tensor::from_slice(&[3.0f32], (1, 1), &dev)?;
+        let dice_of = |coeffs: Vec<f32>| -> Result<(f32, Var)> {
+            let masks = Var::from_tensor(&Tensor::from_vec(coeffs, (1, 1, m), &dev)?)?;
+            let layer = LayerPreds {
+                logits: &logits,
+                boxes: &boxes,
+                masks: masks.as_tensor(),
+            };
+            let p = criterion(
+                &[layer],
+                None,
+                std::slice::from_ref(&target),
+                &cfg,
+                Some(&basis),
+            )?;
+            let g = p.total.backward()?;
+            assert!(
+                g.get(masks.as_tensor()).is_some(),
+                "no gradient to the mask"
+            );
+            Ok((p.mask_dice, masks))
+        };
+        let (exact, _) = dice_of(codec.encode(&left))?;
+        let (wrong, _) = dice_of(codec.encode(&right))?;
+        assert!(exact < 0.05, "exact mask: dice loss {exact}");
+        assert!(wrong > 0.9, "disjoint mask: dice loss {wrong}");
+        // Without a basis (or with weight 0) the term is off.
+        let layer = LayerPreds {
+            logits: &logits,
+            boxes: &boxes,
+            masks: &Tensor::from_vec(codec.encode(&right), (1, 1, m), &dev)?,
+        };
+        let off = criterion(&[layer], None, std::slice::from_ref(&target), &cfg, None)?;
+        assert_eq!(off.mask_dice, 0.0);
         Ok(())
     }
 
@@ -612,8 +724,8 @@ mod tests {
         };
         let p = out([-6.0, 6.0, 6.0, 6.0], [0.6, 0.6, 0.2, 0.2])?;
         let cfg = LossConfig::default();
-        let without = criterion(&[layer], None, std::slice::from_ref(&target), &cfg)?;
-        let with = criterion(&[layer], Some(&p), &[target], &cfg)?;
+        let without = criterion(&[layer], None, std::slice::from_ref(&target), &cfg, None)?;
+        let with = criterion(&[layer], Some(&p), &[target], &cfg, None)?;
         let want = 2.0 * v(&bad.class)? + 5.0 * v(&bad.bbox_l1)? + 2.0 * v(&bad.giou)?;
         assert!(
             (with.proposal - want).abs() < 1e-4,

@@ -25,6 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::model::checkpoint;
 use crate::model::config::ModelConfig;
+use crate::model::dct::MaskCodec;
 use crate::model::net::{PatchEmbedding, SkuPatchNet};
 use data::{AugmentConfig, Batch, DataConfig, Prefetcher, TrainData};
 use loss::{criterion, LayerPreds, LossConfig, LossParts};
@@ -145,6 +146,9 @@ pub struct LossRecord {
     pub bbox_l1: f32,
     pub giou: f32,
     pub mask: f32,
+    /// Dice loss of the final layer's decoded masks (0 when off).
+    #[serde(default)]
+    pub mask_dice: f32,
     /// Weighted two-stage proposal loss.
     #[serde(default)]
     pub proposal: f32,
@@ -196,6 +200,8 @@ pub struct Trainer {
     step: u64,
     history: Vec<LossRecord>,
     backbone_loaded: usize,
+    /// The mask codec's decoder matrix `[M, R*R]`, built when the Dice term is on.
+    mask_basis: Option<Tensor>,
 }
 
 impl Trainer {
@@ -278,6 +284,17 @@ impl Trainer {
             }
             None => (0, Vec::new()),
         };
+        let mask_basis = if cfg.loss.mask_dice > 0.0 {
+            let codec = MaskCodec::new(model_cfg.mask);
+            let c = codec.config();
+            Some(Tensor::from_vec(
+                codec.basis(),
+                (c.coefficients, c.resolution * c.resolution),
+                &device,
+            )?)
+        } else {
+            None
+        };
         Ok(Self {
             cfg,
             model_cfg,
@@ -288,6 +305,7 @@ impl Trainer {
             step,
             history,
             backbone_loaded,
+            mask_basis,
         })
     }
 
@@ -377,6 +395,7 @@ impl Trainer {
             preds.proposals.as_ref(),
             &batch.targets,
             &self.cfg.loss,
+            self.mask_basis.as_ref(),
         )
     }
 
@@ -413,6 +432,7 @@ impl Trainer {
             bbox_l1: parts.bbox_l1,
             giou: parts.giou,
             mask: parts.mask,
+            mask_dice: parts.mask_dice,
             proposal: parts.proposal,
             grad_norm: norm as f32,
             lr: lr as f32,
@@ -695,12 +715,13 @@ impl Progress {
         let n = self.window.len() as f32;
         let avg = |f: fn(&LossRecord) -> f32| self.window.iter().map(f).sum::<f32>() / n;
         let msg = format!(
-            "loss {:.4} (cls {:.4} l1 {:.4} giou {:.4} mask {:.4} prop {:.4}) |g| {:.3} lr {:.2e} fwd {:.2}s bwd {:.2}s",
+            "loss {:.4} (cls {:.4} l1 {:.4} giou {:.4} mask {:.4} dice {:.4} prop {:.4}) |g| {:.3} lr {:.2e} fwd {:.2}s bwd {:.2}s",
             avg(|r| r.total),
             avg(|r| r.class),
             avg(|r| r.bbox_l1),
             avg(|r| r.giou),
             avg(|r| r.mask),
+            avg(|r| r.mask_dice),
             avg(|r| r.proposal),
             avg(|r| r.grad_norm),
             r.lr,
