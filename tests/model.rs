@@ -96,6 +96,43 @@ fn output_shapes_tiny() {
 }
 
 #[test]
+fn batched_forward_equals_per_item_across_trunk_calls() {
+    // At 384 x 384 the trunk takes one scene per call: a batch of two scenes is two trunk calls whose
+    // levels are concatenated.
+    let mut cfg = ModelConfig::tiny();
+    cfg.canvas = [384, 384];
+    let vm = VarMap::new();
+    let net = tiny_net(&vm, &cfg);
+    let p = cfg.patch_size as usize;
+    let e = net.embed_patches(&rand_images(2, p, p, 30.0)).unwrap();
+    let images = Tensor::cat(
+        &[
+            &rand_images(1, 384, 384, 20.0),
+            &rand_images(1, 384, 384, 90.0),
+        ],
+        0,
+    )
+    .unwrap();
+    let batched = net.forward(&images, &[&e, &e]).unwrap();
+    let mut worst = 0f32;
+    for i in 0..2 {
+        let single = net
+            .forward(&images.narrow(0, i, 1).unwrap(), &[&e])
+            .unwrap();
+        for (a, b) in [
+            (&batched.boxes, &single.boxes),
+            (&batched.masks, &single.masks),
+        ] {
+            worst = worst.max(max_abs_diff(&a.narrow(0, i, 1).unwrap(), b) / max_abs(b).max(1.0));
+        }
+    }
+    assert!(worst <= 1e-4, "batched vs single differ by {worst}");
+    // The two scenes differ, so their predictions must too (the chunks were not mixed up).
+    let m = &batched.masks;
+    assert!(max_abs_diff(&m.get(0).unwrap(), &m.get(1).unwrap()) > 1e-6);
+}
+
+#[test]
 fn batched_forward_equals_per_item() {
     let cfg = ModelConfig::tiny();
     let vm = VarMap::new();

@@ -21,6 +21,13 @@ use crate::model::n_to_1::NToOne;
 use crate::model::proposals::{ProposalHead, ProposalOutput};
 use crate::model::similarity::SimilarityPrior;
 
+/// Input pixels per trunk call. The trunk's widest tensors (MBConv expansions: 96 channels at half
+/// resolution) grow with the batch, 113 MB each for 8 scenes of 384², and the allocator keeps their pages
+/// afterwards. One scene's worth per call bounds them at ~14 MB; the trunk kernels already use every
+/// core at batch 1, so larger calls buy nothing measurable (server under 8 clients: 185 calls in 20 s at
+/// one scene per call vs 170-177 unchunked; peak RSS 458-468 vs 591-620 MB).
+const TRUNK_PIXELS_PER_CALL: usize = 384 * 384;
+
 /// Final head outputs plus those of every earlier decoder layer (auxiliary losses).
 #[derive(Clone, Debug)]
 pub struct Predictions {
@@ -296,6 +303,25 @@ impl SkuPatchNet {
         self.pyramid_timed(images, &mut Clock::new(false))
     }
 
+    /// The trunk over a batch, [`TRUNK_PIXELS_PER_CALL`] input pixels per call, levels concatenated.
+    fn trunk_in_chunks(&self, x: &Tensor) -> Result<Vec<Tensor>> {
+        let (n, _, h, w) = x.dims4()?;
+        let per_call = (TRUNK_PIXELS_PER_CALL / (h * w).max(1)).max(1);
+        if n <= per_call {
+            return self.backbone.forward(x);
+        }
+        let mut parts: Vec<Vec<Tensor>> = Vec::new();
+        for start in (0..n).step_by(per_call) {
+            parts.push(
+                self.backbone
+                    .forward(&x.narrow(0, start, per_call.min(n - start))?)?,
+            );
+        }
+        (0..parts[0].len())
+            .map(|l| Tensor::cat(&parts.iter().map(|p| &p[l]).collect::<Vec<_>>(), 0))
+            .collect()
+    }
+
     fn pyramid_timed(&self, images: &Tensor, clock: &mut Clock) -> Result<Vec<Tensor>> {
         let x = self.backbone.normalize(images)?;
         // The colour statistics need only the input: pooled beside the trunk.
@@ -310,7 +336,7 @@ impl SkuPatchNet {
                 .collect::<Result<Vec<_>>>()
                 .map(Some)
         };
-        let (feats, colour_pools) = rayon::join(|| self.backbone.forward(&x), colour_pools);
+        let (feats, colour_pools) = rayon::join(|| self.trunk_in_chunks(&x), colour_pools);
         let (mut feats, colour_pools) = (feats?, colour_pools?);
         clock.mark("trunk");
         if !self.cfg.train_backbone {
