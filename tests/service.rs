@@ -256,19 +256,21 @@ async fn segment_returns_decodable_instances() {
     server.shutdown().await.unwrap();
 }
 
-/// End to end on a synthetic auto-store bin of SKUs the model never saw: register one SKU's photos,
-/// ask for it, and some answer must cover one of its visible instances (mask IoU >= 0.5). Guards the
-/// whole path (decode, letterbox, forward, mask paste-back, RLE) against geometry slips that the
-/// format checks above would pass. Deterministic: the scene comes from a fixed synth seed.
+/// End to end on three synthetic auto-store bins of SKUs the model never saw: register their photos,
+/// ask each bin for its most visible SKU; in every bin some answer must cover one of its visible
+/// instances (mask IoU >= 0.5), and in at least two the top-scored answer must. Guards the whole path
+/// (decode, letterbox, forward, mask paste-back, RLE, ranking) against geometry slips that the format
+/// checks above would pass. Deterministic: the scenes come from a fixed synth seed.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn segment_finds_an_unseen_sku_in_a_synthetic_bin() {
+async fn segment_finds_unseen_skus_in_synthetic_bins() {
     use skupatch::dataset::DatasetDir;
     use skupatch::synth::{generate, Split, SynthConfig};
+    const SCENES: usize = 3;
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("bin");
     generate(&SynthConfig {
         out_dir: data.clone(),
-        scenes: 1,
+        scenes: SCENES,
         skus: 4,
         patches_per_sku: 5,
         seed: 11,
@@ -278,97 +280,111 @@ async fn segment_finds_an_unseen_sku_in_a_synthetic_bin() {
     })
     .unwrap();
     let ds = DatasetDir::open(&data).unwrap();
-    let image = &ds.coco.images[0];
-    // The SKU with the largest visible instance.
-    let target = ds
-        .coco
-        .annotations
-        .iter()
-        .filter(|a| a.iscrowd == 0)
-        .max_by(|a, b| a.area.total_cmp(&b.area))
-        .unwrap();
-    let sku = &ds
-        .coco
-        .categories
-        .iter()
-        .find(|c| c.id == target.category_id)
-        .unwrap()
-        .name;
-    let gts: Vec<Rle> = ds
-        .coco
-        .annotations
-        .iter()
-        .filter(|a| a.category_id == target.category_id && a.iscrowd == 0)
-        .map(|a| {
-            let [h, w] = a.segmentation.size;
-            Rle::from_compressed(&a.segmentation.counts, h, w).unwrap()
-        })
-        .collect();
-
     let server = start(config(&dir.path().join("t.db"))).await;
     let (mut reg, mut seg) = clients(&server).await;
-    let patches = ds
-        .patch_paths(sku)
-        .unwrap()
-        .iter()
-        .map(|p| std::fs::read(p).unwrap())
-        .collect();
-    reg.register_sku(RegisterSkuRequest {
-        sku_id: sku.clone(),
-        patches,
-        display_name: String::new(),
-    })
-    .await
-    .unwrap();
-    let resp = seg
-        .segment(segment_req(
-            std::fs::read(ds.image_path(image)).unwrap(),
-            &[sku.as_str()],
-        ))
-        .await
-        .unwrap()
-        .into_inner();
-    let best = resp
-        .instances
-        .iter()
-        .map(|inst| {
-            let m = inst.mask.as_ref().unwrap();
-            let rle = Rle::from_compressed(&m.counts, m.height, m.width).unwrap();
-            gts.iter()
-                .map(|g| skupatch::rle::iou(&rle, g, false))
-                .fold(0.0, f64::max)
+    let sku_name = |id: u64| {
+        ds.coco
+            .categories
+            .iter()
+            .find(|c| c.id == id)
+            .unwrap()
+            .name
+            .clone()
+    };
+    for c in &ds.coco.categories {
+        let patches = ds
+            .patch_paths(&c.name)
+            .unwrap()
+            .iter()
+            .map(|p| std::fs::read(p).unwrap())
+            .collect();
+        reg.register_sku(RegisterSkuRequest {
+            sku_id: c.name.clone(),
+            patches,
+            display_name: String::new(),
         })
-        .fold(0.0, f64::max);
-    eprintln!(
-        "{} answers, best mask IoU with one of {} visible {sku} instances: {best:.3}",
-        resp.instances.len(),
-        gts.len()
-    );
-    assert!(
-        best >= 0.5,
-        "best mask IoU with a visible {sku} instance: {best:.3} over {} answers",
-        resp.instances.len()
-    );
-    // Leaving the threshold 0 applies the checkpoint's measured operating threshold: fewer answers,
-    // all above it, and still one on a visible instance.
+        .await
+        .unwrap();
+    }
     let shipped = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/cpu/config.json");
     let cut = serde_json::from_slice::<skupatch::model::config::ModelConfig>(
         &std::fs::read(shipped).unwrap(),
     )
     .unwrap()
     .default_score_threshold();
-    let mut req = segment_req(
-        std::fs::read(ds.image_path(image)).unwrap(),
-        &[sku.as_str()],
-    );
-    req.score_threshold = 0.0;
-    let kept = seg.segment(req).await.unwrap().into_inner().instances;
+    let mut top_hits = 0;
+    for image in &ds.coco.images {
+        // Per bin, the SKU with the largest visible instance, and all of its visible instances.
+        let target = ds
+            .coco
+            .annotations
+            .iter()
+            .filter(|a| a.image_id == image.id && a.iscrowd == 0)
+            .max_by(|a, b| a.area.total_cmp(&b.area))
+            .unwrap();
+        let sku = sku_name(target.category_id);
+        let gts: Vec<Rle> = ds
+            .coco
+            .annotations
+            .iter()
+            .filter(|a| {
+                a.image_id == image.id && a.category_id == target.category_id && a.iscrowd == 0
+            })
+            .map(|a| {
+                let [h, w] = a.segmentation.size;
+                Rle::from_compressed(&a.segmentation.counts, h, w).unwrap()
+            })
+            .collect();
+        let bytes = std::fs::read(ds.image_path(image)).unwrap();
+        let resp = seg
+            .segment(segment_req(bytes.clone(), &[sku.as_str()]))
+            .await
+            .unwrap()
+            .into_inner();
+        let ious: Vec<f64> = resp
+            .instances
+            .iter()
+            .map(|inst| {
+                let m = inst.mask.as_ref().unwrap();
+                let rle = Rle::from_compressed(&m.counts, m.height, m.width).unwrap();
+                gts.iter()
+                    .map(|g| skupatch::rle::iou(&rle, g, false))
+                    .fold(0.0, f64::max)
+            })
+            .collect();
+        let best = ious.iter().copied().fold(0.0, f64::max);
+        // Answers come sorted by score: the first is the service's best guess.
+        let top = ious.first().copied().unwrap_or(0.0);
+        eprintln!(
+            "{}: {} answers, best mask IoU with one of {} visible {sku} instances {best:.3}, top-scored {top:.3}",
+            image.file_name,
+            resp.instances.len(),
+            gts.len()
+        );
+        assert!(
+            best >= 0.5,
+            "{}: best mask IoU with a visible {sku} instance: {best:.3} over {} answers",
+            image.file_name,
+            resp.instances.len()
+        );
+        top_hits += usize::from(top >= 0.5);
+        // Leaving the threshold 0 applies the checkpoint's measured operating threshold: fewer answers,
+        // all above it, and still at least one.
+        let mut req = segment_req(bytes, &[sku.as_str()]);
+        req.score_threshold = 0.0;
+        let kept = seg.segment(req).await.unwrap().into_inner().instances;
+        assert!(
+            !kept.is_empty(),
+            "{}: nothing above the operating threshold {cut}",
+            image.file_name
+        );
+        assert!(kept.len() <= resp.instances.len());
+        assert!(kept.iter().all(|i| i.score >= cut), "{cut}: {kept:?}");
+    }
     assert!(
-        !kept.is_empty(),
-        "nothing above the operating threshold {cut}"
+        top_hits + 1 >= SCENES,
+        "the top-scored answer hit a visible instance in only {top_hits} of {SCENES} bins"
     );
-    assert!(kept.len() <= resp.instances.len());
-    assert!(kept.iter().all(|i| i.score >= cut), "{cut}: {kept:?}");
     server.shutdown().await.unwrap();
 }
 
