@@ -219,11 +219,8 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
 fn main() {
     skupatch::cpu_tuning::tune_process();
     let a = args();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
+    // The server's runtime; the in-process clients share it, as before (2 workers on these machines).
+    let rt = skupatch::api::runtime().unwrap();
     let results: Vec<RunResult> = rt.block_on(async { vec![run(&a, 8).await, run(&a, 1).await] });
     println!(
         "\nload: {} clients x {:.0} s, {} SKU(s) per call, 640x480 PNG scene, model {}",

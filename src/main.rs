@@ -238,14 +238,7 @@ fn main() -> Result<()> {
 }
 
 fn serve(cfg: ServeConfig) -> Result<()> {
-    // Image decoding and post-processing run on the blocking pool. Left at tokio's default (up to 512
-    // threads), concurrent calls each get a thread, and each thread's allocator heap keeps the pages of
-    // its full-resolution buffers: the pool is sized to the cores, which the work is bound by anyway.
-    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .max_blocking_threads(cores.max(2))
-        .build()?;
+    let rt = skupatch::api::runtime()?;
     rt.block_on(async move {
         if let Some(addr) = cfg.metrics_listen {
             skupatch::api::install_metrics(addr)?;

@@ -277,6 +277,21 @@ fn too_large_is_resource_exhausted<B>(mut resp: http::Response<B>) -> http::Resp
     resp
 }
 
+/// The tokio runtime the server runs on (`serve`, and the load bench so it measures the same thing).
+/// Image decoding and post-processing run on the blocking pool. Left at tokio's default (up to 512
+/// threads), concurrent calls each get a thread, and each thread's allocator heap keeps the pages of
+/// its full-resolution buffers: the pool is sized to the cores, which that work is bound by anyway.
+pub fn runtime() -> std::io::Result<tokio::runtime::Runtime> {
+    let cores = std::thread::available_parallelism()
+        .map_or(2, |n| n.get())
+        .max(2);
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(cores)
+        .max_blocking_threads(cores)
+        .enable_all()
+        .build()
+}
+
 /// SIGINT or SIGTERM.
 pub async fn shutdown_signal() {
     let ctrl_c = async {
