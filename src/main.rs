@@ -167,7 +167,7 @@ struct EvalArgs {
     #[arg(long, default_value_t = 0.5)]
     mask_threshold: f32,
     /// Mask NMS IoU threshold (1 keeps every detection).
-    #[arg(long, default_value_t = 0.7)]
+    #[arg(long, default_value_t = skupatch::postprocess::DEFAULT_NMS_IOU)]
     nms_iou: f32,
     /// Score rule instead of the checkpoint's.
     #[arg(long, value_enum)]
@@ -275,8 +275,7 @@ fn segment(a: SegmentArgs) -> Result<()> {
             .score_threshold
             .unwrap_or_else(|| pipeline.config().default_score_threshold()),
         max_instances: a.max_instances,
-        mask_threshold: 0.5,
-        nms_iou: Some(0.7),
+        ..skupatch::postprocess::PostprocessConfig::default()
     };
     let instances = pipeline.segment(&scene, &[&emb], &pp)?.remove(0);
     let ms = t.elapsed().as_secs_f64() * 1e3;

@@ -84,6 +84,12 @@ pub struct RawDetections {
     pub mask_coeffs: Vec<Vec<f32>>,
 }
 
+/// Mask IoU above which a lower-scored instance is dropped as a duplicate. 0.5 rather than 0.7: on
+/// `data/heldout` (stage-5 checkpoint, 5 patches) mask mAP50 easy / hard 0.947 / 0.603 -> 0.953 / 0.606 and
+/// F1 at the best threshold 0.66 -> 0.69 (0.4: F1 0.70 but hard 0.601). Two items of one SKU in a bin
+/// rarely share half their pixels; two queries on one item often do.
+pub const DEFAULT_NMS_IOU: f32 = 0.5;
+
 #[derive(Debug, Clone, Copy)]
 pub struct PostprocessConfig {
     /// Keep detections with score >= this.
@@ -102,7 +108,7 @@ impl Default for PostprocessConfig {
             score_threshold: 0.5,
             max_instances: 100,
             mask_threshold: 0.5,
-            nms_iou: Some(0.7),
+            nms_iou: Some(DEFAULT_NMS_IOU),
         }
     }
 }

@@ -106,8 +106,7 @@ impl SegmenterService {
         let pp = PostprocessConfig {
             score_threshold,
             max_instances: max_instances as usize,
-            mask_threshold: 0.5,
-            nms_iou: Some(0.7),
+            ..PostprocessConfig::default()
         };
         let pipeline = engine.pipeline.clone();
         let sku_ids = req.sku_ids;

@@ -21,7 +21,7 @@ pub struct PredictConfig {
     pub patch_counts: Vec<usize>,
     /// Only the first N images.
     pub limit: Option<usize>,
-    /// Mask NMS IoU (the service's default is 0.7; `None` turns NMS off).
+    /// Mask NMS IoU (the service uses [`crate::postprocess::DEFAULT_NMS_IOU`]; `None` turns NMS off).
     pub nms_iou: Option<f32>,
     /// Soft-mask level at which a pixel is object (the service uses 0.5).
     pub mask_threshold: f32,
