@@ -338,10 +338,6 @@ fn train(a: TrainArgs) -> Result<()> {
     if let Some(w) = a.warmup_steps {
         cfg.warmup_steps = w;
     }
-    anyhow::ensure!(
-        a.mask_dice >= 0.0 && a.mask_dice.is_finite(),
-        "--mask-dice must be a non-negative weight"
-    );
     cfg.loss.mask_dice = a.mask_dice;
     if let Some(path) = &a.model_config {
         let text =

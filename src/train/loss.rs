@@ -611,7 +611,7 @@ mod tests {
         };
         let boxes = Tensor::from_slice(&[0.5f32, 0.5, 0.2, 0.3], (1, 1, 4), &dev)?;
         let logits = Tensor::from_slice(&[3.0f32], (1, 1), &dev)?;
-        let dice_of = |coeffs: Vec<f32>| -> Result<(f32, Var)> {
+        let dice_of = |coeffs: Vec<f32>| -> Result<f32> {
             let masks = Var::from_tensor(&Tensor::from_vec(coeffs, (1, 1, m), &dev)?)?;
             let layer = LayerPreds {
                 logits: &logits,
@@ -630,10 +630,10 @@ mod tests {
                 g.get(masks.as_tensor()).is_some(),
                 "no gradient to the mask"
             );
-            Ok((p.mask_dice, masks))
+            Ok(p.mask_dice)
         };
-        let (exact, _) = dice_of(codec.encode(&left))?;
-        let (wrong, _) = dice_of(codec.encode(&right))?;
+        let exact = dice_of(codec.encode(&left))?;
+        let wrong = dice_of(codec.encode(&right))?;
         assert!(exact < 0.05, "exact mask: dice loss {exact}");
         assert!(wrong > 0.9, "disjoint mask: dice loss {wrong}");
         // Without a basis (or with weight 0) the term is off.

@@ -133,6 +133,10 @@ impl TrainConfig {
             (0.0..=1.0).contains(&self.negative_fraction),
             "negative_fraction must be in [0, 1]"
         );
+        ensure!(
+            self.loss.mask_dice >= 0.0 && self.loss.mask_dice.is_finite(),
+            "the mask Dice weight must be non-negative"
+        );
         Ok(())
     }
 }
