@@ -187,6 +187,43 @@ impl MultiHeadAttention {
         let v = split(apply_linear(&self.v, kv_in)?, nk)?;
         self.attend(&q, &k, &v, (b, nq, d))
     }
+
+    /// The key side of [`MultiHeadAttention::forward`] alone, for when it is ready before the
+    /// queries are: `kv_in` `[B, Nk, d]` projected and split into heads.
+    pub fn keys_values(&self, kv_in: &Tensor, pos_k: Option<&Tensor>) -> Result<KeysValues> {
+        let (b, nk, _) = kv_in.dims3()?;
+        let split = |t: Tensor| -> Result<Tensor> {
+            t.reshape((b, nk, self.heads, self.head_dim))?
+                .transpose(1, 2)?
+                .contiguous()
+        };
+        Ok(KeysValues {
+            k: split(apply_linear(&self.k, &add_pos(kv_in, pos_k)?)?)?,
+            v: split(apply_linear(&self.v, kv_in)?)?,
+        })
+    }
+
+    /// [`MultiHeadAttention::forward`] on keys and values from [`MultiHeadAttention::keys_values`].
+    pub fn forward_kv(
+        &self,
+        q_in: &Tensor,
+        pos_q: Option<&Tensor>,
+        kv: &KeysValues,
+    ) -> Result<Tensor> {
+        let (b, nq, d) = q_in.dims3()?;
+        let q = apply_linear(&self.q, &add_pos(q_in, pos_q)?)?
+            .reshape((b, nq, self.heads, self.head_dim))?
+            .transpose(1, 2)?
+            .contiguous()?;
+        self.attend(&q, &kv.k, &kv.v, (b, nq, d))
+    }
+}
+
+/// Projected keys and values `[B, H, Nk, dh]` of one attention.
+#[derive(Clone, Debug)]
+pub struct KeysValues {
+    k: Tensor,
+    v: Tensor,
 }
 
 /// `LN(x + MHA(x, kv))`: the post-norm residual wrapper used by every attention in the net.
@@ -218,6 +255,22 @@ impl AttentionBlock {
     /// Self-attention: queries, keys and values from `x`.
     pub fn forward_self(&self, x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
         let y = self.attn.forward_self(x, pos)?;
+        self.norm.forward(&(x + y)?)
+    }
+
+    /// See [`MultiHeadAttention::keys_values`].
+    pub fn keys_values(&self, kv: &Tensor, pos_k: Option<&Tensor>) -> Result<KeysValues> {
+        self.attn.keys_values(kv, pos_k)
+    }
+
+    /// [`AttentionBlock::forward`] on keys and values projected beforehand.
+    pub fn forward_kv(
+        &self,
+        x: &Tensor,
+        pos_q: Option<&Tensor>,
+        kv: &KeysValues,
+    ) -> Result<Tensor> {
+        let y = self.attn.forward_kv(x, pos_q, kv)?;
         self.norm.forward(&(x + y)?)
     }
 }

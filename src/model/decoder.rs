@@ -207,34 +207,75 @@ impl Decoder {
         {
             candle_core::bail!("decoder: expected {} levels", self.levels);
         }
+        // Eq. 4 reads an image level and the patch, never the objects, and only a layer's box feeds
+        // the next layer: so layer i+1's image update and layer i's class and mask heads run beside
+        // layer i+1's object update (at batch 1 the object chain alone leaves a core idle).
+        let eq4 = |i: usize, image: &Tensor| -> Result<Tensor> {
+            let l = self.level_of(i);
+            self.layers[i]
+                .image_from_patch
+                .forward(image, &x.patch[l], Some(&x.image[l].pos), None)
+        };
+        let n = self.layers.len();
+        let l0 = self.level_of(0);
+        fused[l0] = eq4(0, &fused[l0])?;
+        let mut layer_image = fused[l0].clone();
         let mut objects = x.objects.clone();
         let mut reference = x.reference.clone();
-        let mut outputs = Vec::with_capacity(self.layers.len());
+        // (objects, boxes) of the previous layer, whose class and mask heads have not run yet.
+        let mut pending: Option<(Tensor, Tensor)> = None;
+        let mut outputs = Vec::with_capacity(n);
         for (i, layer) in self.layers.iter().enumerate() {
-            let l = self.level_of(i);
-            let lvl = &x.image[l];
-            // eq. 4: patch-aware image features of this level.
-            fused[l] =
-                layer
-                    .image_from_patch
-                    .forward(&fused[l], &x.patch[l], Some(&lvl.pos), None)?;
-            // eq. 5: objects read D sampled tokens around their reference boxes.
-            objects = layer.deformable.forward(&DeformableInput {
-                objects: &objects,
-                query_pos: x.query_pos,
-                reference: &reference,
-                image: &fused[l],
-                h: lvl.h,
-                w: lvl.w,
-            })?;
-            objects = layer
-                .objects_self
-                .forward_self(&objects, Some(x.query_pos))?;
-            objects = layer.ffn.forward(&objects)?;
-            let out = layer.heads.forward(&objects, &reference)?;
-            reference = out.boxes.detach();
-            outputs.push(out);
+            let lvl = &x.image[self.level_of(i)];
+            let next_image = (i + 1 < n).then(|| fused[self.level_of(i + 1)].clone());
+            let object_step = || -> Result<(Tensor, Tensor)> {
+                // eq. 5: objects read D sampled tokens around their reference boxes.
+                let o = layer.deformable.forward(&DeformableInput {
+                    objects: &objects,
+                    query_pos: x.query_pos,
+                    reference: &reference,
+                    image: &layer_image,
+                    h: lvl.h,
+                    w: lvl.w,
+                })?;
+                let o = layer.objects_self.forward_self(&o, Some(x.query_pos))?;
+                let o = layer.ffn.forward(&o)?;
+                let boxes = layer.heads.boxes(&o, &reference)?;
+                Ok((o, boxes))
+            };
+            let side_step = || -> Result<(Option<Tensor>, Option<LayerOutput>)> {
+                let image = next_image.map(|img| eq4(i + 1, &img)).transpose()?;
+                let done = match &pending {
+                    Some((o, boxes)) => Some(self.finish(i - 1, o, boxes)?),
+                    None => None,
+                };
+                Ok((image, done))
+            };
+            let (step, side) = rayon::join(object_step, side_step);
+            let ((o, boxes), (image, done)) = (step?, side?);
+            outputs.extend(done);
+            if let Some(image) = image {
+                let l = self.level_of(i + 1);
+                fused[l] = image;
+                layer_image = fused[l].clone();
+            }
+            reference = boxes.detach();
+            objects = o.clone();
+            pending = Some((o, boxes));
+        }
+        if let Some((o, boxes)) = &pending {
+            outputs.push(self.finish(n - 1, o, boxes)?);
         }
         Ok(outputs)
+    }
+
+    /// Layer `i`'s class and mask heads on its objects, joined with its boxes.
+    fn finish(&self, i: usize, objects: &Tensor, boxes: &Tensor) -> Result<LayerOutput> {
+        let (logits, masks) = self.layers[i].heads.class_and_mask(objects)?;
+        Ok(LayerOutput {
+            logits,
+            boxes: boxes.clone(),
+            masks,
+        })
     }
 }

@@ -12,7 +12,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::attention::{AttentionBlock, FeedForward};
+use crate::model::attention::{AttentionBlock, FeedForward, KeysValues};
 use crate::model::swin::{WindowBlock, WindowBlockConfig};
 
 /// Sizes of one encoder layer.
@@ -83,8 +83,9 @@ impl EncoderLayer {
         })
     }
 
-    /// Steps 1-3: the new image and patch tokens of this level (they do not read the objects).
-    pub fn update_image(&self, image: &ImageLevel, patch: &Tensor) -> Result<(Tensor, Tensor)> {
+    /// Steps 1-3: the new image and patch tokens of this level (they do not read the objects), and
+    /// the keys and values step 4 reads from the new image tokens.
+    pub fn update_image(&self, image: &ImageLevel, patch: &Tensor) -> Result<ImageUpdate> {
         let pos = Some(&image.pos);
         // eq. 1: highlight image regions that look like the patch.
         let z_i = self
@@ -99,23 +100,35 @@ impl EncoderLayer {
             .window
             .forward(&z_i.reshape((b, image.h, image.w, d))?)?
             .reshape((b, n, d))?;
-        Ok((z_i, z_p))
+        let objects_kv = self.objects_from_image.keys_values(&z_i, pos)?;
+        Ok(ImageUpdate {
+            image: z_i,
+            patch: z_p,
+            objects_kv,
+        })
     }
 
-    /// Steps 4-5: eq. 3 on the updated image tokens `z_i`, then object self-attention and FFN.
+    /// Steps 4-5: eq. 3 on the updated image tokens (their keys and values), then object
+    /// self-attention and FFN.
     pub fn update_objects(
         &self,
         objects: &Tensor,
-        z_i: &Tensor,
-        image_pos: &Tensor,
+        image_kv: &KeysValues,
         query_pos: &Tensor,
     ) -> Result<Tensor> {
-        let z_o =
-            self.objects_from_image
-                .forward(objects, z_i, Some(query_pos), Some(image_pos))?;
+        let z_o = self
+            .objects_from_image
+            .forward_kv(objects, Some(query_pos), image_kv)?;
         let z_o = self.objects_self.forward_self(&z_o, Some(query_pos))?;
         self.objects_ffn.forward(&z_o)
     }
+}
+
+/// Steps 1-3 of one level: new image and patch tokens, and eq. 3's keys and values.
+pub struct ImageUpdate {
+    pub image: Tensor,
+    pub patch: Tensor,
+    pub objects_kv: KeysValues,
 }
 
 #[derive(Clone, Debug)]
@@ -147,7 +160,7 @@ impl Encoder {
         // Steps 1-3 of a level read only that level, so they run for all levels at once: the finest
         // level (most tokens) on one side, the coarser ones on the other. At batch 1 a forward pass
         // keeps ~1.2 of 2 cores busy (many small ops); this overlaps them.
-        let run = |range: std::ops::Range<usize>| -> Result<Vec<(Tensor, Tensor)>> {
+        let run = |range: std::ops::Range<usize>| -> Result<Vec<ImageUpdate>> {
             range
                 .map(|l| self.layers[l].update_image(&state.image[l], &state.patch[l]))
                 .collect()
@@ -161,15 +174,11 @@ impl Encoder {
         } else {
             run(0..n)?
         };
-        for (l, (layer, (z_i, z_p))) in self.layers.iter().zip(updates).enumerate() {
-            state.objects = layer.update_objects(
-                &state.objects,
-                &z_i,
-                &state.image[l].pos,
-                &state.query_pos,
-            )?;
-            state.image[l].tokens = z_i;
-            state.patch[l] = z_p;
+        for (l, (layer, u)) in self.layers.iter().zip(updates).enumerate() {
+            state.objects =
+                layer.update_objects(&state.objects, &u.objects_kv, &state.query_pos)?;
+            state.image[l].tokens = u.image;
+            state.patch[l] = u.patch;
         }
         Ok(state)
     }

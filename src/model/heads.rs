@@ -108,17 +108,28 @@ impl Heads {
 
     /// `objects` `[B, K, d]`, `reference` `[B, K, 4]` boxes the box head refines.
     pub fn forward(&self, objects: &Tensor, reference: &Tensor) -> Result<LayerOutput> {
-        let logits = self.class.forward(objects)?.squeeze(2)?;
-        let delta = self.boxes.forward(objects)?;
-        let boxes = candle_nn::ops::sigmoid(&(inverse_sigmoid(reference)? + delta)?)?;
-        let masks = self
-            .mask
-            .forward(objects)?
-            .broadcast_mul(&self.mask_scale)?;
+        let boxes = self.boxes(objects, reference)?;
+        let (logits, masks) = self.class_and_mask(objects)?;
         Ok(LayerOutput {
             logits,
             boxes,
             masks,
         })
+    }
+
+    /// The box head alone: `[B, K, 4]`, the only output the next decoder layer reads.
+    pub fn boxes(&self, objects: &Tensor, reference: &Tensor) -> Result<Tensor> {
+        let delta = self.boxes.forward(objects)?;
+        candle_nn::ops::sigmoid(&(inverse_sigmoid(reference)? + delta)?)
+    }
+
+    /// Class logits `[B, K]` and mask vectors `[B, K, M]`.
+    pub fn class_and_mask(&self, objects: &Tensor) -> Result<(Tensor, Tensor)> {
+        let logits = self.class.forward(objects)?.squeeze(2)?;
+        let masks = self
+            .mask
+            .forward(objects)?
+            .broadcast_mul(&self.mask_scale)?;
+        Ok((logits, masks))
     }
 }
