@@ -1,6 +1,7 @@
 //! Process tuning for the binaries on small CPU machines: mimalloc (their global allocator) keeps freed
-//! pages, and candle's elementwise thread pool spins less before parking. Call [`tune_process`] first
-//! thing in `main`, before any tensor work.
+//! pages, candle's elementwise thread pool spins less before parking, and candle's thread count is
+//! given once instead of being looked up on every matmul. Call [`tune_process`] first thing in `main`,
+//! before any tensor work.
 
 /// Spin iterations of candle's barrier-pool workers before they park (candle's default is 25,000).
 /// On 2 cores an idle worker that spins takes the core from the rayon/gemm threads doing the next
@@ -9,9 +10,12 @@
 /// machine was too noisy to rank them.
 pub const CANDLE_SPIN_LIMIT: &str = "2000";
 
-/// Applies both settings; an explicit `MIMALLOC_PURGE_DELAY` or `CANDLE_BARRIER_POOL_SPIN_LIMIT` in the
-/// environment wins (mimalloc reads its variable itself).
+/// Applies the settings; an explicit `MIMALLOC_PURGE_DELAY`, `CANDLE_BARRIER_POOL_SPIN_LIMIT` or
+/// `RAYON_NUM_THREADS` in the environment wins (mimalloc reads its variable itself).
 pub fn tune_process() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        set_thread_count();
+    }
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
         retain_freed_memory();
     }
@@ -19,6 +23,17 @@ pub fn tune_process() {
         // Read once, when candle creates its pool on the first parallel op: still single-threaded here.
         std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", CANDLE_SPIN_LIMIT);
     }
+}
+
+/// Sets `RAYON_NUM_THREADS` to the physical core count. candle sizes every matmul's parallelism with
+/// `get_num_threads()`, which without that variable counts the physical cores by opening and parsing
+/// /proc/cpuinfo, on every call. The same count, given once: a forward pass at batch 1 took ~20 ms
+/// less CPU (alternated runs, ~115 against ~138 ms per pass).
+pub fn set_thread_count() {
+    std::env::set_var(
+        "RAYON_NUM_THREADS",
+        num_cpus::get_physical().max(1).to_string(),
+    );
 }
 
 /// `mi_option_purge_delay` in mimalloc's `mi_option_t` (stable since mimalloc 2.1; the sys crate does
@@ -43,6 +58,17 @@ pub fn purge_delay_ms() -> std::os::raw::c_long {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn thread_count_is_given_to_candle_once() {
+        super::set_thread_count();
+        let n: usize = std::env::var("RAYON_NUM_THREADS")
+            .expect("tune_process sets RAYON_NUM_THREADS")
+            .parse()
+            .expect("a number");
+        assert!(n >= 1);
+        assert_eq!(candle_core::utils::get_num_threads(), n);
+    }
+
     #[test]
     fn purge_delay_option_is_the_one_set() {
         // mimalloc's default is a positive delay (10 ms in v2, 1000 ms in v3): index 15 is that option.
