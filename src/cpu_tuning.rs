@@ -1,20 +1,39 @@
 //! Process tuning for the binaries on small CPU machines: mimalloc (their global allocator) keeps freed
-//! pages, candle's elementwise thread pool spins less before parking, and candle's thread count is
-//! given once instead of being looked up on every matmul. Call [`tune_process`] first thing in `main`,
+//! pages, candle's elementwise ops run on the calling thread, and candle's thread count is given once
+//! instead of being looked up on every matmul. Call [`tune_process`] first thing in `main`,
 //! before any tensor work.
 
-/// Spin iterations of candle's barrier-pool workers before they park (candle's default is 25,000).
+/// Spin iterations of candle's barrier-pool workers before they park (candle's default is 25,000), for
+/// when `CANDLE_NUM_THREADS` > 1 gives that pool workers.
 /// On 2 cores an idle worker that spins takes the core from the rayon/gemm threads doing the next
 /// matmul. 60 forward passes (`benches/model.rs --loop-forward 60`, runs alternated) used 7.5, 7.4,
 /// 8.2 and 7.2 s of CPU with the default, 6.2, 5.9, 7.6 and 6.7 s at 2,000; wall time on this shared
 /// machine was too noisy to rank them.
 pub const CANDLE_SPIN_LIMIT: &str = "2000";
 
-/// Applies the settings; an explicit `MIMALLOC_PURGE_DELAY`, `CANDLE_BARRIER_POOL_SPIN_LIMIT` or
-/// `RAYON_NUM_THREADS` in the environment wins (mimalloc reads its variable itself).
+/// Threads of candle's elementwise pool (`CANDLE_NUM_THREADS`; 1 = the calling thread alone, no
+/// workers). candle hands every elementwise op over 64K elements (a 576 x 128 token map already) to
+/// that pool: it wakes a parked worker and takes one process-wide lock, so the network's own parallel
+/// branches (`rayon::join`) queue behind each other, and on 2 cores the wake costs more than the split
+/// saves. Matmuls keep both cores (they size themselves from `RAYON_NUM_THREADS`). Alternated runs,
+/// training paused: batch-1 forward ~95 -> ~80 ms wall (~126 -> ~106 ms CPU), batch 8 ~550 -> ~530 ms,
+/// a training step unchanged within the noise. Applied up to [`SMALL_MACHINE_CORES`] physical cores;
+/// larger machines keep candle's pool, where splitting big ops can pay.
+pub const ELEMENTWISE_THREADS: &str = "1";
+
+/// Physical cores up to which [`ELEMENTWISE_THREADS`] applies (measured on 2).
+pub const SMALL_MACHINE_CORES: usize = 4;
+
+/// Applies the settings; an explicit `MIMALLOC_PURGE_DELAY`, `CANDLE_NUM_THREADS`,
+/// `CANDLE_BARRIER_POOL_SPIN_LIMIT` or `RAYON_NUM_THREADS` in the environment wins (mimalloc reads
+/// its variable itself).
 pub fn tune_process() {
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         set_thread_count();
+    }
+    let cores = candle_core::utils::get_num_threads();
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() && cores <= SMALL_MACHINE_CORES {
+        std::env::set_var("CANDLE_NUM_THREADS", ELEMENTWISE_THREADS);
     }
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
         retain_freed_memory();
