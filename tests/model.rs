@@ -712,3 +712,42 @@ fn two_stage_scores_follow_the_rule_and_queries_start_at_top_proposals() {
         }
     }
 }
+
+#[test]
+fn interleaved_scenes_in_halves_equal_per_item() {
+    // Scene 0 holds three items (its trunk runs once, in one half), scenes 1 and 2 one each; the
+    // items are interleaved so the halves' outputs must be put back in order.
+    let cfg = ModelConfig::tiny();
+    let vm = VarMap::new();
+    let net = tiny_net(&vm, &cfg);
+    let p = cfg.patch_size as usize;
+    let embs: Vec<PatchEmbedding> = (0..3)
+        .map(|k| {
+            net.embed_patches(&rand_images(1 + k, p, p, 30.0 * k as f64))
+                .unwrap()
+        })
+        .collect();
+    let [w, h] = cfg.canvas;
+    let scenes = rand_images(3, h as usize, w as usize, 11.0);
+    let scene_of = [1usize, 0, 2, 0, 0];
+    let items = [&embs[0], &embs[1], &embs[2], &embs[2], &embs[0]];
+    let batched = net.forward_scenes(&scenes, &scene_of, &items).unwrap();
+    assert_eq!(batched.logits.dims(), &[5, cfg.num_queries]);
+    let mut worst = 0f32;
+    for (i, (&s, e)) in scene_of.iter().zip(items).enumerate() {
+        let single = net.forward(&scenes.narrow(0, s, 1).unwrap(), &[e]).unwrap();
+        for (a, b) in [
+            (&batched.logits, &single.logits),
+            (&batched.boxes, &single.boxes),
+            (&batched.masks, &single.masks),
+            (&batched.aux[0].masks, &single.aux[0].masks),
+            (
+                batched.query_proposal_logits.as_ref().unwrap(),
+                single.query_proposal_logits.as_ref().unwrap(),
+            ),
+        ] {
+            worst = worst.max(max_abs_diff(&a.narrow(0, i, 1).unwrap(), b) / max_abs(b).max(1.0));
+        }
+    }
+    assert!(worst <= 1e-4, "halves vs single differ by {worst}");
+}

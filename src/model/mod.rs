@@ -5,10 +5,12 @@
 //! `deformable` attention eq. 5 on `sampling`), `heads`, `proposals` (two-stage query selection), `similarity` (patch-similarity prior), `colour` (colour tokens), `colour_match`
 //! (scene colours against the patches' palette), `n_to_1` (eq. 6), `embedding` (a SKU's stored
 //! embedding and its bytes), `dct` (UQR mask codec),
-//! `net` (the whole model), `checkpoint` (load/save, model id), `config` (presets).
+//! `net` (the whole model; `batch_halves` runs a batch of several scenes as two halves side by side),
+//! `checkpoint` (load/save, model id), `config` (presets).
 
 pub mod attention;
 pub mod backbone;
+pub mod batch_halves;
 pub mod checkpoint;
 pub mod colour;
 pub mod colour_match;

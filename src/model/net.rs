@@ -10,6 +10,7 @@ use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
 
 use crate::model::attention::{linear, sine_position_encoding, Norm};
 use crate::model::backbone::Backbone;
+use crate::model::batch_halves;
 use crate::model::colour::ColourTokens;
 use crate::model::colour_match::{self, ColourMatch};
 use crate::model::config::{BackboneKind, ModelConfig, ScoreRule};
@@ -471,7 +472,28 @@ impl SkuPatchNet {
         scene_of: &[usize],
         embeddings: &[&PatchEmbedding],
     ) -> Result<Predictions> {
-        self.forward_inner(scenes, scene_of, embeddings, &mut Clock::new(false))
+        let n_scenes = scenes.dim(0)?;
+        // Two or more scenes: two half-batches side by side (`batch_halves`). Mismatched inputs go
+        // straight to `forward_inner`, which says what is wrong.
+        let halves = (rayon::current_num_threads() > 1 && embeddings.len() == scene_of.len())
+            .then(|| batch_halves::split(scene_of, n_scenes))
+            .flatten();
+        let Some(halves) = halves else {
+            return self.forward_inner(scenes, scene_of, embeddings, &mut Clock::new(false));
+        };
+        let run = |h: &batch_halves::Half| -> Result<Predictions> {
+            let idx: Vec<u32> = h.scenes.iter().map(|&i| i as u32).collect();
+            let idx = Tensor::from_vec(idx, h.scenes.len(), scenes.device())?;
+            let embs: Vec<&PatchEmbedding> = h.items.iter().map(|&i| embeddings[i]).collect();
+            self.forward_inner(
+                &scenes.index_select(&idx, 0)?,
+                &h.scene_of,
+                &embs,
+                &mut Clock::new(false),
+            )
+        };
+        let (a, b) = rayon::join(|| run(&halves[0]), || run(&halves[1]));
+        batch_halves::join(&halves, [a?, b?], scenes.device())
     }
 
     /// [`SkuPatchNet::forward_scenes`] that also reports the wall time of each stage.

@@ -1,0 +1,160 @@
+//! A batch of several scenes runs as two halves side by side (`rayon::join`), each half a whole
+//! forward pass over its own scenes and items.
+//!
+//! Why: past the trunk the network is hundreds of small ops whose cost grows with the batch (copies,
+//! norms, softmax over token maps that fall out of cache at batch 8), and one pass keeps ~1.3 of 2
+//! cores busy. Two half-batches, each on its own core, beat one full batch split op by op: alternated
+//! runs on 2 cores, batch 8 ~345 -> ~267 ms, batch 2 ~89 -> ~64 ms per pass. Items of one scene stay
+//! in one half, so every scene still goes through the trunk once.
+
+use candle_core::{Device, Result, Tensor};
+
+use crate::model::heads::LayerOutput;
+use crate::model::net::Predictions;
+use crate::model::proposals::ProposalOutput;
+
+/// One half: which scenes it holds (indices into the batch's scenes), which items (indices into the
+/// batch's items, in order), and each item's scene within the half.
+#[derive(Debug, PartialEq)]
+pub struct Half {
+    pub scenes: Vec<usize>,
+    pub items: Vec<usize>,
+    pub scene_of: Vec<usize>,
+}
+
+/// Splits items (`scene_of[i]`: item i's scene among `n_scenes`) into two halves of whole scenes,
+/// balanced by item count (scenes in order; the first half takes scenes until it holds at least half
+/// of the items). None when the items look at fewer than two scenes.
+pub fn split(scene_of: &[usize], n_scenes: usize) -> Option<[Half; 2]> {
+    let mut count = vec![0usize; n_scenes];
+    for &s in scene_of {
+        *count.get_mut(s)? += 1;
+    }
+    let used: Vec<usize> = (0..n_scenes).filter(|&s| count[s] > 0).collect();
+    if used.len() < 2 {
+        return None;
+    }
+    let mut first = vec![false; n_scenes];
+    let mut taken = 0;
+    for &s in &used[..used.len() - 1] {
+        if 2 * taken >= scene_of.len() {
+            break;
+        }
+        first[s] = true;
+        taken += count[s];
+    }
+    let half = |want: bool| -> Half {
+        let scenes: Vec<usize> = used.iter().copied().filter(|&s| first[s] == want).collect();
+        let items: Vec<usize> = (0..scene_of.len())
+            .filter(|&i| first[scene_of[i]] == want)
+            .collect();
+        let local = |s: usize| scenes.iter().position(|&t| t == s).unwrap_or(0);
+        let scene_of = items.iter().map(|&i| local(scene_of[i])).collect();
+        Half {
+            scenes,
+            items,
+            scene_of,
+        }
+    };
+    Some([half(true), half(false)])
+}
+
+/// The halves' predictions as one batch in the original item order.
+pub fn join(halves: &[Half; 2], parts: [Predictions; 2], device: &Device) -> Result<Predictions> {
+    let order: Vec<usize> = halves
+        .iter()
+        .flat_map(|h| h.items.iter().copied())
+        .collect();
+    // Position of original item i in the concatenation; None when the halves are already in order.
+    let gather = if order.iter().enumerate().all(|(k, &i)| k == i) {
+        None
+    } else {
+        let mut pos = vec![0u32; order.len()];
+        for (k, &i) in order.iter().enumerate() {
+            pos[i] = k as u32;
+        }
+        Some(Tensor::from_vec(pos, order.len(), device)?)
+    };
+    let cat = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
+        let t = Tensor::cat(&[a, b], 0)?;
+        match &gather {
+            Some(idx) => t.index_select(idx, 0),
+            None => Ok(t),
+        }
+    };
+    let [a, b] = parts;
+    let aux = a
+        .aux
+        .iter()
+        .zip(&b.aux)
+        .map(|(x, y)| {
+            Ok(LayerOutput {
+                logits: cat(&x.logits, &y.logits)?,
+                boxes: cat(&x.boxes, &y.boxes)?,
+                masks: cat(&x.masks, &y.masks)?,
+            })
+        })
+        .collect::<Result<_>>()?;
+    let proposals = match (&a.proposals, &b.proposals) {
+        (Some(x), Some(y)) => Some(ProposalOutput {
+            logits: cat(&x.logits, &y.logits)?,
+            boxes: cat(&x.boxes, &y.boxes)?,
+            // Token centres depend on the canvas only: the same for both halves.
+            centres: x.centres.clone(),
+        }),
+        _ => None,
+    };
+    let query_proposal_logits = match (&a.query_proposal_logits, &b.query_proposal_logits) {
+        (Some(x), Some(y)) => Some(cat(x, y)?),
+        _ => None,
+    };
+    Ok(Predictions {
+        logits: cat(&a.logits, &b.logits)?,
+        boxes: cat(&a.boxes, &b.boxes)?,
+        masks: cat(&a.masks, &b.masks)?,
+        aux,
+        proposals,
+        query_proposal_logits,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn halves_keep_scenes_whole_and_balance_items() {
+        // One scene (or none): nothing to split.
+        assert!(split(&[0, 0, 0], 1).is_none());
+        assert!(split(&[], 2).is_none());
+        // Out-of-range scene index: refused, not a panic.
+        assert!(split(&[0, 5], 2).is_none());
+        // Four scenes, one item each: two and two.
+        let [a, b] = split(&[0, 1, 2, 3], 4).unwrap();
+        assert_eq!(
+            (a.scenes, a.items, a.scene_of),
+            (vec![0, 1], vec![0, 1], vec![0, 1])
+        );
+        assert_eq!(
+            (b.scenes, b.items, b.scene_of),
+            (vec![2, 3], vec![2, 3], vec![0, 1])
+        );
+        // Interleaved items: scene 0 has three SKUs, scenes 1 and 2 one each.
+        let [a, b] = split(&[1, 0, 2, 0, 0], 3).unwrap();
+        assert_eq!(
+            (a.scenes, a.items, a.scene_of),
+            (vec![0], vec![1, 3, 4], vec![0, 0, 0])
+        );
+        assert_eq!(
+            (b.scenes, b.items, b.scene_of),
+            (vec![1, 2], vec![0, 2], vec![0, 1])
+        );
+        // An unused scene is skipped; the last used scene always goes to the second half.
+        let [a, b] = split(&[2, 2, 0], 3).unwrap();
+        assert_eq!((a.scenes, a.items), (vec![0], vec![2]));
+        assert_eq!(
+            (b.scenes, b.items, b.scene_of),
+            (vec![2], vec![0, 1], vec![0, 0])
+        );
+    }
+}
