@@ -98,12 +98,25 @@ fn peak_rss_mb() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// One Segment call as the client saw it, with the server's timing.
+struct Sample {
+    total_ms: f64,
+    queue_ms: f64,
+    inference_ms: f64,
+    batch_size: f64,
+    preprocess_ms: f64,
+    postprocess_ms: f64,
+}
+
 struct RunResult {
     label: String,
     calls: usize,
     secs: f64,
     lat_ms: Vec<f64>,
     outside_model_share: f64,
+    /// Medians of the server's own timing: decode + letterbox, and post-processing + RLE.
+    preprocess_ms: f64,
+    postprocess_ms: f64,
     mean_batch: f64,
     register_ms: Vec<f64>,
 }
@@ -179,12 +192,14 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
                 let resp = seg.segment(req).await.expect("segment").into_inner();
                 let total = t.elapsed().as_secs_f64() * 1e3;
                 let timing = resp.timing.unwrap_or_default();
-                out.push((
-                    total,
-                    timing.queue_ms as f64,
-                    timing.inference_ms as f64,
-                    timing.batch_size as f64,
-                ));
+                out.push(Sample {
+                    total_ms: total,
+                    queue_ms: timing.queue_ms as f64,
+                    inference_ms: timing.inference_ms as f64,
+                    batch_size: timing.batch_size as f64,
+                    preprocess_ms: timing.preprocess_ms as f64,
+                    postprocess_ms: timing.postprocess_ms as f64,
+                });
             }
             out
         }));
@@ -195,15 +210,18 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
     }
     let secs = started.elapsed().as_secs_f64();
     server.shutdown().await.unwrap();
-    let mut lat: Vec<f64> = samples.iter().map(|s| s.0).collect();
-    lat.sort_by(f64::total_cmp);
+    let sorted = |f: fn(&Sample) -> f64| -> Vec<f64> {
+        let mut v: Vec<f64> = samples.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let lat = sorted(|s| s.total_ms);
     // Outside the model: what a call costs beyond queueing and the forward pass it shared.
-    let mut outside: Vec<f64> = samples
-        .iter()
-        .map(|s| ((s.0 - s.1 - s.2) / s.0).max(0.0))
-        .collect();
-    outside.sort_by(f64::total_cmp);
-    let mean_batch = samples.iter().map(|s| s.3).sum::<f64>() / samples.len().max(1) as f64;
+    let outside = sorted(|s| ((s.total_ms - s.queue_ms - s.inference_ms) / s.total_ms).max(0.0));
+    let preprocess_ms = percentile(&sorted(|s| s.preprocess_ms), 0.5);
+    let postprocess_ms = percentile(&sorted(|s| s.postprocess_ms), 0.5);
+    let mean_batch =
+        samples.iter().map(|s| s.batch_size).sum::<f64>() / samples.len().max(1) as f64;
     register_ms.sort_by(f64::total_cmp);
     RunResult {
         label: format!("max_batch_size {max_batch}"),
@@ -211,6 +229,8 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
         secs,
         lat_ms: lat,
         outside_model_share: percentile(&outside, 0.5),
+        preprocess_ms,
+        postprocess_ms,
         mean_batch,
         register_ms,
     }
@@ -230,7 +250,7 @@ fn main() {
         a.model.display()
     );
     println!(
-        "| {:<16} | {:>6} | {:>8} | {:>8} | {:>8} | {:>8} | {:>10} | {:>13} | {:>14} |",
+        "| {:<16} | {:>6} | {:>8} | {:>8} | {:>8} | {:>8} | {:>10} | {:>13} | {:>10} | {:>11} | {:>14} |",
         "run",
         "calls",
         "calls/s",
@@ -239,12 +259,14 @@ fn main() {
         "p99 ms",
         "mean batch",
         "outside model",
+        "pre p50 ms",
+        "post p50 ms",
         "register p50 ms"
     );
-    println!("|{}|", ["-"; 9].map(|_| "---------").join("|"));
+    println!("|{}|", ["-"; 11].map(|_| "---------").join("|"));
     for r in &results {
         println!(
-            "| {:<16} | {:>6} | {:>8.2} | {:>8.1} | {:>8.1} | {:>8.1} | {:>10.2} | {:>12.1}% | {:>14.1} |",
+            "| {:<16} | {:>6} | {:>8.2} | {:>8.1} | {:>8.1} | {:>8.1} | {:>10.2} | {:>12.1}% | {:>10.1} | {:>11.1} | {:>14.1} |",
             r.label,
             r.calls,
             r.calls as f64 / r.secs,
@@ -253,6 +275,8 @@ fn main() {
             percentile(&r.lat_ms, 0.99),
             r.mean_batch,
             100.0 * r.outside_model_share,
+            r.preprocess_ms,
+            r.postprocess_ms,
             percentile(&r.register_ms, 0.5),
         );
     }

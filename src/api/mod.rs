@@ -238,8 +238,9 @@ pub async fn start(
             }
             tracing::info!("shutting down: no new calls; finishing queued work");
         };
-        let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
-        let served = router.serve_with_incoming_shutdown(incoming, signal).await;
+        let served = router
+            .serve_with_incoming_shutdown(incoming(listener), signal)
+            .await;
         if let Some(engine) = task_state.engine.get() {
             let engine = engine.clone();
             tokio::task::spawn_blocking(move || engine.batcher.shutdown())
@@ -332,4 +333,27 @@ pub fn install_metrics(addr: SocketAddr) -> Result<()> {
         .install()
         .context("starting the metrics exporter")?;
     Ok(())
+}
+
+/// Accepted connections with Nagle's algorithm off. tonic applies its `tcp_nodelay` setting only to
+/// listeners it binds itself; on ours, every reply's last small frame waited for the client's delayed
+/// ACK: a single-client Segment call took 92 ms of which the server accounted for ~50 (one client, a
+/// constant ~40 ms gap on every call).
+pub fn incoming(listener: TcpListener) -> tonic::transport::server::TcpIncoming {
+    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
+}
+
+#[cfg(test)]
+mod incoming_tests {
+    use tokio_stream::StreamExt;
+
+    #[tokio::test]
+    async fn accepted_connections_have_nagle_off() {
+        let listener = super::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let mut incoming = super::incoming(listener);
+        let _client = tokio::net::TcpStream::connect(addr).await.unwrap();
+        let accepted = incoming.next().await.unwrap().unwrap();
+        assert!(accepted.nodelay().unwrap());
+    }
 }
