@@ -164,7 +164,7 @@ struct EvalArgs {
     #[arg(long)]
     limit: Option<usize>,
     /// Soft-mask level at which a pixel is object.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = skupatch::postprocess::DEFAULT_MASK_THRESHOLD)]
     mask_threshold: f32,
     /// Mask NMS IoU threshold (1 keeps every detection).
     #[arg(long, default_value_t = skupatch::postprocess::DEFAULT_NMS_IOU)]

@@ -90,6 +90,9 @@ pub struct RawDetections {
 /// rarely share half their pixels; two queries on one item often do.
 pub const DEFAULT_NMS_IOU: f32 = 0.5;
 
+/// Soft-mask level at which a pixel is object (service, `segment` and `eval` alike).
+pub const DEFAULT_MASK_THRESHOLD: f32 = 0.5;
+
 #[derive(Debug, Clone, Copy)]
 pub struct PostprocessConfig {
     /// Keep detections with score >= this.
@@ -107,7 +110,7 @@ impl Default for PostprocessConfig {
         PostprocessConfig {
             score_threshold: 0.5,
             max_instances: 100,
-            mask_threshold: 0.5,
+            mask_threshold: DEFAULT_MASK_THRESHOLD,
             nms_iou: Some(DEFAULT_NMS_IOU),
         }
     }
