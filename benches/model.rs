@@ -2,7 +2,8 @@
 //! `embed_patches` for 5 patches, per-component timings with their GFLOP/s next to the machine's f32
 //! matmul GFLOP/s measured in the same run, and one training step (forward + backward).
 //!
-//! `cargo bench --bench model -- [--model models/cpu] [--iters 7]`
+//! `cargo bench --bench model -- [--model models/cpu] [--iters 7]` (`--loop-forward N`, `--loop-trunk N`:
+//! only those passes, for `perf` and A/B runs)
 //! Random weights are used when the checkpoint is missing (timing does not depend on the values).
 
 // The same allocator as the `skupatch` binary, so the figures are the server's.
@@ -73,6 +74,24 @@ fn main() -> anyhow::Result<()> {
         for _ in 0..n {
             net.forward(&images, &embs)?;
         }
+        return Ok(());
+    }
+    // `--loop-trunk N`: N trunk passes on one scene (and N on 5 patches), their medians: for A/B runs.
+    if let Some(n) = arg("--loop-trunk").and_then(|s| s.parse::<usize>().ok()) {
+        let x = net
+            .backbone()
+            .normalize(&Tensor::rand(0f32, 255.0, (1, 3, ch, cw), &dev)?)?;
+        let p = cfg.patch_size as usize;
+        let xp = net
+            .backbone()
+            .normalize(&Tensor::rand(0f32, 255.0, (5, 3, p, p), &dev)?)?;
+        let scene = median_ms(n, || {
+            net.backbone().forward(&x).unwrap();
+        });
+        let patches = median_ms(n, || {
+            net.backbone().forward(&xp).unwrap();
+        });
+        println!("trunk median of {n}: scene {scene:.2} ms, 5 patches {patches:.2} ms");
         return Ok(());
     }
     let mut rows: Vec<Row> = Vec::new();

@@ -195,7 +195,7 @@ pub fn bias_activation(
 }
 
 /// AVX2 + FMA at run time (the std macro caches the CPUID answer).
-fn simd_available() -> bool {
+pub(crate) fn simd_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
@@ -206,7 +206,7 @@ fn simd_available() -> bool {
     }
 }
 
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let data = match s {
         CpuStorage::F32(d) => d.as_slice(),
         _ => candle_core::bail!("{what}: only f32 is supported, got {:?}", s.dtype()),
@@ -217,7 +217,6 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]>
     }
 }
 
-/// A raw output pointer shared by rayon tasks that write disjoint tiles.
 /// A fully written buffer as plain floats.
 fn assume_init(v: Vec<MaybeUninit<f32>>) -> Vec<f32> {
     let mut v = std::mem::ManuallyDrop::new(v);
@@ -225,20 +224,27 @@ fn assume_init(v: Vec<MaybeUninit<f32>>) -> Vec<f32> {
     unsafe { Vec::from_raw_parts(v.as_mut_ptr().cast::<f32>(), v.len(), v.capacity()) }
 }
 
+/// A raw output pointer shared by rayon tasks that write disjoint tiles.
 #[derive(Clone, Copy)]
-struct SharedMut(*mut f32);
+pub(crate) struct SharedMut(pub(crate) *mut f32);
 // SAFETY: every task writes a distinct region of the buffer, which outlives the parallel loop.
 unsafe impl Send for SharedMut {}
 unsafe impl Sync for SharedMut {}
 impl SharedMut {
     /// A method (not field access) so closures capture the whole Sync wrapper.
-    fn ptr(self) -> *mut f32 {
+    pub(crate) fn ptr(self) -> *mut f32 {
         self.0
     }
 }
 
 /// `o = act(o + bias + residual)`.
-fn epilogue(o: &mut [f32], bias: f32, residual: Option<&[f32]>, act: Activation, simd: bool) {
+pub(crate) fn epilogue(
+    o: &mut [f32],
+    bias: f32,
+    residual: Option<&[f32]>,
+    act: Activation,
+    simd: bool,
+) {
     #[cfg(target_arch = "x86_64")]
     if simd {
         // SAFETY: AVX2/FMA presence checked by the caller (`simd_available`).
@@ -423,12 +429,12 @@ impl CustomOp3 for PointwiseOp {
 /// to end a whole plane is one long vector loop: output `(oy, ox)` sits at `oy * wc + ox` of a
 /// `[oh, wc]` scratch row set (the `wc - ow` extra columns per row are computed and dropped). No edge
 /// cases remain, which matters for the small late-stage planes (12 x 12 at 384 px input).
-struct PlaneGeometry {
+pub(crate) struct PlaneGeometry {
     w: usize,
     stride: usize,
     pad: Padding,
-    oh: usize,
-    ow: usize,
+    pub(crate) oh: usize,
+    pub(crate) ow: usize,
     hc: usize,
     wc: usize,
     /// Per tap `ky * k + kx`: offset of its first read in the component buffer.
@@ -436,7 +442,7 @@ struct PlaneGeometry {
 }
 
 impl PlaneGeometry {
-    fn new(h: usize, w: usize, k: usize, stride: usize, pad: Padding) -> Result<Self> {
+    pub(crate) fn new(h: usize, w: usize, k: usize, stride: usize, pad: Padding) -> Result<Self> {
         if stride == 0 || k == 0 {
             candle_core::bail!("convolution stride and kernel must be positive");
         }
@@ -471,7 +477,7 @@ impl PlaneGeometry {
     }
 
     /// Fills `buf` with the zero-padded plane split into polyphase components.
-    fn components(&self, plane: &[f32], buf: &mut Vec<f32>, simd: bool) {
+    pub(crate) fn components(&self, plane: &[f32], buf: &mut Vec<f32>, simd: bool) {
         let (s, w, hc, wc) = (self.stride, self.w, self.hc, self.wc);
         // The same geometry writes the same cells for every plane: the padding cells stay zero from
         // the first fill, so a reused buffer is only overwritten.
@@ -516,7 +522,7 @@ impl PlaneGeometry {
     }
 
     /// Depthwise: one plane's polyphase buffer into one `[oh, ow]` plane (`lin` is scratch).
-    fn depthwise(
+    pub(crate) fn depthwise(
         &self,
         comps: &[f32],
         wk: &[f32],
@@ -529,12 +535,24 @@ impl PlaneGeometry {
         let n = (self.oh - 1) * wc + ow;
         // dw_interior writes all n values.
         lin.resize(n, 0.0);
-        let ptrs: Vec<*const f32> = self
-            .tap_offsets
-            .iter()
-            .map(|&o| comps[o..].as_ptr())
-            .collect();
-        dw_interior(lin, &ptrs, wk, bias, act, simd);
+        // On the stack for kernels up to 7 x 7: late-stage planes are tiny (4 x 4 for a 128 px
+        // patch) and a heap vector per plane showed in their timings.
+        let mut stack = [std::ptr::null::<f32>(); 49];
+        let heap: Vec<*const f32>;
+        let ptrs: &[*const f32] = if self.tap_offsets.len() <= stack.len() {
+            for (p, &o) in stack.iter_mut().zip(&self.tap_offsets) {
+                *p = comps[o..].as_ptr();
+            }
+            &stack[..self.tap_offsets.len()]
+        } else {
+            heap = self
+                .tap_offsets
+                .iter()
+                .map(|&o| comps[o..].as_ptr())
+                .collect();
+            &heap
+        };
+        dw_interior(lin, ptrs, wk, bias, act, simd);
         for (oy, orow) in out.chunks_exact_mut(ow).enumerate() {
             let src = &lin[oy * wc..oy * wc + ow];
             // SAFETY: `orow` and `src` both hold `ow` floats and do not overlap.

@@ -14,6 +14,7 @@ use crate::model::backbone::Backbone;
 use crate::model::depthwise::{
     dense_conv2d, depthwise_conv2d, pointwise_conv2d, Activation, DepthwiseConfig, Padding,
 };
+use crate::model::mbconv_bands::{BandedMbConv, ConvRef, BAND_FLOATS};
 
 const BN_EPS: f64 = 1e-3;
 const STEM_CHANNELS: usize = 32;
@@ -72,6 +73,13 @@ impl FoldedConv {
             weight: weight.to_dtype(DType::F32)?.detach().contiguous()?,
             bias: bias.to_dtype(DType::F32)?.detach().contiguous()?,
         })
+    }
+
+    fn as_ref(&self) -> ConvRef<'_> {
+        ConvRef {
+            weight: &self.weight,
+            bias: &self.bias,
+        }
     }
 
     fn pointwise(&self, x: &Tensor, residual: Option<&Tensor>, act: Activation) -> Result<Tensor> {
@@ -142,6 +150,19 @@ impl MbConv {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let banded = BandedMbConv {
+            expand: self.expand.as_ref().map(FoldedConv::as_ref),
+            depthwise: self.depthwise.as_ref(),
+            project: self.project.as_ref(),
+            stride: self.stride,
+            residual: self.residual,
+            band_floats: BAND_FLOATS,
+        };
+        // Large early maps run in row bands (cache-resident expansions); small late ones layer by
+        // layer, where splitting channels keeps both cores busy.
+        if x.device().is_cpu() && banded.worth_it(x)? {
+            return banded.forward(x);
+        }
         let h = match &self.expand {
             Some(e) => e.pointwise(x, None, Activation::Relu6)?,
             None => x.clone(),

@@ -1,6 +1,7 @@
 //! The SKU-Patch network (paper section III) in candle.
 //!
-//! `backbone` (trait) with `efficientnet` (the pretrained CPU trunk, `depthwise` kernel) and `swin`
+//! `backbone` (trait) with `efficientnet` (the pretrained CPU trunk, `depthwise` kernels, `mbconv_bands` for its large
+//! early blocks) and `swin`
 //! (the paper's Swin-T); `encoder` (patch-image correlation, eqs. 1-3), `decoder` (pyramid fusion, eq. 4,
 //! `deformable` attention eq. 5 on `sampling`), `heads`, `proposals` (two-stage query selection), `similarity` (patch-similarity prior), `colour` (colour tokens), `colour_match`
 //! (scene colours against the patches' palette), `n_to_1` (eq. 6), `embedding` (a SKU's stored
@@ -23,6 +24,7 @@ pub mod efficientnet;
 pub mod embedding;
 pub mod encoder;
 pub mod heads;
+pub mod mbconv_bands;
 pub mod n_to_1;
 pub mod net;
 pub mod preprocess;
