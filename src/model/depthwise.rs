@@ -237,6 +237,53 @@ impl SharedMut {
     }
 }
 
+/// A row-major matrix view: its first element and its row stride (columns are adjacent).
+#[derive(Clone, Copy)]
+pub(crate) struct Rows<P> {
+    ptr: P,
+    stride: usize,
+}
+
+impl<P> Rows<P> {
+    pub(crate) fn new(ptr: P, stride: usize) -> Self {
+        Self { ptr, stride }
+    }
+}
+
+/// `dst[m, n] = lhs[m, k] rhs[k, n]`, overwriting `dst` (never read, so it may be uninitialised), on
+/// the calling thread: the callers parallelise over tiles or bands.
+///
+/// # Safety
+/// Each view must be valid for its rows x columns at its stride, and `dst` must not overlap the inputs.
+pub(crate) unsafe fn matmul_into(
+    (m, n, k): (usize, usize, usize),
+    dst: Rows<*mut f32>,
+    lhs: Rows<*const f32>,
+    rhs: Rows<*const f32>,
+) {
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst.ptr,
+        1,
+        dst.stride as isize,
+        false,
+        lhs.ptr,
+        1,
+        lhs.stride as isize,
+        rhs.ptr,
+        1,
+        rhs.stride as isize,
+        0.0,
+        1.0,
+        false,
+        false,
+        false,
+        gemm::Parallelism::None,
+    );
+}
+
 /// `o = act(o + bias + residual)`.
 pub(crate) fn epilogue(
     o: &mut [f32],
@@ -328,29 +375,12 @@ impl PointwiseOp {
                 // describe row-major [m, n] views with row stride hw (dst, rhs) and cin (lhs).
                 unsafe {
                     let d = dst.ptr().add(tile);
-                    {
-                        gemm::gemm(
-                            m,
-                            n,
-                            cin,
-                            d,
-                            1,
-                            hw as isize,
-                            false,
-                            wt.as_ptr().add(m0 * cin),
-                            1,
-                            cin as isize,
-                            x.as_ptr().add(bi * cin * hw + n0),
-                            1,
-                            hw as isize,
-                            0.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::None,
-                        );
-                    }
+                    matmul_into(
+                        (m, n, cin),
+                        Rows::new(d, hw),
+                        Rows::new(wt.as_ptr().add(m0 * cin), cin),
+                        Rows::new(x.as_ptr().add(bi * cin * hw + n0), hw),
+                    );
                     for row in 0..m {
                         let o = std::slice::from_raw_parts_mut(d.add(row * hw), n);
                         let bias = self.bias.as_ref().map_or(0.0, |v| v[m0 + row]);
@@ -912,11 +942,11 @@ mod avx {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_core::{Device, D};
 
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    pub(crate) fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         (a - b)
             .unwrap()
             .abs()

@@ -76,10 +76,7 @@ impl FoldedConv {
     }
 
     fn as_ref(&self) -> ConvRef<'_> {
-        ConvRef {
-            weight: &self.weight,
-            bias: &self.bias,
-        }
+        ConvRef::new(&self.weight, &self.bias)
     }
 
     fn pointwise(&self, x: &Tensor, residual: Option<&Tensor>, act: Activation) -> Result<Tensor> {

@@ -15,7 +15,8 @@ use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
 use crate::model::depthwise::{
-    epilogue, f32_slice, simd_available, Activation, Padding, PlaneGeometry, SharedMut,
+    epilogue, f32_slice, matmul_into, simd_available, Activation, Padding, PlaneGeometry, Rows,
+    SharedMut,
 };
 
 /// Floats of scratch (a band's expansion + its depthwise output) a task aims to keep: ~1 MB, half
@@ -33,6 +34,12 @@ pub const FUSE_MIN_FLOATS: usize = 512 * 1024;
 pub struct ConvRef<'a> {
     pub weight: &'a Tensor,
     pub bias: &'a Tensor,
+}
+
+impl<'a> ConvRef<'a> {
+    pub fn new(weight: &'a Tensor, bias: &'a Tensor) -> Self {
+        Self { weight, bias }
+    }
 }
 
 /// The block's convolutions and geometry. `residual` adds the input (stride 1, `Cin == Cout`).
@@ -234,26 +241,11 @@ impl CustomOp1 for BandedMbConv<'_> {
                     // buffer before anything reads it; strides describe row-major views: the weight
                     // [mid, cin], the input rows [cin, n_in] with row stride h*w, the band [mid, n_in].
                     unsafe {
-                        gemm::gemm(
-                            mid,
-                            n_in,
-                            cin,
-                            sc.expanded.as_mut_ptr(),
-                            1,
-                            n_in as isize,
-                            false,
-                            ew.as_ptr(),
-                            1,
-                            cin as isize,
-                            image.as_ptr().add(rows.first * w),
-                            1,
-                            hw as isize,
-                            0.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::None,
+                        matmul_into(
+                            (mid, n_in, cin),
+                            Rows::new(sc.expanded.as_mut_ptr(), n_in),
+                            Rows::new(ew.as_ptr(), cin),
+                            Rows::new(image.as_ptr().add(rows.first * w), hw),
                         );
                         sc.expanded.set_len(mid * n_in);
                     }
@@ -306,26 +298,11 @@ impl CustomOp1 for BandedMbConv<'_> {
                 // (bands and images are disjoint) and lie inside `out`; `dw` was written in full above.
                 unsafe {
                     let d = dst.ptr().add(bi * cout * howo + r0 * wo);
-                    gemm::gemm(
-                        cout,
-                        n_out,
-                        mid,
-                        d,
-                        1,
-                        howo as isize,
-                        false,
-                        pr_w.as_ptr(),
-                        1,
-                        mid as isize,
-                        sc.dw.as_ptr().cast::<f32>(),
-                        1,
-                        n_out as isize,
-                        0.0,
-                        1.0,
-                        false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
+                    matmul_into(
+                        (cout, n_out, mid),
+                        Rows::new(d, howo),
+                        Rows::new(pr_w.as_ptr(), mid),
+                        Rows::new(sc.dw.as_ptr().cast::<f32>(), n_out),
                     );
                     for c in 0..cout {
                         let o = std::slice::from_raw_parts_mut(d.add(c * howo), n_out);
@@ -348,6 +325,7 @@ impl CustomOp1 for BandedMbConv<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::depthwise::tests::max_abs_diff;
     use crate::model::depthwise::{depthwise_conv2d, pointwise_conv2d, DepthwiseConfig};
     use candle_core::{DType, Device};
 
@@ -423,18 +401,9 @@ mod tests {
             let x = r(&[b, cin, h, w], 1.0);
             for band_floats in [1, mid * 3 * w * 2, BAND_FLOATS] {
                 let blk = BandedMbConv {
-                    expand: (e != 1).then_some(ConvRef {
-                        weight: &ew,
-                        bias: &eb,
-                    }),
-                    depthwise: ConvRef {
-                        weight: &dww,
-                        bias: &dwb,
-                    },
-                    project: ConvRef {
-                        weight: &pw,
-                        bias: &pb,
-                    },
+                    expand: (e != 1).then_some(ConvRef::new(&ew, &eb)),
+                    depthwise: ConvRef::new(&dww, &dwb),
+                    project: ConvRef::new(&pw, &pb),
                     stride: s,
                     residual: s == 1 && cin == cout,
                     band_floats,
@@ -442,18 +411,7 @@ mod tests {
                 let want = layer_by_layer(&x, &blk);
                 let got = blk.forward(&x).unwrap();
                 assert_eq!(got.dims(), want.dims());
-                let diff = (got - &want)
-                    .unwrap()
-                    .abs()
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .max(0)
-                    .unwrap()
-                    .to_dtype(DType::F32)
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap();
+                let diff = max_abs_diff(&got, &want);
                 assert!(
                     diff < 1e-4,
                     "case {:?} budget {band_floats}: max diff {diff}",
@@ -470,14 +428,8 @@ mod tests {
         let (dww, dwb, pw, pb) = (z(&[8, 1, 3, 3]), z(&[8]), z(&[4, 8, 1, 1]), z(&[4]));
         let blk = BandedMbConv {
             expand: None,
-            depthwise: ConvRef {
-                weight: &dww,
-                bias: &dwb,
-            },
-            project: ConvRef {
-                weight: &pw,
-                bias: &pb,
-            },
+            depthwise: ConvRef::new(&dww, &dwb),
+            project: ConvRef::new(&pw, &pb),
             stride: 1,
             residual: false,
             band_floats: BAND_FLOATS,
