@@ -138,17 +138,12 @@ impl MultiHeadAttention {
         let Some(qk) = self.qk.as_ref().filter(|_| !x.track_op()) else {
             return self.forward(x, x, pos, pos);
         };
-        let (b, n, d) = x.dims3()?;
+        let d = x.dim(2)?;
         let both = apply_linear(qk, &add_pos(x, pos)?)?; // [B, N, 2d]
-        let split = |t: Tensor| -> Result<Tensor> {
-            t.reshape((b, n, self.heads, self.head_dim))?
-                .transpose(1, 2)?
-                .contiguous()
-        };
-        let q = split(both.narrow(2, 0, d)?)?;
-        let k = split(both.narrow(2, d, d)?)?;
-        let v = split(apply_linear(&self.v, x)?)?;
-        self.attend(&q, &k, &v, (b, n, d))
+        let q = self.split_heads(&both.narrow(2, 0, d)?)?;
+        let k = self.split_heads(&both.narrow(2, d, d)?)?;
+        let v = self.split_heads(&apply_linear(&self.v, x)?)?;
+        self.attend(&q, &k, &v, x.dims3()?)
     }
 
     /// `softmax(q k^T / sqrt(dh)) v` on split heads `[B, H, N, dh]`, merged and projected.
@@ -174,32 +169,24 @@ impl MultiHeadAttention {
         pos_q: Option<&Tensor>,
         pos_k: Option<&Tensor>,
     ) -> Result<Tensor> {
-        let (b, nq, d) = q_in.dims3()?;
-        let nk = kv_in.dim(1)?;
-        let split = |t: Tensor, n: usize| -> Result<Tensor> {
-            t.reshape((b, n, self.heads, self.head_dim))?
-                .transpose(1, 2)?
-                .contiguous()
-        };
-        // 2-D GEMMs over all B*N tokens (candle's Linear runs a batched matmul per item for 3-D).
-        let q = split(apply_linear(&self.q, &add_pos(q_in, pos_q)?)?, nq)?;
-        let k = split(apply_linear(&self.k, &add_pos(kv_in, pos_k)?)?, nk)?;
-        let v = split(apply_linear(&self.v, kv_in)?, nk)?;
-        self.attend(&q, &k, &v, (b, nq, d))
+        self.forward_kv(q_in, pos_q, &self.keys_values(kv_in, pos_k)?)
+    }
+
+    /// `[B, N, d]` -> heads `[B, H, N, dh]`.
+    fn split_heads(&self, t: &Tensor) -> Result<Tensor> {
+        let (b, n, _) = t.dims3()?;
+        t.reshape((b, n, self.heads, self.head_dim))?
+            .transpose(1, 2)?
+            .contiguous()
     }
 
     /// The key side of [`MultiHeadAttention::forward`] alone, for when it is ready before the
     /// queries are: `kv_in` `[B, Nk, d]` projected and split into heads.
     pub fn keys_values(&self, kv_in: &Tensor, pos_k: Option<&Tensor>) -> Result<KeysValues> {
-        let (b, nk, _) = kv_in.dims3()?;
-        let split = |t: Tensor| -> Result<Tensor> {
-            t.reshape((b, nk, self.heads, self.head_dim))?
-                .transpose(1, 2)?
-                .contiguous()
-        };
+        // 2-D GEMMs over all B*N tokens (candle's Linear runs a batched matmul per item for 3-D).
         Ok(KeysValues {
-            k: split(apply_linear(&self.k, &add_pos(kv_in, pos_k)?)?)?,
-            v: split(apply_linear(&self.v, kv_in)?)?,
+            k: self.split_heads(&apply_linear(&self.k, &add_pos(kv_in, pos_k)?)?)?,
+            v: self.split_heads(&apply_linear(&self.v, kv_in)?)?,
         })
     }
 
@@ -210,12 +197,8 @@ impl MultiHeadAttention {
         pos_q: Option<&Tensor>,
         kv: &KeysValues,
     ) -> Result<Tensor> {
-        let (b, nq, d) = q_in.dims3()?;
-        let q = apply_linear(&self.q, &add_pos(q_in, pos_q)?)?
-            .reshape((b, nq, self.heads, self.head_dim))?
-            .transpose(1, 2)?
-            .contiguous()?;
-        self.attend(&q, &kv.k, &kv.v, (b, nq, d))
+        let q = self.split_heads(&apply_linear(&self.q, &add_pos(q_in, pos_q)?)?)?;
+        self.attend(&q, &kv.k, &kv.v, q_in.dims3()?)
     }
 }
 
@@ -248,8 +231,7 @@ impl AttentionBlock {
         pos_q: Option<&Tensor>,
         pos_k: Option<&Tensor>,
     ) -> Result<Tensor> {
-        let y = self.attn.forward(x, kv, pos_q, pos_k)?;
-        self.norm.forward(&(x + y)?)
+        self.forward_kv(x, pos_q, &self.keys_values(kv, pos_k)?)
     }
 
     /// Self-attention: queries, keys and values from `x`.

@@ -75,6 +75,14 @@ impl Activation {
     }
 }
 
+/// A plane's polyphase components, reused across planes by one worker ([`PlaneGeometry::components`]).
+#[derive(Default)]
+pub(crate) struct Polyphase {
+    data: Vec<f32>,
+    /// The (h, w, stride, padding) whose zero padding `data` holds.
+    filled_for: Option<(usize, usize, usize, Padding)>,
+}
+
 /// Geometry of a depthwise convolution.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DepthwiseConfig {
@@ -460,6 +468,7 @@ impl CustomOp3 for PointwiseOp {
 /// `[oh, wc]` scratch row set (the `wc - ow` extra columns per row are computed and dropped). No edge
 /// cases remain, which matters for the small late-stage planes (12 x 12 at 384 px input).
 pub(crate) struct PlaneGeometry {
+    h: usize,
     w: usize,
     stride: usize,
     pad: Padding,
@@ -490,6 +499,7 @@ impl PlaneGeometry {
             })
             .collect();
         Ok(Self {
+            h,
             w,
             stride,
             pad,
@@ -506,15 +516,24 @@ impl PlaneGeometry {
         self.stride * self.stride * self.hc * self.wc
     }
 
-    /// Fills `buf` with the zero-padded plane split into polyphase components.
-    pub(crate) fn components(&self, plane: &[f32], buf: &mut Vec<f32>, simd: bool) {
+    /// Fills `buf` with the zero-padded plane split into polyphase components; returns them.
+    pub(crate) fn components<'b>(
+        &self,
+        plane: &[f32],
+        buf: &'b mut Polyphase,
+        simd: bool,
+    ) -> &'b [f32] {
         let (s, w, hc, wc) = (self.stride, self.w, self.hc, self.wc);
         // The same geometry writes the same cells for every plane: the padding cells stay zero from
-        // the first fill, so a reused buffer is only overwritten.
-        if buf.len() != self.components_len() {
-            buf.clear();
-            buf.resize(self.components_len(), 0.0);
+        // the first fill, so a buffer reused for this geometry is only overwritten. Another geometry
+        // (a band with other padding rows, even of equal length) starts from zeros.
+        let key = (self.h, w, s, self.pad);
+        if buf.filled_for != Some(key) {
+            buf.data.clear();
+            buf.data.resize(self.components_len(), 0.0);
+            buf.filled_for = Some(key);
         }
+        let buf = &mut buf.data;
         for (y, row) in plane.chunks_exact(w).enumerate() {
             let yp = y + self.pad.top;
             let (py, i) = (yp % s, yp / s);
@@ -549,6 +568,7 @@ impl PlaneGeometry {
                 buf[comp(xp % s) + xp / s] = v;
             }
         }
+        buf
     }
 
     /// Depthwise: one plane's polyphase buffer into one `[oh, ow]` plane (`lin` is scratch).
@@ -688,10 +708,10 @@ impl CustomOp3 for DepthwiseOp {
         } else if !out.is_empty() {
             let (act, simd) = (self.cfg.activation, self.simd);
             out.par_chunks_mut(oh * ow).enumerate().for_each_init(
-                || (Vec::new(), Vec::new()),
-                |(comps, lin), (n, o)| {
+                || (Polyphase::default(), Vec::new()),
+                |(buf, lin), (n, o)| {
                     let ch = n % c;
-                    geo.components(&x[n * h * w..(n + 1) * h * w], comps, simd);
+                    let comps = geo.components(&x[n * h * w..(n + 1) * h * w], buf, simd);
                     let wk = &wt[ch * k * k..(ch + 1) * k * k];
                     geo.depthwise(comps, wk, bias[ch], (act, simd), lin, o);
                 },
@@ -736,12 +756,13 @@ impl CustomOp1 for Im2colOp {
         let mut out = vec![0f32; b * c * kk * n];
         if !out.is_empty() && h * w > 0 {
             let simd = simd_available();
-            out.par_chunks_mut(kk * n)
-                .enumerate()
-                .for_each_init(Vec::new, |comps, (p, o)| {
-                    geo.components(&x[p * h * w..(p + 1) * h * w], comps, simd);
+            out.par_chunks_mut(kk * n).enumerate().for_each_init(
+                Polyphase::default,
+                |buf, (p, o)| {
+                    let comps = geo.components(&x[p * h * w..(p + 1) * h * w], buf, simd);
                     geo.im2col(comps, o);
-                });
+                },
+            );
         }
         Ok((
             CpuStorage::F32(out),
@@ -1163,6 +1184,27 @@ pub(crate) mod tests {
             let ba = bias_activation(&conv, Some(&bias), Activation::Relu6).unwrap();
             assert!(max_abs_diff(&ba, &activate(biased.clone(), Activation::Relu6)) <= 1e-5);
         }
+    }
+
+    /// A buffer reused for another geometry of the same length (a band padded below instead of
+    /// above) holds exactly what a fresh buffer would: no stale pixels where the new padding is.
+    #[test]
+    fn reused_polyphase_buffer_follows_the_geometry() {
+        let pad = |top, bottom| Padding {
+            top,
+            bottom,
+            left: 1,
+            right: 1,
+        };
+        let above = PlaneGeometry::new(4, 5, 3, 1, pad(1, 0)).unwrap();
+        let below = PlaneGeometry::new(4, 5, 3, 1, pad(0, 1)).unwrap();
+        assert_eq!(above.components_len(), below.components_len());
+        let plane = vec![1f32; 20];
+        let mut reused = Polyphase::default();
+        above.components(&plane, &mut reused, false);
+        let got = below.components(&plane, &mut reused, false).to_vec();
+        let mut fresh = Polyphase::default();
+        assert_eq!(got, below.components(&plane, &mut fresh, false));
     }
 
     #[test]

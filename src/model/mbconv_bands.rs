@@ -15,8 +15,8 @@ use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
 use crate::model::depthwise::{
-    epilogue, f32_slice, matmul_into, simd_available, Activation, Padding, PlaneGeometry, Rows,
-    SharedMut,
+    epilogue, f32_slice, matmul_into, simd_available, Activation, Padding, PlaneGeometry,
+    Polyphase, Rows, SharedMut,
 };
 
 /// Floats of scratch (a band's expansion + its depthwise output) a task aims to keep: ~1 MB, half
@@ -154,7 +154,7 @@ struct BandShape {
 #[derive(Default)]
 struct Scratch {
     expanded: Vec<f32>,
-    comps: Vec<f32>,
+    comps: Polyphase,
     lin: Vec<f32>,
     dw: Vec<MaybeUninit<f32>>,
 }
@@ -276,16 +276,14 @@ impl CustomOp1 for BandedMbConv<'_> {
                     );
                 }
                 sc.dw.resize(mid * n_out, MaybeUninit::uninit());
-                // A band's padding rows differ from the previous band's: start from zeros.
-                sc.comps.clear();
                 for c in 0..mid {
                     let plane = match ex {
                         Some(_) => &sc.expanded[c * n_in..(c + 1) * n_in],
                         None => &image[c * hw + rows.first * w..c * hw + rows.first * w + n_in],
                     };
-                    geo.components(plane, &mut sc.comps, simd);
+                    let comps = geo.components(plane, &mut sc.comps, simd);
                     geo.depthwise(
-                        &sc.comps,
+                        comps,
                         &dw_w[c * k * k..(c + 1) * k * k],
                         dw_b[c],
                         (Activation::Relu6, simd),
