@@ -136,6 +136,12 @@ struct TrainArgs {
     /// A ModelConfig JSON file to train instead of the preset (experiments).
     #[arg(long)]
     model_config: Option<PathBuf>,
+    /// Add the mask refinement head (`model::mask_refine`, default sizes) to the model.
+    #[arg(long)]
+    mask_refine: bool,
+    /// Train only the variables under this prefix on their own loss (`mask_refine`).
+    #[arg(long)]
+    train_only: Option<String>,
 }
 
 #[derive(clap::Args)]
@@ -346,6 +352,12 @@ fn train(a: TrainArgs) -> Result<()> {
             serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?,
         );
     }
+    if a.mask_refine {
+        let mut m = cfg.model_config()?;
+        m.mask_refine.get_or_insert_with(Default::default);
+        cfg.model = Some(m);
+    }
+    cfg.train_only = a.train_only;
     let summary = skupatch::train::train(&cfg)?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
     Ok(())

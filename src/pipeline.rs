@@ -11,9 +11,10 @@ use image::RgbImage;
 use crate::model::checkpoint;
 use crate::model::config::ModelConfig;
 use crate::model::dct::MaskCodec;
+use crate::model::mask_refine::RefinedMasks;
 use crate::model::net::{PatchEmbedding, SkuPatchNet};
 use crate::model::preprocess;
-use crate::postprocess::{self, Instance, Letterbox, PostprocessConfig, RawDetections};
+use crate::postprocess::{self, Instance, Letterbox, PostprocessConfig, RawDetections, SoftMask};
 
 /// A scene fitted onto the model canvas, ready to batch.
 #[derive(Debug, Clone)]
@@ -124,6 +125,11 @@ impl Pipeline {
         let scores = self.net.scores(&pred)?.to_vec2::<f32>()?;
         let boxes = pred.boxes.to_vec3::<f32>()?;
         let masks = pred.masks.to_vec3::<f32>()?;
+        let mut refined = match &pred.refined {
+            Some(r) => soft_masks(r, scores.first().map_or(0, Vec::len))?,
+            None => Vec::new(),
+        }
+        .into_iter();
         Ok(scores
             .into_iter()
             .zip(boxes)
@@ -135,6 +141,7 @@ impl Pipeline {
                     .map(|b| [b[0], b[1], b[2], b[3]])
                     .collect(),
                 mask_coeffs,
+                refined: refined.next().unwrap_or_default(),
             })
             .collect())
     }
@@ -163,6 +170,35 @@ impl Pipeline {
             .map(|r| self.postprocess(r, &scene.letterbox, cfg))
             .collect())
     }
+}
+
+/// Per item, per query (`k` of them), the refined mask as probabilities, `None` for queries the head
+/// did not refine.
+fn soft_masks(r: &RefinedMasks, k: usize) -> Result<Vec<Vec<Option<SoftMask>>>> {
+    let (_, _, g, _) = r.logits.dims4()?;
+    let query = r.query.to_vec2::<u32>()?;
+    let regions = r.regions.to_vec3::<f32>()?;
+    let probs = candle_nn::ops::sigmoid(&r.logits)?
+        .flatten_from(2)?
+        .to_vec3::<f32>()?;
+    Ok(query
+        .into_iter()
+        .zip(regions)
+        .zip(probs)
+        .map(|((query, regions), probs)| {
+            let mut out = vec![None; k];
+            for ((q, region), probs) in query.into_iter().zip(regions).zip(probs) {
+                if let Some(slot) = out.get_mut(q as usize) {
+                    *slot = Some(SoftMask {
+                        grid: g,
+                        region: [region[0], region[1], region[2], region[3]],
+                        probs,
+                    });
+                }
+            }
+            out
+        })
+        .collect())
 }
 
 /// The batcher's runner: owns a handle on the pipeline on the model worker thread.

@@ -76,12 +76,24 @@ impl Letterbox {
 }
 
 /// Raw network output for one (image, SKU) item: probabilities, boxes as normalised (cx, cy, w, h) on the
-/// canvas, mask coefficient vectors (box-relative, see dct.rs).
+/// canvas, mask coefficient vectors (box-relative, see dct.rs) and, for the queries the refinement head
+/// saw, their refined masks.
 #[derive(Debug, Clone, Default)]
 pub struct RawDetections {
     pub scores: Vec<f32>,
     pub boxes: Vec<[f32; 4]>,
     pub mask_coeffs: Vec<Vec<f32>>,
+    /// Per query (empty: none refined), the refined mask that replaces its DCT mask.
+    pub refined: Vec<Option<SoftMask>>,
+}
+
+/// A soft mask on a G x G grid over `region` (normalised (cx, cy, w, h) on the canvas), row-major
+/// probabilities.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SoftMask {
+    pub grid: usize,
+    pub region: [f32; 4],
+    pub probs: Vec<f32>,
 }
 
 /// Mask IoU above which a lower-scored instance is dropped as a duplicate. 0.5 rather than 0.7: on
@@ -172,8 +184,16 @@ pub fn instances(
         if !xyxy.iter().all(|v| v.is_finite()) || xyxy[2] <= xyxy[0] || xyxy[3] <= xyxy[1] {
             continue;
         }
-        let soft = codec.decode(coeffs);
-        let mask = paste_mask(&soft, r, xyxy, w, h, cfg.mask_threshold);
+        let mask = match raw.refined.get(i).and_then(Option::as_ref) {
+            Some(m) => {
+                let region = letterbox.normalized_to_orig(m.region);
+                if !region.iter().all(|v| v.is_finite()) {
+                    continue;
+                }
+                paste_mask(&m.probs, m.grid, region, w, h, cfg.mask_threshold)
+            }
+            None => paste_mask(&codec.decode(coeffs), r, xyxy, w, h, cfg.mask_threshold),
+        };
         if mask.area() == 0 {
             continue;
         }
@@ -538,6 +558,7 @@ mod tests {
             scores: vec![0.9],
             boxes: vec![b],
             mask_coeffs: vec![coeffs],
+            refined: Vec::new(),
         };
         let out = instances(&raw, &lb, &codec, &PostprocessConfig::default());
         assert_eq!(out.len(), 1);
@@ -566,6 +587,7 @@ mod tests {
             // Full soft mask (DC only) over a box sticking out left and bottom.
             boxes: vec![lb.orig_to_normalized([-50.0, 150.0, 100.0, 260.0])],
             mask_coeffs: vec![codec.encode(&vec![1.0; 64 * 64])],
+            refined: Vec::new(),
         };
         let out = instances(&raw, &lb, &codec, &PostprocessConfig::default());
         assert_eq!(out.len(), 1);
@@ -637,6 +659,7 @@ mod tests {
             mask_coeffs: vec![full; scores.len()],
             scores,
             boxes,
+            refined: Vec::new(),
         };
         let mut cfg = PostprocessConfig {
             score_threshold: 0.5,
@@ -665,6 +688,45 @@ mod tests {
     }
 
     #[test]
+    fn a_refined_mask_replaces_the_dct_mask_on_its_region() {
+        let lb = Letterbox::fit(200, 200, 200, 200);
+        let codec = codec();
+        let full = codec.encode(&vec![1.0; 64 * 64]);
+        let boxes = vec![
+            lb.orig_to_normalized([40.0, 40.0, 120.0, 120.0]),
+            lb.orig_to_normalized([140.0, 140.0, 180.0, 180.0]),
+        ];
+        // Query 0's refined mask: the left half of a region wider than its box (0..160 px).
+        let probs: Vec<f32> = (0..16 * 16).map(|i| f32::from(i % 16 < 8)).collect();
+        let region = lb.orig_to_normalized([0.0, 40.0, 160.0, 120.0]);
+        let raw = RawDetections {
+            scores: vec![0.9, 0.8],
+            boxes,
+            mask_coeffs: vec![full; 2],
+            refined: vec![
+                Some(SoftMask {
+                    grid: 16,
+                    region,
+                    probs,
+                }),
+                None,
+            ],
+        };
+        let out = instances(&raw, &lb, &codec, &PostprocessConfig::default());
+        assert_eq!(out.len(), 2);
+        // Refined: x in 0..80 (reaching left of its box), rows 40..120.
+        let m = out[0].mask.to_mask();
+        let at = |x: usize, y: usize| m[y * 200 + x];
+        assert_eq!(out[0].mask.area(), 80 * 80);
+        assert!(at(10, 60) == 1 && at(79, 60) == 1 && at(81, 60) == 0 && at(10, 30) == 0);
+        // The box stays the predicted one.
+        assert!((out[0].bbox[0] - 40.0).abs() < 1e-3);
+        // Not refined: the DCT mask fills its box.
+        let full_area = out[1].mask.area() as f64;
+        assert!((full_area - 1600.0).abs() < 100.0, "{full_area}");
+    }
+
+    #[test]
     fn mask_nms_drops_duplicates() {
         let lb = Letterbox::fit(200, 200, 200, 200);
         let codec = codec();
@@ -677,6 +739,7 @@ mod tests {
                 lb.orig_to_normalized([120.0, 120.0, 180.0, 180.0]),
             ],
             mask_coeffs: vec![full; 3],
+            refined: Vec::new(),
         };
         let mut cfg = PostprocessConfig {
             score_threshold: 0.0,

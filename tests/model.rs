@@ -1,4 +1,5 @@
-//! The SKU-Patch network: shapes, batching exactness, checkpoint and embedding round trips, bilinear
+//! The SKU-Patch network: shapes, batching exactness (the mask refinement head included), checkpoint and
+//! embedding round trips, bilinear
 //! sampling against a naive loop (values and gradients), N-to-1, and CPU latency.
 
 use std::time::Instant;
@@ -750,4 +751,67 @@ fn interleaved_scenes_in_halves_equal_per_item() {
         }
     }
     assert!(worst <= 1e-4, "halves vs single differ by {worst}");
+}
+
+#[test]
+fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
+    use skupatch::model::mask_refine::MaskRefineConfig;
+    let cfg = ModelConfig {
+        mask_refine: Some(MaskRefineConfig {
+            grid: 8,
+            channels: 8,
+            top: 3,
+            expand: 1.2,
+        }),
+        ..ModelConfig::tiny()
+    };
+    let vm = VarMap::new();
+    let net = tiny_net(&vm, &cfg);
+    let p = cfg.patch_size as usize;
+    let embs: Vec<PatchEmbedding> = (0..2)
+        .map(|k| {
+            net.embed_patches(&rand_images(1 + k, p, p, 20.0 * k as f64))
+                .unwrap()
+        })
+        .collect();
+    let [w, h] = cfg.canvas;
+    let scenes = rand_images(2, h as usize, w as usize, 5.0);
+    let scene_of = [1usize, 0, 1];
+    let items = [&embs[0], &embs[1], &embs[1]];
+    let batched = net.forward_scenes(&scenes, &scene_of, &items).unwrap();
+    let r = batched
+        .refined
+        .as_ref()
+        .expect("the config has a refinement head");
+    assert_eq!(r.logits.dims(), &[3, 3, 8, 8]);
+    // The refined queries are the three best by score, best first.
+    let scores = net.scores(&batched).unwrap().to_vec2::<f32>().unwrap();
+    let query = r.query.to_vec2::<u32>().unwrap();
+    let boxes = batched.boxes.to_vec3::<f32>().unwrap();
+    let refined_boxes = r.boxes.to_vec3::<f32>().unwrap();
+    for (i, (s, q)) in scores.iter().zip(&query).enumerate() {
+        let mut order: Vec<usize> = (0..s.len()).collect();
+        order.sort_by(|&a, &b| s[b].total_cmp(&s[a]));
+        assert_eq!(
+            q.iter().map(|&v| v as usize).collect::<Vec<_>>(),
+            order[..3]
+        );
+        for (t, &qi) in q.iter().enumerate() {
+            assert_eq!(refined_boxes[i][t], boxes[i][qi as usize]);
+        }
+    }
+    // Each item's refined masks equal its own single-item pass (halves, shared scenes).
+    for (i, (&s, e)) in scene_of.iter().zip(items).enumerate() {
+        let single = net.forward(&scenes.narrow(0, s, 1).unwrap(), &[e]).unwrap();
+        let one = single.refined.unwrap();
+        assert_eq!(one.query.to_vec2::<u32>().unwrap()[0], query[i]);
+        let d = max_abs_diff(&r.logits.narrow(0, i, 1).unwrap(), &one.logits);
+        assert!(d <= 1e-3 * max_abs(&one.logits).max(1.0), "item {i}: {d}");
+    }
+    // A checkpoint without the head loads as before: no refined masks.
+    let plain = tiny_net(&VarMap::new(), &ModelConfig::tiny());
+    let out = plain
+        .forward(&scenes.narrow(0, 0, 1).unwrap(), &[&embs[0]])
+        .unwrap();
+    assert!(out.refined.is_none());
 }

@@ -1,5 +1,5 @@
 //! Training: matcher against brute force, data targets, one step reaching every trainable variable,
-//! overfitting one sample, fine-tuning from an earlier run's weights, checkpoint + resume continuing exactly, f16 export. Uses a tiny synthetic
+//! overfitting one sample, training the mask refinement head alone, fine-tuning from an earlier run's weights, checkpoint + resume continuing exactly, f16 export. Uses a tiny synthetic
 //! dataset written here (coloured, striped rectangles on a noisy background) and the `tiny` config.
 
 use std::path::Path;
@@ -564,5 +564,109 @@ fn checkpoint_resume_continues_exactly_and_exports_f16() -> Result<()> {
     let s32 = std::fs::metadata(part_dir.join("model.safetensors"))?.len();
     let s16 = std::fs::metadata(dest.join("model.safetensors"))?.len();
     assert!(s16 * 10 < s32 * 6, "f16 {s16} vs f32 {s32} bytes");
+    Ok(())
+}
+
+#[test]
+fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
+    use skupatch::model::mask_refine::MaskRefineConfig;
+    let dir = tempfile::tempdir()?;
+    write_dataset(dir.path())?;
+    // A base network fitted to one sample, so its top boxes lie on the instance.
+    let mut base_cfg = tiny_config(dir.path(), &dir.path().join("base"));
+    base_cfg.lr = 3e-3;
+    base_cfg.min_lr_factor = 1.0;
+    base_cfg.grad_clip = 1.0;
+    base_cfg.augment = AugmentConfig::none();
+    let mut base = Trainer::new(base_cfg)?;
+    let data = TrainData::open(dir.path(), base.data_config())?;
+    // Scene 2 holds SKU 2's instance.
+    let sample = data.make_sample(
+        Pair {
+            image: 2,
+            category_id: 3,
+        },
+        &mut SmallRng::seed_from_u64(4),
+    )?;
+    let batch = Batch::from_samples(vec![sample])?;
+    for _ in 0..30 {
+        base.train_step(&batch)?;
+    }
+    base.save()?;
+    let mut cfg = tiny_config(dir.path(), &dir.path().join("refine"));
+    cfg.model = Some(ModelConfig {
+        mask_refine: Some(MaskRefineConfig {
+            grid: 8,
+            channels: 8,
+            top: 10,
+            expand: 1.2,
+        }),
+        ..test_model()
+    });
+    cfg.init_weights = Some(dir.path().join("base").join("model.safetensors"));
+    cfg.train_only = Some("mask_refine".into());
+    cfg.lr = 1e-2;
+    cfg.augment = AugmentConfig::none();
+    let mut trainer = Trainer::new(cfg.clone())?;
+    let vars = trainer.trainable_vars();
+    assert!(!vars.is_empty());
+    assert!(
+        vars.iter().all(|(n, _)| n.starts_with("mask_refine.")),
+        "{vars:?}"
+    );
+    let snapshot = |t: &Trainer| -> Result<Vec<(String, Vec<f32>)>> {
+        let data = t.varmap().data().lock().unwrap();
+        let mut v: Vec<_> = data
+            .iter()
+            .map(|(n, var)| Ok((n.clone(), var.as_tensor().flatten_all()?.to_vec1::<f32>()?)))
+            .collect::<Result<_>>()?;
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(v)
+    };
+    let before = snapshot(&trainer)?;
+    let first = trainer.train_step(&batch)?;
+    let mut last = first;
+    for _ in 0..5 {
+        last = trainer.train_step(&batch)?;
+    }
+    eprintln!("refine loss {} -> {}", first.mask_refine, last.mask_refine);
+    assert!(
+        first.mask_refine > 0.0,
+        "no refined query lay on the instance"
+    );
+    // The reported total is the head's loss alone; the rest of the network's losses are still logged.
+    assert_eq!(first.total, first.mask_refine);
+    assert!(first.class > 0.0);
+    assert!(
+        last.mask_refine < first.mask_refine,
+        "{} -> {}",
+        first.mask_refine,
+        last.mask_refine
+    );
+    let after = snapshot(&trainer)?;
+    for ((name, a), (_, b)) in before.iter().zip(&after) {
+        if name.starts_with("mask_refine.") {
+            continue;
+        }
+        assert_eq!(a, b, "{name} moved");
+    }
+    assert!(before
+        .iter()
+        .zip(&after)
+        .any(|((n, a), (_, b))| n.starts_with("mask_refine.") && a != b));
+    // Without the head, or naming another part, the run is refused with a reason.
+    let mut no_head = cfg.clone();
+    no_head.model = Some(test_model());
+    let err = Trainer::new(no_head)
+        .err()
+        .expect("train_only without the head");
+    assert!(format!("{err:#}").contains("no refinement head"), "{err:#}");
+    let mut other = cfg;
+    other.train_only = Some("decoder".into());
+    let err = Trainer::new(other).err().expect("train_only decoder");
+    assert!(
+        format!("{err:#}").contains("only \"mask_refine\""),
+        "{err:#}"
+    );
     Ok(())
 }

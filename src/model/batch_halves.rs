@@ -10,6 +10,7 @@
 use candle_core::{Device, Result, Tensor};
 
 use crate::model::heads::LayerOutput;
+use crate::model::mask_refine::RefinedMasks;
 use crate::model::net::Predictions;
 use crate::model::proposals::ProposalOutput;
 
@@ -108,6 +109,15 @@ pub fn join(halves: &[Half; 2], parts: [Predictions; 2], device: &Device) -> Res
         (Some(x), Some(y)) => Some(cat(x, y)?),
         _ => None,
     };
+    let refined = match (&a.refined, &b.refined) {
+        (Some(x), Some(y)) => Some(RefinedMasks {
+            query: cat(&x.query, &y.query)?,
+            boxes: cat(&x.boxes, &y.boxes)?,
+            regions: cat(&x.regions, &y.regions)?,
+            logits: cat(&x.logits, &y.logits)?,
+        }),
+        _ => None,
+    };
     Ok(Predictions {
         logits: cat(&a.logits, &b.logits)?,
         boxes: cat(&a.boxes, &b.boxes)?,
@@ -115,6 +125,7 @@ pub fn join(halves: &[Half; 2], parts: [Predictions; 2], device: &Device) -> Res
         aux,
         proposals,
         query_proposal_logits,
+        refined,
     })
 }
 

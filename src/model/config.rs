@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::model::dct::MaskCodecConfig;
+use crate::model::mask_refine::MaskRefineConfig;
 use crate::model::swin::SwinConfig;
 
 /// Which trunk tokenizes images and patches.
@@ -91,6 +92,10 @@ pub struct ModelConfig {
     /// the SKU's patches. Absent in older checkpoints: off.
     #[serde(default)]
     pub colour_match: bool,
+    /// Mask refinement head (`model::mask_refine`) on the top-scored queries. Absent in older
+    /// checkpoints: off (masks come from the DCT head alone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mask_refine: Option<MaskRefineConfig>,
 }
 
 /// Whether `t` lies in (0, 1], the range of score thresholds (0 would keep every query, above 1
@@ -142,6 +147,7 @@ impl ModelConfig {
             score_threshold: None,
             colour_tokens: true,
             colour_match: true,
+            mask_refine: None,
         }
     }
 
@@ -172,6 +178,7 @@ impl ModelConfig {
             score_threshold: None,
             colour_tokens: true,
             colour_match: true,
+            mask_refine: None,
         }
     }
 
@@ -262,6 +269,9 @@ impl ModelConfig {
         }
         if self.canvas[0] == 0 || self.canvas[1] == 0 || self.patch_size == 0 {
             return Err("canvas and patch_size must be positive".into());
+        }
+        if let Some(r) = &self.mask_refine {
+            r.validate()?;
         }
         Ok(())
     }

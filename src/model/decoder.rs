@@ -134,6 +134,14 @@ pub struct DecoderInput<'a> {
     pub reference: &'a Tensor,
 }
 
+/// Everything the decoder leaves: head outputs per layer (the last is the prediction), the pyramid
+/// after the layers' eq. 4 updates (finest first) and the last layer's object tokens.
+pub struct DecoderOutput {
+    pub layers: Vec<LayerOutput>,
+    pub fused: Vec<Tensor>,
+    pub objects: Tensor,
+}
+
 #[derive(Clone, Debug)]
 pub struct Decoder {
     fusion: PyramidFusion,
@@ -196,11 +204,13 @@ impl Decoder {
     }
 
     /// Step 2 on an already fused pyramid.
-    pub fn forward_fused(
-        &self,
-        x: &DecoderInput,
-        mut fused: Vec<Tensor>,
-    ) -> Result<Vec<LayerOutput>> {
+    pub fn forward_fused(&self, x: &DecoderInput, fused: Vec<Tensor>) -> Result<Vec<LayerOutput>> {
+        Ok(self.forward_full(x, fused)?.layers)
+    }
+
+    /// [`Decoder::forward_fused`] that also returns the pyramid as the last layers left it and the
+    /// final object tokens (the mask refinement head reads both).
+    pub fn forward_full(&self, x: &DecoderInput, mut fused: Vec<Tensor>) -> Result<DecoderOutput> {
         if x.image.len() != self.levels
             || x.patch.len() != self.levels
             || fused.len() != self.levels
@@ -263,10 +273,15 @@ impl Decoder {
             objects = o.clone();
             pending = Some((o, boxes));
         }
-        if let Some((o, boxes)) = &pending {
-            outputs.push(self.finish(n - 1, o, boxes)?);
-        }
-        Ok(outputs)
+        let Some((o, boxes)) = pending else {
+            candle_core::bail!("decoder has no layers");
+        };
+        outputs.push(self.finish(n - 1, &o, &boxes)?);
+        Ok(DecoderOutput {
+            layers: outputs,
+            fused,
+            objects: o,
+        })
     }
 
     /// Layer `i`'s class and mask heads on its objects, joined with its boxes.

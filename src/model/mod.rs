@@ -5,7 +5,8 @@
 //! (the paper's Swin-T); `encoder` (patch-image correlation, eqs. 1-3), `decoder` (pyramid fusion, eq. 4,
 //! `deformable` attention eq. 5 on `sampling`), `heads`, `proposals` (two-stage query selection), `similarity` (patch-similarity prior), `colour` (colour tokens), `colour_match`
 //! (scene colours against the patches' palette), `n_to_1` (eq. 6), `embedding` (a SKU's stored
-//! embedding and its bytes), `dct` (UQR mask codec),
+//! embedding and its bytes), `dct` (UQR mask codec), `mask_refine` (pixel-reading refinement of the
+//! top queries' masks, our addition),
 //! `net` (the whole model; `batch_halves` runs a batch of several scenes as two halves side by side),
 //! `checkpoint` (load/save, model id), `config` (presets).
 
@@ -24,6 +25,7 @@ pub mod efficientnet;
 pub mod embedding;
 pub mod encoder;
 pub mod heads;
+pub mod mask_refine;
 pub mod mbconv_bands;
 pub mod n_to_1;
 pub mod net;

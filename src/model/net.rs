@@ -18,6 +18,7 @@ use crate::model::decoder::{Decoder, DecoderConfig, DecoderInput};
 pub use crate::model::embedding::PatchEmbedding;
 use crate::model::encoder::{Encoder, EncoderLayerConfig, EncoderState, ImageLevel};
 use crate::model::heads::LayerOutput;
+use crate::model::mask_refine::{self, MaskRefiner, RefineInput, RefinedMasks};
 use crate::model::n_to_1::NToOne;
 use crate::model::proposals::{ProposalHead, ProposalOutput};
 use crate::model::similarity::SimilarityPrior;
@@ -43,6 +44,8 @@ pub struct Predictions {
     pub proposals: Option<ProposalOutput>,
     /// `[B, K]` proposal logit of the token each query started from (two-stage models).
     pub query_proposal_logits: Option<Tensor>,
+    /// Refined masks of the top-scored queries (models with a refinement head).
+    pub refined: Option<RefinedMasks>,
 }
 
 /// Wall time of each stage of one forward pass, in order (benchmarks; see
@@ -87,6 +90,24 @@ enum LevelProjection {
     Extra { conv: Conv2d, norm: Norm },
 }
 
+/// What the mask refinement head reads besides the pyramid, per scene (or per item after
+/// [`Pixels::per_item`]).
+struct Pixels {
+    /// `[S, 3, H, W]` normalised canvas.
+    image: Tensor,
+    /// `[S, C, h, w]` finest trunk map.
+    trunk: Tensor,
+}
+
+impl Pixels {
+    fn per_item(self, scene_of: &Tensor) -> Result<Self> {
+        Ok(Self {
+            image: self.image.index_select(scene_of, 0)?,
+            trunk: self.trunk.index_select(scene_of, 0)?,
+        })
+    }
+}
+
 pub struct SkuPatchNet {
     cfg: ModelConfig,
     backbone: Box<dyn Backbone>,
@@ -113,6 +134,7 @@ pub struct SkuPatchNet {
     /// Two-stage query selection, when the config asks for it.
     proposals: Option<ProposalHead>,
     decoder: Decoder,
+    mask_refine: Option<MaskRefiner>,
     n_to_1: NToOne,
     /// Sine encodings per grid size: they depend only on the shape.
     pos_cache: Arc<Mutex<HashMap<(usize, usize), Tensor>>>,
@@ -265,6 +287,10 @@ impl SkuPatchNet {
                 None
             },
             decoder,
+            mask_refine: cfg
+                .mask_refine
+                .map(|r| MaskRefiner::new(vb.pp(mask_refine::PREFIX), r, d, channels[0], cfg.mask))
+                .transpose()?,
             n_to_1: NToOne::new(vb.pp("n_to_1"), d, cfg.heads, cfg.num_levels)?,
             pos_cache: Arc::default(),
             backbone,
@@ -288,8 +314,12 @@ impl SkuPatchNet {
 
     /// `[B, K]` detection scores in [0, 1] per the config's [`ScoreRule`].
     pub fn scores(&self, pred: &Predictions) -> Result<Tensor> {
-        let p = candle_nn::ops::sigmoid(&pred.logits)?;
-        match (&pred.query_proposal_logits, self.cfg.score) {
+        self.score_of(&pred.logits, pred.query_proposal_logits.as_ref())
+    }
+
+    fn score_of(&self, logits: &Tensor, query_proposal_logits: Option<&Tensor>) -> Result<Tensor> {
+        let p = candle_nn::ops::sigmoid(logits)?;
+        match (query_proposal_logits, self.cfg.score) {
             (Some(l), ScoreRule::ClassProposalMean) => (p * candle_nn::ops::sigmoid(l)?)?.sqrt(),
             _ => Ok(p),
         }
@@ -301,7 +331,7 @@ impl SkuPatchNet {
 
     /// Raw 0..255 images `[B, 3, H, W]` -> pyramid maps `[B, d, h_l, w_l]`, finest first.
     fn pyramid(&self, images: &Tensor) -> Result<Vec<Tensor>> {
-        self.pyramid_timed(images, &mut Clock::new(false))
+        Ok(self.pyramid_timed(images, &mut Clock::new(false))?.0)
     }
 
     /// The trunk over a batch, [`TRUNK_PIXELS_PER_CALL`] input pixels per call, levels concatenated.
@@ -323,7 +353,12 @@ impl SkuPatchNet {
             .collect()
     }
 
-    fn pyramid_timed(&self, images: &Tensor, clock: &mut Clock) -> Result<Vec<Tensor>> {
+    /// Pyramid maps, plus the normalised input and the finest trunk map when the model refines masks.
+    fn pyramid_timed(
+        &self,
+        images: &Tensor,
+        clock: &mut Clock,
+    ) -> Result<(Vec<Tensor>, Option<Pixels>)> {
         let x = self.backbone.normalize(images)?;
         // The colour statistics need only the input: pooled beside the trunk.
         let colour_pools = || -> Result<Option<Vec<Tensor>>> {
@@ -372,7 +407,11 @@ impl SkuPatchNet {
             };
             out.push(map);
         }
-        Ok(out)
+        let pixels = self.mask_refine.as_ref().map(|_| Pixels {
+            image: x.detach(),
+            trunk: feats[0].detach(),
+        });
+        Ok((out, pixels))
     }
 
     fn position(&self, h: usize, w: usize, device: &Device) -> Result<Tensor> {
@@ -548,7 +587,7 @@ impl SkuPatchNet {
             || self.pyramid_timed(scenes, clock),
             || ColourMatch::scene_means(scenes, match_strides),
         );
-        let (mut maps, scene_means) = (maps?, scene_means?);
+        let ((mut maps, mut pixels), scene_means) = (maps?, scene_means?);
         if !identity {
             let idx = Tensor::from_vec(
                 scene_of.iter().map(|&i| i as u32).collect::<Vec<_>>(),
@@ -559,6 +598,7 @@ impl SkuPatchNet {
                 .iter()
                 .map(|m| m.index_select(&idx, 0))
                 .collect::<Result<_>>()?;
+            pixels = pixels.map(|p| p.per_item(&idx)).transpose()?;
         }
         let keys = self
             .similarity
@@ -663,11 +703,31 @@ impl SkuPatchNet {
             query_pos: &query_pos,
             reference: &reference,
         };
-        let mut outputs = self.decoder.forward_fused(&input, fused)?;
+        let out = self.decoder.forward_full(&input, fused)?;
         clock.mark("decoder layers + heads");
+        let mut outputs = out.layers;
         let last = match outputs.pop() {
             Some(o) => o,
             None => candle_core::bail!("decoder produced no output"),
+        };
+        let refined = match (&self.mask_refine, &pixels) {
+            (Some(head), Some(px)) => {
+                let scores = self.score_of(&last.logits, query_proposal_logits.as_ref())?;
+                let query = head.top_queries(&scores)?;
+                let r = head.forward(&RefineInput {
+                    fine: &out.fused[0],
+                    fine_hw: (state.image[0].h, state.image[0].w),
+                    trunk: &px.trunk,
+                    image: &px.image,
+                    objects: &out.objects,
+                    boxes: &last.boxes,
+                    coeffs: &last.masks,
+                    query: &query,
+                })?;
+                clock.mark("mask refinement");
+                Some(r)
+            }
+            _ => None,
         };
         Ok(Predictions {
             logits: last.logits,
@@ -676,6 +736,7 @@ impl SkuPatchNet {
             aux: outputs,
             proposals,
             query_proposal_logits,
+            refined,
         })
     }
 }

@@ -15,14 +15,24 @@ pub fn xyxy_to_cxcywh(b: [f64; 4]) -> [f64; 4] {
     [0.5 * (x0 + x1), 0.5 * (y0 + y1), x1 - x0, y1 - y0]
 }
 
-/// Generalised IoU of two `xyxy` boxes, in [-1, 1] (1 for identical boxes).
-pub fn giou_xyxy(a: [f64; 4], b: [f64; 4]) -> f64 {
+/// Intersection and union areas of two `xyxy` boxes.
+fn overlap(a: [f64; 4], b: [f64; 4]) -> (f64, f64) {
     let area = |r: [f64; 4]| (r[2] - r[0]).max(0.0) * (r[3] - r[1]).max(0.0);
-    let (aa, ab) = (area(a), area(b));
     let iw = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
     let ih = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
     let inter = iw * ih;
-    let union = aa + ab - inter;
+    (inter, area(a) + area(b) - inter)
+}
+
+/// IoU of two `xyxy` boxes (0 for degenerate ones).
+pub fn iou_xyxy(a: [f64; 4], b: [f64; 4]) -> f64 {
+    let (inter, union) = overlap(a, b);
+    inter / (union + 1e-9)
+}
+
+/// Generalised IoU of two `xyxy` boxes, in [-1, 1] (1 for identical boxes).
+pub fn giou_xyxy(a: [f64; 4], b: [f64; 4]) -> f64 {
+    let (inter, union) = overlap(a, b);
     let ew = a[2].max(b[2]) - a[0].min(b[0]);
     let eh = a[3].max(b[3]) - a[1].min(b[1]);
     let enclose = (ew * eh).max(0.0);

@@ -36,6 +36,9 @@ pub struct LossConfig {
     /// 0 (older runs and the first stages of the recipe): off.
     #[serde(default)]
     pub mask_dice: f64,
+    /// Weight of the mask refinement head's loss (`train::refine_loss`), for models that have the head.
+    #[serde(default = "one")]
+    pub mask_refine: f64,
 }
 
 fn one() -> f64 {
@@ -56,6 +59,7 @@ impl Default for LossConfig {
             matcher: MatchCost::default(),
             proposal: 1.0,
             mask_dice: 0.0,
+            mask_refine: 1.0,
         }
     }
 }
@@ -119,6 +123,8 @@ pub struct LossParts {
     pub mask_dice: f32,
     /// Weighted proposal loss (0 without two-stage outputs).
     pub proposal: f32,
+    /// Mask refinement loss, BCE + Dice (0 without the head); the trainer fills it in.
+    pub mask_refine: f32,
     pub num_gt: usize,
 }
 
@@ -462,6 +468,7 @@ pub fn criterion(
         giou: l.giou.to_scalar()?,
         mask: l.mask.to_scalar()?,
         mask_dice: l.mask_dice.to_scalar()?,
+        mask_refine: 0.0,
         num_gt: num_gt_count,
     })
 }

@@ -10,6 +10,7 @@ pub mod data;
 pub mod loss;
 pub mod matcher;
 pub mod optim;
+pub mod refine_loss;
 
 use std::collections::HashMap;
 use std::io::IsTerminal;
@@ -30,6 +31,7 @@ use crate::model::net::{PatchEmbedding, SkuPatchNet};
 use data::{AugmentConfig, Batch, DataConfig, Prefetcher, TrainData};
 use loss::{criterion, LayerPreds, LossConfig, LossParts};
 use optim::{clip_factor, global_grad_norm, AdamW, AdamWConfig, LrSchedule, ParamGroup};
+use refine_loss::refine_loss;
 
 /// Prefix of the trunk's variables (the network builds it under `vb.pp("backbone")`).
 pub const BACKBONE_PREFIX: &str = "backbone.";
@@ -69,6 +71,10 @@ pub struct TrainConfig {
     /// their initial values.
     #[serde(default)]
     pub init_weights: Option<PathBuf>,
+    /// Train only the variables under this prefix, on their own loss; the rest of the network stays as
+    /// loaded. Only `mask_refine` (the refinement head, whose inputs are detached) can be trained alone.
+    #[serde(default)]
+    pub train_only: Option<String>,
     /// Continue from `out_dir` when it holds a checkpoint.
     pub resume: bool,
     /// Save every this many steps (0: only at the end).
@@ -104,6 +110,7 @@ impl TrainConfig {
             min_lr_factor: 0.1,
             init_backbone: None,
             init_weights: None,
+            train_only: None,
             resume: false,
             checkpoint_every: 500,
             log_every: 10,
@@ -137,6 +144,17 @@ impl TrainConfig {
             self.loss.mask_dice >= 0.0 && self.loss.mask_dice.is_finite(),
             "the mask Dice weight must be non-negative"
         );
+        ensure!(
+            self.loss.mask_refine >= 0.0 && self.loss.mask_refine.is_finite(),
+            "the mask refinement weight must be non-negative"
+        );
+        if let Some(p) = &self.train_only {
+            ensure!(
+                p == crate::model::mask_refine::PREFIX,
+                "--train-only {p:?}: only {:?} can be trained alone",
+                crate::model::mask_refine::PREFIX
+            );
+        }
         Ok(())
     }
 }
@@ -156,6 +174,9 @@ pub struct LossRecord {
     /// Weighted two-stage proposal loss.
     #[serde(default)]
     pub proposal: f32,
+    /// Mask refinement loss (BCE + Dice; 0 without the head).
+    #[serde(default)]
+    pub mask_refine: f32,
     pub grad_norm: f32,
     pub lr: f32,
     /// Wall time of the step, and of its forward pass + loss and its backward pass.
@@ -260,7 +281,18 @@ impl Trainer {
             // The trunk folded its (zero) weights at construction: rebuild it on the random ones.
             net = SkuPatchNet::new(&model_cfg, vb).context("building the network")?;
         }
-        let groups = param_groups(&varmap, &model_cfg, cfg.backbone_lr_mult);
+        if cfg.train_only.is_some() {
+            ensure!(
+                model_cfg.mask_refine.is_some(),
+                "--train-only mask_refine: the model has no refinement head (add --mask-refine)"
+            );
+        }
+        let groups = param_groups(
+            &varmap,
+            &model_cfg,
+            cfg.backbone_lr_mult,
+            cfg.train_only.as_deref(),
+        );
         ensure!(
             groups.iter().any(|g| !g.vars.is_empty()),
             "the network has no trainable variables"
@@ -394,13 +426,28 @@ impl Trainer {
             boxes: &a.boxes,
             masks: &a.masks,
         }));
-        criterion(
+        let mut parts = criterion(
             &layers,
             preds.proposals.as_ref(),
             &batch.targets,
             &self.cfg.loss,
             self.mask_basis.as_ref(),
-        )
+        )?;
+        if let Some(r) = preds
+            .refined
+            .as_ref()
+            .filter(|_| self.cfg.loss.mask_refine > 0.0)
+        {
+            let rl = refine_loss(r, &batch.targets)?;
+            parts.mask_refine = rl.total.to_scalar()?;
+            let weighted = (rl.total * self.cfg.loss.mask_refine)?;
+            // Trained alone, the rest of the network's losses are reported but not back-propagated.
+            parts.total = match self.cfg.train_only {
+                Some(_) => weighted,
+                None => (parts.total + weighted)?,
+            };
+        }
+        Ok(parts)
     }
 
     /// Loss and gradients of a batch, without updating anything.
@@ -437,6 +484,7 @@ impl Trainer {
             giou: parts.giou,
             mask: parts.mask,
             mask_dice: parts.mask_dice,
+            mask_refine: parts.mask_refine,
             proposal: parts.proposal,
             grad_norm: norm as f32,
             lr: lr as f32,
@@ -582,7 +630,13 @@ fn init_random_trunk(varmap: &VarMap) -> Result<usize> {
 }
 
 /// New layers at lr x1; the trunk at `backbone_lr_mult` when the model trains it, else left out.
-fn param_groups(varmap: &VarMap, model: &ModelConfig, backbone_lr_mult: f64) -> Vec<ParamGroup> {
+/// The optimiser's groups; with `only`, just the variables under that prefix.
+fn param_groups(
+    varmap: &VarMap,
+    model: &ModelConfig,
+    backbone_lr_mult: f64,
+    only: Option<&str>,
+) -> Vec<ParamGroup> {
     let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
@@ -597,6 +651,9 @@ fn param_groups(varmap: &VarMap, model: &ModelConfig, backbone_lr_mult: f64) -> 
         vars: Vec::new(),
     };
     for n in names {
+        if only.is_some_and(|p| !n.starts_with(&format!("{p}."))) {
+            continue;
+        }
         let v = data[n].clone();
         if n.starts_with(BACKBONE_PREFIX) {
             if model.train_backbone {
@@ -719,7 +776,7 @@ impl Progress {
         let n = self.window.len() as f32;
         let avg = |f: fn(&LossRecord) -> f32| self.window.iter().map(f).sum::<f32>() / n;
         let msg = format!(
-            "loss {:.4} (cls {:.4} l1 {:.4} giou {:.4} mask {:.4} dice {:.4} prop {:.4}) |g| {:.3} lr {:.2e} fwd {:.2}s bwd {:.2}s",
+            "loss {:.4} (cls {:.4} l1 {:.4} giou {:.4} mask {:.4} dice {:.4} prop {:.4} refine {:.4}) |g| {:.3} lr {:.2e} fwd {:.2}s bwd {:.2}s",
             avg(|r| r.total),
             avg(|r| r.class),
             avg(|r| r.bbox_l1),
@@ -727,6 +784,7 @@ impl Progress {
             avg(|r| r.mask),
             avg(|r| r.mask_dice),
             avg(|r| r.proposal),
+            avg(|r| r.mask_refine),
             avg(|r| r.grad_norm),
             r.lr,
             avg(|r| r.forward_secs),

@@ -1,0 +1,404 @@
+//! Mask refinement, our addition to the paper. The DCT head (`heads`) predicts a box-relative mask from
+//! the object token alone: it knows the item's rough shape but cannot see where an occluding item's
+//! edge runs, and in cluttered bins most misses were the right box with a loose mask (stage 8, hard
+//! bins: box mAP50 0.80 against mask 0.67). This head reads pixels: for the top-scored queries it
+//! samples a G x G grid over the (slightly enlarged) box from the fused finest pyramid level (gated by
+//! the object token), the finest trunk map (stride 8) and the normalised image itself, stacks the DCT
+//! mask as one more channel and predicts a residual on its logits with a few 3x3 convs. The last conv
+//! starts at zero, so an untrained head reproduces the DCT mask.
+//!
+//! All inputs are detached: the head learns on top of the network without moving it, which is what
+//! lets `train --train-only mask_refine` train it alone at a fraction of a full step's cost.
+
+use candle_core::{DType, Module, Result, Tensor};
+use candle_nn::{Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::model::attention::{linear, linear_const};
+use crate::model::dct::{MaskCodec, MaskCodecConfig};
+use crate::model::sampling::bilinear_sample;
+
+/// Variable prefix of the head (`train --train-only` names it).
+pub const PREFIX: &str = "mask_refine";
+
+/// Soft masks are clamped to this margin before the logit, so an empty or full DCT cell stays finite.
+const LOGIT_EPS: f64 = 1e-2;
+
+#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq)]
+pub struct MaskRefineConfig {
+    /// Side G of the refined grid.
+    pub grid: usize,
+    /// Channels of the conv stack.
+    pub channels: usize,
+    /// Queries refined per item: the top-scored ones (the rest keep their DCT mask).
+    pub top: usize,
+    /// The grid spans the box scaled by this about its centre, so a mask can reach past a box that
+    /// cuts its item short.
+    pub expand: f32,
+}
+
+impl Default for MaskRefineConfig {
+    fn default() -> Self {
+        Self {
+            grid: 32,
+            channels: 32,
+            top: 10,
+            expand: 1.2,
+        }
+    }
+}
+
+impl MaskRefineConfig {
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.grid < 4 || self.grid > 128 || self.channels == 0 || self.top == 0 {
+            return Err(format!(
+                "mask_refine: grid {} must be in 4..=128, channels and top positive",
+                self.grid
+            ));
+        }
+        if !(self.expand >= 1.0 && self.expand <= 2.0) {
+            return Err(format!(
+                "mask_refine: expand {} must be in [1, 2]",
+                self.expand
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What the head reads, per batch item.
+pub struct RefineInput<'a> {
+    /// `[B, h*w, d]` fused finest pyramid level after the decoder.
+    pub fine: &'a Tensor,
+    pub fine_hw: (usize, usize),
+    /// `[B, C_t, H_t, W_t]` finest trunk map.
+    pub trunk: &'a Tensor,
+    /// `[B, 3, H, W]` the normalised input canvas.
+    pub image: &'a Tensor,
+    /// Final decoder layer: `[B, K, d]` object tokens, `[B, K, 4]` boxes, `[B, K, M]` DCT vectors.
+    pub objects: &'a Tensor,
+    pub boxes: &'a Tensor,
+    pub coeffs: &'a Tensor,
+    /// `[B, T]` u32: which queries to refine.
+    pub query: &'a Tensor,
+}
+
+/// Refined masks of T queries per item.
+#[derive(Clone, Debug)]
+pub struct RefinedMasks {
+    /// `[B, T]` u32 query indices.
+    pub query: Tensor,
+    /// `[B, T, 4]` the refined queries' predicted boxes `(cx, cy, w, h)`, canvas-normalised.
+    pub boxes: Tensor,
+    /// `[B, T, 4]` the region the grid covers: those boxes scaled by `expand`.
+    pub regions: Tensor,
+    /// `[B, T, G, G]` mask logits over the region, row-major.
+    pub logits: Tensor,
+}
+
+/// 3x3 convolution (zero padding) on channels-last maps `[n, G, G, C]` as one matmul over the nine
+/// shifted copies. candle's CPU conv2d backward (a transposed convolution) took over a second per
+/// training step at these sizes; shifts and a matmul have cheap backward passes.
+#[derive(Clone, Debug)]
+pub struct Conv3x3 {
+    /// `9 * c_in -> c_out`, input order (dy, dx, channel).
+    proj: Linear,
+}
+
+impl Conv3x3 {
+    pub fn new(vb: VarBuilder, c_in: usize, c_out: usize) -> Result<Self> {
+        Ok(Self {
+            proj: linear(vb, 9 * c_in, c_out)?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, h, w, c) = x.dims4()?;
+        let padded = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
+        let mut shifted = Vec::with_capacity(9);
+        for dy in 0..3 {
+            for dx in 0..3 {
+                shifted.push(padded.narrow(1, dy, h)?.narrow(2, dx, w)?);
+            }
+        }
+        let cols = Tensor::cat(&shifted, 3)?.reshape((n * h * w, 9 * c))?;
+        let out = self.proj.forward(&cols)?;
+        out.reshape((n, h, w, out.dim(1)?))
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct MaskRefiner {
+    cfg: MaskRefineConfig,
+    fine_proj: Linear,
+    gate: Linear,
+    trunk_proj: Linear,
+    /// 1x1 mixing of the stacked inputs down to `channels`, before the 3x3 convs (the shifted copies
+    /// cost memory in proportion to their input width).
+    mix: Linear,
+    convs: Vec<Conv3x3>,
+    /// `c -> 1`, zero at first (the head starts as the DCT mask).
+    out: Linear,
+    /// `[M, R*R]` DCT decoder matrix (coefficients -> box-relative R x R mask).
+    basis: Tensor,
+    mask_resolution: usize,
+}
+
+impl MaskRefiner {
+    pub fn new(
+        vb: VarBuilder,
+        cfg: MaskRefineConfig,
+        dim: usize,
+        trunk_channels: usize,
+        mask: MaskCodecConfig,
+    ) -> Result<Self> {
+        cfg.validate().map_err(candle_core::Error::msg)?;
+        let c = cfg.channels;
+        // Fine features, trunk features, RGB, DCT logit.
+        let c_in = 2 * c + 3 + 1;
+        let convs = (0..2)
+            .map(|i| Conv3x3::new(vb.pp(format!("conv.{i}")), c, c))
+            .collect::<Result<_>>()?;
+        let codec = MaskCodec::new(mask);
+        let mc = codec.config();
+        Ok(Self {
+            cfg,
+            fine_proj: linear(vb.pp("fine_proj"), dim, c)?,
+            gate: linear(vb.pp("gate"), dim, c)?,
+            trunk_proj: linear(vb.pp("trunk_proj"), trunk_channels, c)?,
+            mix: linear(vb.pp("mix"), c_in, c)?,
+            convs,
+            out: linear_const(vb.pp("out"), c, 1, 0.0, 0.0)?,
+            basis: Tensor::from_vec(
+                codec.basis(),
+                (mc.coefficients, mc.resolution * mc.resolution),
+                vb.device(),
+            )?,
+            mask_resolution: mc.resolution,
+        })
+    }
+
+    pub fn config(&self) -> MaskRefineConfig {
+        self.cfg
+    }
+
+    /// The `top` best queries of each row of `scores` `[B, K]`, best first, as `[B, T]` u32.
+    pub fn top_queries(&self, scores: &Tensor) -> Result<Tensor> {
+        let rows = scores.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let k = rows.first().map_or(0, Vec::len);
+        let t = self.cfg.top.min(k);
+        let mut idx = Vec::with_capacity(rows.len() * t);
+        for r in &rows {
+            let mut order: Vec<u32> = (0..r.len() as u32).collect();
+            // NaN scores sort last rather than panicking.
+            order.sort_by(|&a, &b| {
+                let (x, y) = (r[a as usize], r[b as usize]);
+                y.partial_cmp(&x)
+                    .unwrap_or_else(|| x.is_nan().cmp(&y.is_nan()))
+            });
+            idx.extend_from_slice(&order[..t]);
+        }
+        Tensor::from_vec(idx, (rows.len(), t), scores.device())
+    }
+
+    pub fn forward(&self, x: &RefineInput) -> Result<RefinedMasks> {
+        let (b, k, d) = x.objects.dims3()?;
+        let (qb, t) = x.query.dims2()?;
+        if qb != b {
+            candle_core::bail!("mask_refine: {qb} query rows for {b} items");
+        }
+        let g = self.cfg.grid;
+        let c = self.cfg.channels;
+        let dev = x.objects.device();
+        let n = b * t;
+        // Rows of the flattened [B*K, ..] tensors.
+        let offsets = Tensor::arange(0u32, b as u32, dev)?
+            .affine(k as f64, 0.0)?
+            .reshape((b, 1))?;
+        let rows = x
+            .query
+            .to_dtype(DType::U32)?
+            .broadcast_add(&offsets)?
+            .flatten_all()?;
+        let pick = |v: &Tensor, width: usize| -> Result<Tensor> {
+            v.detach().reshape((b * k, width))?.index_select(&rows, 0)
+        };
+        let objects = pick(x.objects, d)?.reshape((b, t, d))?;
+        let boxes = pick(x.boxes, 4)?.reshape((b, t, 4))?;
+        let coeffs = pick(x.coeffs, x.coeffs.dim(2)?)?;
+        let e = self.cfg.expand as f64;
+        let centre = boxes.narrow(2, 0, 2)?;
+        let size = (boxes.narrow(2, 2, 2)? * e)?;
+        let regions = Tensor::cat(&[&centre, &size], 2)?;
+
+        // Cell centres: offsets in (-0.5, 0.5) of the region, x along a row.
+        let steps: Vec<f32> = (0..g).map(|i| (i as f32 + 0.5) / g as f32 - 0.5).collect();
+        let steps = Tensor::from_vec(steps, g, dev)?;
+        let ox = steps.reshape((1, 1, 1, g))?.broadcast_as((b, t, g, g))?;
+        let oy = steps.reshape((1, 1, g, 1))?.broadcast_as((b, t, g, g))?;
+        let col = |v: &Tensor, i: usize| -> Result<Tensor> { v.narrow(2, i, 1)?.unsqueeze(3) };
+        let px = col(&regions, 0)?.broadcast_add(&ox.broadcast_mul(&col(&regions, 2)?)?)?;
+        let py = col(&regions, 1)?.broadcast_add(&oy.broadcast_mul(&col(&regions, 3)?)?)?;
+        let points = Tensor::stack(&[px, py], 4)?.reshape((b, t * g * g, 2))?;
+
+        let (fh, fw) = x.fine_hw;
+        let fine = self.fine_proj.forward(&x.fine.detach())?;
+        let fine = bilinear_sample(&fine, fh, fw, &points)?.reshape((b, t, g * g, c))?;
+        let gate = candle_nn::ops::sigmoid(&self.gate.forward(&objects)?)?.unsqueeze(2)?;
+        let fine = fine.broadcast_mul(&gate)?.reshape((n, g * g, c))?;
+        let (_, _, th, tw) = x.trunk.dims4()?;
+        let trunk = bilinear_sample(&x.trunk.detach(), th, tw, &points)?;
+        let trunk = self.trunk_proj.forward(&trunk)?.reshape((n, g * g, c))?;
+        let (_, _, ih, iw) = x.image.dims4()?;
+        let rgb = bilinear_sample(&x.image.detach(), ih, iw, &points)?.reshape((n, g * g, 3))?;
+
+        // The DCT mask lives on the box; the grid covers the enlarged region around it.
+        let r = self.mask_resolution;
+        let coarse = coeffs.matmul(&self.basis)?.reshape((n, r * r, 1))?;
+        let inner: Vec<f32> = (0..g)
+            .flat_map(|i| {
+                let v = ((i as f32 + 0.5) / g as f32 - 0.5) * e as f32 + 0.5;
+                (0..g)
+                    .map(move |j| ((j as f32 + 0.5) / g as f32 - 0.5) * e as f32 + 0.5)
+                    .flat_map(move |u| [u, v])
+            })
+            .collect();
+        let inner = Tensor::from_vec(inner, (1, g * g, 2), dev)?.broadcast_as((n, g * g, 2))?;
+        let coarse = bilinear_sample(&coarse, r, r, &inner.contiguous()?)?
+            .clamp(LOGIT_EPS, 1.0 - LOGIT_EPS)?;
+        let coarse = (coarse.log()? - coarse.affine(-1.0, 1.0)?.log()?)?; // [n, G*G, 1]
+
+        let stacked = Tensor::cat(&[&fine, &trunk, &rgb, &coarse], 2)?;
+        let mut h = self.mix.forward(&stacked)?.relu()?.reshape((n, g, g, c))?;
+        for conv in &self.convs {
+            h = conv.forward(&h)?.relu()?;
+        }
+        let delta = self.out.forward(&h.reshape((n * g * g, c))?)?;
+        let logits = (delta.reshape((n, g * g, 1))? + coarse)?.reshape((b, t, g, g))?;
+        Ok(RefinedMasks {
+            query: x.query.to_dtype(DType::U32)?,
+            boxes,
+            regions,
+            logits,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use candle_nn::VarMap;
+
+    fn head(vm: &VarMap, cfg: MaskRefineConfig) -> MaskRefiner {
+        let vb = VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu);
+        MaskRefiner::new(vb, cfg, 16, 8, MaskCodecConfig::default()).unwrap()
+    }
+
+    #[test]
+    fn top_queries_are_best_first_and_nan_last() -> Result<()> {
+        let vm = VarMap::new();
+        let h = head(
+            &vm,
+            MaskRefineConfig {
+                top: 3,
+                ..Default::default()
+            },
+        );
+        let s = Tensor::from_slice(
+            &[0.1f32, f32::NAN, 0.9, 0.5, 0.7, 0.2],
+            (2, 3),
+            &Device::Cpu,
+        )?;
+        assert_eq!(
+            h.top_queries(&s)?.to_vec2::<u32>()?,
+            vec![vec![2, 0, 1], vec![1, 0, 2]]
+        );
+        // More asked for than there are queries: all of them.
+        let h = head(
+            &vm,
+            MaskRefineConfig {
+                top: 10,
+                ..Default::default()
+            },
+        );
+        assert_eq!(h.top_queries(&s)?.dims(), &[2, 3]);
+        Ok(())
+    }
+
+    #[test]
+    fn untrained_head_is_the_dct_mask_on_the_enlarged_region() -> Result<()> {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let cfg = MaskRefineConfig {
+            grid: 20,
+            channels: 8,
+            top: 2,
+            expand: 1.25,
+        };
+        let h = head(&vm, cfg);
+        let codec = MaskCodec::new(MaskCodecConfig::default());
+        // Query 0: the whole box; query 1: its left half.
+        let full = codec.encode(&vec![1.0; 64 * 64]);
+        let left: Vec<f32> = (0..64 * 64).map(|i| f32::from(i % 64 < 32)).collect();
+        let coeffs = [full, codec.encode(&left)].concat();
+        let coeffs = Tensor::from_vec(coeffs, (1, 2, 256), &dev)?;
+        let boxes = Tensor::from_slice(
+            &[0.5f32, 0.5, 0.4, 0.4, 0.3, 0.6, 0.2, 0.5],
+            (1, 2, 4),
+            &dev,
+        )?;
+        let out = h.forward(&RefineInput {
+            fine: &Tensor::randn(0f32, 1.0, (1, 36, 16), &dev)?,
+            fine_hw: (6, 6),
+            trunk: &Tensor::randn(0f32, 1.0, (1, 8, 12, 12), &dev)?,
+            image: &Tensor::randn(0f32, 1.0, (1, 3, 48, 48), &dev)?,
+            objects: &Tensor::randn(0f32, 1.0, (1, 2, 16), &dev)?,
+            boxes: &boxes,
+            coeffs: &coeffs,
+            query: &Tensor::from_slice(&[1u32, 0], (1, 2), &dev)?,
+        })?;
+        assert_eq!(out.logits.dims(), &[1, 2, 20, 20]);
+        assert_eq!(out.query.to_vec2::<u32>()?, vec![vec![1, 0]]);
+        let regions = out.regions.to_vec3::<f32>()?;
+        assert!((regions[0][0][2] - 0.25).abs() < 1e-6 && (regions[0][1][2] - 0.5).abs() < 1e-6);
+        let p = candle_nn::ops::sigmoid(&out.logits)?
+            .flatten_from(2)?
+            .to_vec3::<f32>()?;
+        let p = |t: usize, y: usize, x: usize| p[0][t][y * 20 + x];
+        // The box spans cells 2..18 of the 20 (a 1.25x region): its rim is background.
+        for t in 0..2 {
+            assert!(p(t, 0, 10) < 0.02 && p(t, 10, 0) < 0.02 && p(t, 19, 19) < 0.02);
+        }
+        // Refined slot 1 is query 0 (full box): inside is object.
+        assert!(p(1, 10, 4) > 0.97 && p(1, 10, 15) > 0.97);
+        // Slot 0 is query 1 (left half): left inside, right outside.
+        assert!(p(0, 10, 4) > 0.9 && p(0, 10, 15) < 0.1);
+        Ok(())
+    }
+
+    #[test]
+    fn bad_sizes_are_refused() {
+        for cfg in [
+            MaskRefineConfig {
+                grid: 2,
+                ..Default::default()
+            },
+            MaskRefineConfig {
+                top: 0,
+                ..Default::default()
+            },
+            MaskRefineConfig {
+                expand: 0.5,
+                ..Default::default()
+            },
+            MaskRefineConfig {
+                expand: f32::NAN,
+                ..Default::default()
+            },
+        ] {
+            assert!(cfg.validate().is_err(), "{cfg:?}");
+        }
+        MaskRefineConfig::default().validate().unwrap();
+    }
+}
