@@ -181,6 +181,10 @@ struct EvalArgs {
     /// Two-stage selection IoU instead of the checkpoint's (1: plain top-K).
     #[arg(long, value_parser = skupatch::config::parse_unit_interval)]
     selection_nms: Option<f32>,
+    /// Queries per item the mask refinement head refines, instead of the checkpoint's (0: none, DCT
+    /// masks only; models without the head ignore it).
+    #[arg(long)]
+    refine_top: Option<usize>,
     /// Folder to write each run's detections to (COCO results JSON, `detections_<N>patches.json`).
     #[arg(long)]
     detections: Option<PathBuf>,
@@ -405,6 +409,9 @@ fn eval(a: EvalArgs) -> Result<()> {
     }
     if let Some(iou) = a.selection_nms {
         pipeline.set_selection_nms(iou);
+    }
+    if let Some(top) = a.refine_top {
+        pipeline.set_refine_top(top);
     }
     let report = skupatch::eval::predict::evaluate_model(
         &pipeline,

@@ -58,6 +58,11 @@ impl Pipeline {
         self.net.set_score_rule(rule);
     }
 
+    /// See [`SkuPatchNet::set_refine_top`].
+    pub fn set_refine_top(&mut self, top: usize) {
+        self.net.set_refine_top(top);
+    }
+
     /// See [`SkuPatchNet::set_selection_nms`].
     pub fn set_selection_nms(&mut self, iou: f32) {
         self.net.set_selection_nms(iou);

@@ -329,6 +329,14 @@ fn bilinear_sample_matches_naive_loop() {
         .reshape((b, c, h, w))
         .unwrap();
     assert!(max_abs_diff(&bilinear_sample(&nchw, h, w, &points).unwrap(), &got) <= 1e-6);
+    // Plain tensors take the no-gradient loop; a variable takes the differentiable ops: both agree,
+    // in both layouts.
+    let var = Var::from_tensor(&value).unwrap();
+    let graph = bilinear_sample(var.as_tensor(), h, w, &points).unwrap();
+    assert!(max_abs_diff(&graph, &got) <= 1e-6);
+    let var = Var::from_tensor(&nchw).unwrap();
+    let graph = bilinear_sample(var.as_tensor(), h, w, &points).unwrap();
+    assert!(max_abs_diff(&graph, &got) <= 1e-6);
 }
 
 #[test]

@@ -312,6 +312,18 @@ impl SkuPatchNet {
         self.cfg.selection_nms = iou;
     }
 
+    /// Refines the `top` best queries per item instead of the config's; 0 turns the head off (DCT masks
+    /// only). No effect on a model without the head (evaluation experiments).
+    pub fn set_refine_top(&mut self, top: usize) {
+        if top == 0 {
+            self.mask_refine = None;
+            self.cfg.mask_refine = None;
+        } else if let (Some(head), Some(cfg)) = (&mut self.mask_refine, &mut self.cfg.mask_refine) {
+            head.set_top(top);
+            cfg.top = top;
+        }
+    }
+
     /// `[B, K]` detection scores in [0, 1] per the config's [`ScoreRule`].
     pub fn scores(&self, pred: &Predictions) -> Result<Tensor> {
         self.score_of(&pred.logits, pred.query_proposal_logits.as_ref())

@@ -12,6 +12,15 @@ use candle_core::{DType, Device, Result, Tensor};
 ///
 /// Returns `[B, Q, C]`; corners outside the map contribute zero.
 pub fn bilinear_sample(value: &Tensor, h: usize, w: usize, points: &Tensor) -> Result<Tensor> {
+    // Nothing to differentiate (serving, or detached inputs in training): one plain loop instead of
+    // a dozen tensor ops, whose [B, Q, 4, C] gather and middle-axis sum dominated the refinement head.
+    if !value.track_op()
+        && !points.track_op()
+        && value.device().is_cpu()
+        && value.dtype() == DType::F32
+    {
+        return bilinear_sample_plain(value, h, w, points);
+    }
     let value = match value.rank() {
         3 => value.clone(),
         4 => {
@@ -82,6 +91,88 @@ pub fn bilinear_sample(value: &Tensor, h: usize, w: usize, points: &Tensor) -> R
         .index_select(&idx, 0)?
         .reshape((b, q, 4, c))?;
     gathered.broadcast_mul(&wts)?.sum(2)
+}
+
+/// Runs `f` on the f32 contents of a CPU tensor (made contiguous f32 first if need be).
+pub(crate) fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let t = t.to_dtype(DType::F32)?.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        candle_core::Storage::Cpu(s) => Ok(f(crate::model::depthwise::f32_slice(s, layout, what)?)),
+        _ => candle_core::bail!("{what}: expected a CPU tensor"),
+    }
+}
+
+/// [`bilinear_sample`] without autograd for f32 maps, same semantics (zero padding, align_corners =
+/// False).
+fn bilinear_sample_plain(value: &Tensor, h: usize, w: usize, points: &Tensor) -> Result<Tensor> {
+    // (batch, channels, offset of channel c at cell i = i * cell + c * chan)
+    let (b, c, cell, chan) = match value.rank() {
+        3 => {
+            let (b, n, c) = value.dims3()?;
+            if n != h * w {
+                candle_core::bail!("bilinear_sample: {n} tokens is not {h}x{w}");
+            }
+            (b, c, c, 1)
+        }
+        4 => {
+            let (b, c, vh, vw) = value.dims4()?;
+            if (vh, vw) != (h, w) {
+                candle_core::bail!("bilinear_sample: map is {vh}x{vw}, told {h}x{w}");
+            }
+            (b, c, 1, h * w)
+        }
+        r => candle_core::bail!("bilinear_sample: value must be rank 3 or 4, got {r}"),
+    };
+    let (pb, q, two) = points.dims3()?;
+    if pb != b || two != 2 {
+        candle_core::bail!(
+            "bilinear_sample: points {:?} do not match value {:?}",
+            points.dims(),
+            value.dims()
+        );
+    }
+    let pts = points
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let per_batch = h * w * c;
+    let mut out = vec![0f32; b * q * c];
+    with_f32(value, "bilinear_sample", |v| {
+        use rayon::prelude::*;
+        // Rows of Q * C per batch item; chunks of points keep the tasks coarse.
+        let chunk = 256;
+        out.par_chunks_mut(chunk * c)
+            .enumerate()
+            .for_each(|(ci, dst)| {
+                for (j, o) in dst.chunks_mut(c).enumerate() {
+                    let p = ci * chunk + j;
+                    let bi = p / q;
+                    let x = pts[2 * p] * w as f32 - 0.5;
+                    let y = pts[2 * p + 1] * h as f32 - 0.5;
+                    if !x.is_finite() || !y.is_finite() {
+                        continue;
+                    }
+                    let (x0, y0) = (x.floor(), y.floor());
+                    let (fx, fy) = (x - x0, y - y0);
+                    let base = &v[bi * per_batch..(bi + 1) * per_batch];
+                    for (dy, wy) in [(0.0, 1.0 - fy), (1.0, fy)] {
+                        for (dx, wx) in [(0.0, 1.0 - fx), (1.0, fx)] {
+                            let (cx, cy) = (x0 + dx, y0 + dy);
+                            if cx < 0.0 || cy < 0.0 || cx > (w - 1) as f32 || cy > (h - 1) as f32 {
+                                continue;
+                            }
+                            let i = cy as usize * w + cx as usize;
+                            let wt = wx * wy;
+                            for (k, o) in o.iter_mut().enumerate() {
+                                *o += wt * base[i * cell + k * chan];
+                            }
+                        }
+                    }
+                }
+            });
+    })?;
+    Tensor::from_vec(out, (b, q, c), value.device())
 }
 
 /// `[out, in]` matrix of 1-D bilinear interpolation weights, PyTorch `align_corners=False` semantics.
