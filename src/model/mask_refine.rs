@@ -21,6 +21,9 @@ use crate::model::sampling::{bilinear_sample, with_f32};
 /// Variable prefix of the head (`train --train-only` names it).
 pub const PREFIX: &str = "mask_refine";
 
+/// Queries per pass of the conv stack: 8 x 32 x 32 cells of im2col take 9.4 MB at 32 channels.
+const CONV_CHUNK: usize = 8;
+
 /// Soft masks are clamped to this margin before the logit, so an empty or full DCT cell stays finite.
 const LOGIT_EPS: f64 = 1e-2;
 
@@ -316,11 +319,19 @@ impl MaskRefiner {
         let coarse = (coarse.log()? - coarse.affine(-1.0, 1.0)?.log()?)?; // [n, G*G, 1]
 
         let stacked = Tensor::cat(&[&fine, &trunk, &rgb, &coarse], 2)?;
-        let mut h = self.mix.forward(&stacked)?.relu()?.reshape((n, g, g, c))?;
-        for conv in &self.convs {
-            h = conv.forward(&h)?.relu()?;
+        // The conv stack in chunks of queries: its im2col buffer (9 x channels floats per cell) is
+        // the head's largest tensor and would otherwise grow with the batch.
+        let mut deltas = Vec::with_capacity(n.div_ceil(CONV_CHUNK));
+        for start in (0..n).step_by(CONV_CHUNK) {
+            let len = CONV_CHUNK.min(n - start);
+            let part = stacked.narrow(0, start, len)?;
+            let mut h = self.mix.forward(&part)?.relu()?.reshape((len, g, g, c))?;
+            for conv in &self.convs {
+                h = conv.forward(&h)?.relu()?;
+            }
+            deltas.push(self.out.forward(&h.reshape((len * g * g, c))?)?);
         }
-        let delta = self.out.forward(&h.reshape((n * g * g, c))?)?;
+        let delta = Tensor::cat(&deltas, 0)?;
         let logits = (delta.reshape((n, g * g, 1))? + coarse)?.reshape((b, t, g, g))?;
         Ok(RefinedMasks {
             query: x.query.to_dtype(DType::U32)?,
