@@ -770,6 +770,7 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
             channels: 8,
             top: 3,
             expand: 1.2,
+            palette: true,
         }),
         ..ModelConfig::tiny()
     };

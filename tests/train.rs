@@ -572,13 +572,8 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
     use skupatch::model::mask_refine::MaskRefineConfig;
     let dir = tempfile::tempdir()?;
     write_dataset(dir.path())?;
-    // A base network fitted to one sample, so its top boxes lie on the instance.
-    let mut base_cfg = tiny_config(dir.path(), &dir.path().join("base"));
-    base_cfg.lr = 3e-3;
-    base_cfg.min_lr_factor = 1.0;
-    base_cfg.grad_clip = 1.0;
-    base_cfg.augment = AugmentConfig::none();
-    let mut base = Trainer::new(base_cfg)?;
+    let base = Trainer::new(tiny_config(dir.path(), &dir.path().join("base")))?;
+    base.save()?;
     let data = TrainData::open(dir.path(), base.data_config())?;
     // Scene 2 holds SKU 2's instance.
     let sample = data.make_sample(
@@ -589,10 +584,6 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
         &mut SmallRng::seed_from_u64(4),
     )?;
     let batch = Batch::from_samples(vec![sample])?;
-    for _ in 0..30 {
-        base.train_step(&batch)?;
-    }
-    base.save()?;
     let mut cfg = tiny_config(dir.path(), &dir.path().join("refine"));
     cfg.model = Some(ModelConfig {
         mask_refine: Some(MaskRefineConfig {
@@ -600,11 +591,15 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
             channels: 8,
             top: 10,
             expand: 1.2,
+            palette: true,
         }),
         ..test_model()
     });
     cfg.init_weights = Some(dir.path().join("base").join("model.safetensors"));
     cfg.train_only = Some("mask_refine".into());
+    // An untrained network's boxes need not touch the item: every refined query gets its target
+    // here (the item's mask on its region, empty where they miss).
+    cfg.loss.refine_min_iou = 0.0;
     cfg.lr = 1e-2;
     cfg.augment = AugmentConfig::none();
     let mut trainer = Trainer::new(cfg.clone())?;

@@ -30,7 +30,7 @@ const PALETTE_STRIDES: [usize; 2] = [16, 32];
 const SIGMAS: [f64; 2] = [0.03, 0.08];
 
 /// Keeps chromaticity of near-black cells finite and damps their noise.
-const CHROMA_EPS: f64 = 0.03;
+pub(crate) const CHROMA_EPS: f64 = 0.03;
 
 /// Most palette rows an embedding may carry (from_bytes guard; 40 per 128 px patch).
 pub const MAX_PALETTE: usize = 4096;

@@ -38,6 +38,10 @@ pub struct MaskRefineConfig {
     /// The grid spans the box scaled by this about its centre, so a mask can reach past a box that
     /// cuts its item short.
     pub expand: f32,
+    /// Per-cell colour match against the SKU's palette ([`palette_features`]) as two more inputs.
+    /// Absent in the first refinement checkpoints: off.
+    #[serde(default)]
+    pub palette: bool,
 }
 
 impl Default for MaskRefineConfig {
@@ -47,6 +51,7 @@ impl Default for MaskRefineConfig {
             channels: 32,
             top: 10,
             expand: 1.2,
+            palette: true,
         }
     }
 }
@@ -78,6 +83,10 @@ pub struct RefineInput<'a> {
     pub trunk: &'a Tensor,
     /// `[B, 3, H, W]` the normalised input canvas.
     pub image: &'a Tensor,
+    /// `[B, 3, H, W]` the same canvas, raw 0..255, and per item its SKU's palette `[P, 3]` (0..1 RGB;
+    /// empty: the model matches no colours). Read only by a head with `palette` on.
+    pub raw: &'a Tensor,
+    pub palettes: &'a [Tensor],
     /// Final decoder layer: `[B, K, d]` object tokens, `[B, K, 4]` boxes, `[B, K, M]` DCT vectors.
     pub objects: &'a Tensor,
     pub boxes: &'a Tensor,
@@ -172,6 +181,54 @@ fn im2col(x: &Tensor) -> Result<Tensor> {
     Tensor::from_vec(cols, (n * h * w, 9 * c), x.device())
 }
 
+/// Inputs per cell from [`palette_features`].
+pub const PALETTE_FEATURES: usize = 2;
+
+/// Per point (rows of 0..1 RGB), the distance to the nearest palette colour in RGB and in
+/// chromaticity (r, g, b over their sum: a darker light keeps it, another hue does not), as
+/// `colour_match` measures scene cells: whether this pixel's colour occurs on the SKU at all, the cue
+/// that separates the asked item from the one lying across it.
+pub fn palette_features(rgb: &[f32], palette: &[f32]) -> Vec<f32> {
+    use rayon::prelude::*;
+    let eps = crate::model::colour_match::CHROMA_EPS as f32;
+    let chroma = |c: &[f32]| {
+        let s = c[0] + c[1] + c[2] + eps;
+        [c[0] / s, c[1] / s, c[2] / s]
+    };
+    let pal: Vec<([f32; 3], [f32; 3])> = palette
+        .chunks_exact(3)
+        .map(|c| ([c[0], c[1], c[2]], chroma(c)))
+        .collect();
+    let mut out = vec![0f32; rgb.len() / 3 * PALETTE_FEATURES];
+    out.par_chunks_mut(PALETTE_FEATURES * 256)
+        .zip(rgb.par_chunks(3 * 256))
+        .for_each(|(dst, src)| {
+            for (o, c) in dst.chunks_mut(PALETTE_FEATURES).zip(src.chunks_exact(3)) {
+                let q = chroma(c);
+                let d2 = |a: &[f32; 3], b: &[f32]| {
+                    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
+                };
+                let (mut best_rgb, mut best_chroma) = (f32::INFINITY, f32::INFINITY);
+                for (p, pc) in &pal {
+                    best_rgb = best_rgb.min(d2(p, c));
+                    best_chroma = best_chroma.min(d2(pc, &q));
+                }
+                // No palette: as far as colours get.
+                o[0] = if best_rgb.is_finite() {
+                    best_rgb.sqrt()
+                } else {
+                    1.0
+                };
+                o[1] = if best_chroma.is_finite() {
+                    best_chroma.sqrt()
+                } else {
+                    1.0
+                };
+            }
+        });
+    out
+}
+
 #[derive(Clone, Debug)]
 pub struct MaskRefiner {
     cfg: MaskRefineConfig,
@@ -181,6 +238,9 @@ pub struct MaskRefiner {
     /// 1x1 mixing of the stacked inputs down to `channels`, before the 3x3 convs (the shifted copies
     /// cost memory in proportion to their input width).
     mix: Linear,
+    /// Palette features -> `channels`, added to `mix`; zero at first, so a head trained without them
+    /// starts from its own predictions.
+    palette_proj: Option<Linear>,
     convs: Vec<Conv3x3>,
     /// `c -> 1`, zero at first (the head starts as the DCT mask).
     out: Linear,
@@ -212,6 +272,17 @@ impl MaskRefiner {
             gate: linear(vb.pp("gate"), dim, c)?,
             trunk_proj: linear(vb.pp("trunk_proj"), trunk_channels, c)?,
             mix: linear(vb.pp("mix"), c_in, c)?,
+            palette_proj: if cfg.palette {
+                Some(linear_const(
+                    vb.pp("palette_proj"),
+                    PALETTE_FEATURES,
+                    c,
+                    0.0,
+                    0.0,
+                )?)
+            } else {
+                None
+            },
             convs,
             out: linear_const(vb.pp("out"), c, 1, 0.0, 0.0)?,
             basis: Tensor::from_vec(
@@ -230,6 +301,35 @@ impl MaskRefiner {
     /// Refine this many queries per item (at least one).
     pub fn set_top(&mut self, top: usize) {
         self.cfg.top = top.max(1);
+    }
+
+    /// `[n, G*G, PALETTE_FEATURES]` palette features at the grid points (no gradient: colours only).
+    fn palette_input(
+        &self,
+        x: &RefineInput,
+        points: &Tensor,
+        n: usize,
+        g: usize,
+    ) -> Result<Tensor> {
+        let b = x.raw.dim(0)?;
+        if x.palettes.len() != b {
+            candle_core::bail!(
+                "mask refinement: this head matches colours and needs the SKU palettes \
+                 ({} for {b} items: a model without colour match cannot use it)",
+                x.palettes.len()
+            );
+        }
+        let (_, _, ih, iw) = x.raw.dims4()?;
+        let rgb =
+            (bilinear_sample(&x.raw.detach().to_dtype(DType::F32)?, ih, iw, points)? / 255.0)?;
+        let per_item = rgb.dim(1)?;
+        let mut feats = Vec::with_capacity(b * per_item * PALETTE_FEATURES);
+        for (i, pal) in x.palettes.iter().enumerate() {
+            let pal = pal.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+            let px = rgb.get(i)?.flatten_all()?.to_vec1::<f32>()?;
+            feats.extend(palette_features(&px, &pal));
+        }
+        Tensor::from_vec(feats, (n, g * g, PALETTE_FEATURES), x.raw.device())
     }
 
     /// The `top` best queries of each row of `scores` `[B, K]`, best first, as `[B, T]` u32.
@@ -319,13 +419,21 @@ impl MaskRefiner {
         let coarse = (coarse.log()? - coarse.affine(-1.0, 1.0)?.log()?)?; // [n, G*G, 1]
 
         let stacked = Tensor::cat(&[&fine, &trunk, &rgb, &coarse], 2)?;
+        let palette = match &self.palette_proj {
+            Some(_) => Some(self.palette_input(x, &points, n, g)?),
+            None => None,
+        };
         // The conv stack in chunks of queries: its im2col buffer (9 x channels floats per cell) is
         // the head's largest tensor and would otherwise grow with the batch.
         let mut deltas = Vec::with_capacity(n.div_ceil(CONV_CHUNK));
         for start in (0..n).step_by(CONV_CHUNK) {
             let len = CONV_CHUNK.min(n - start);
             let part = stacked.narrow(0, start, len)?;
-            let mut h = self.mix.forward(&part)?.relu()?.reshape((len, g, g, c))?;
+            let mut h = self.mix.forward(&part)?;
+            if let (Some(proj), Some(p)) = (&self.palette_proj, &palette) {
+                h = (h + proj.forward(&p.narrow(0, start, len)?)?)?;
+            }
+            let mut h = h.relu()?.reshape((len, g, g, c))?;
             for conv in &self.convs {
                 h = conv.forward(&h)?.relu()?;
             }
@@ -386,6 +494,14 @@ mod tests {
 
     #[test]
     fn untrained_head_is_the_dct_mask_on_the_enlarged_region() -> Result<()> {
+        // With and without the palette inputs (the first refinement checkpoints have none).
+        for palette in [false, true] {
+            untrained_head_case(palette)?;
+        }
+        Ok(())
+    }
+
+    fn untrained_head_case(palette: bool) -> Result<()> {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let cfg = MaskRefineConfig {
@@ -393,8 +509,10 @@ mod tests {
             channels: 8,
             top: 2,
             expand: 1.25,
+            palette,
         };
         let h = head(&vm, cfg);
+        assert_eq!(vm.all_vars().len(), if palette { 16 } else { 14 });
         let codec = MaskCodec::new(MaskCodecConfig::default());
         // Query 0: the whole box; query 1: its left half.
         let full = codec.encode(&vec![1.0; 64 * 64]);
@@ -411,6 +529,8 @@ mod tests {
             fine_hw: (6, 6),
             trunk: &Tensor::randn(0f32, 1.0, (1, 8, 12, 12), &dev)?,
             image: &Tensor::randn(0f32, 1.0, (1, 3, 48, 48), &dev)?,
+            raw: &Tensor::rand(0f32, 255.0, (1, 3, 48, 48), &dev)?,
+            palettes: &[Tensor::rand(0f32, 1.0, (5, 3), &dev)?],
             objects: &Tensor::randn(0f32, 1.0, (1, 2, 16), &dev)?,
             boxes: &boxes,
             coeffs: &coeffs,
@@ -433,6 +553,21 @@ mod tests {
         // Slot 0 is query 1 (left half): left inside, right outside.
         assert!(p(0, 10, 4) > 0.9 && p(0, 10, 15) < 0.1);
         Ok(())
+    }
+
+    #[test]
+    fn palette_features_are_nearest_colour_distances() {
+        let palette = [0.8, 0.2, 0.1, 0.9, 0.9, 0.9];
+        // The palette's red, the same red in darker light, green.
+        let rgb = [0.8, 0.2, 0.1, 0.4, 0.1, 0.05, 0.2, 0.8, 0.1];
+        let f = palette_features(&rgb, &palette);
+        assert_eq!(f.len(), 3 * PALETTE_FEATURES);
+        assert!(f[0] < 1e-6 && f[1] < 1e-6, "{f:?}");
+        // Darker red: far in RGB, near in chromaticity; green: far in both.
+        assert!(f[2] > 0.3 && f[3] < 0.03, "{f:?}");
+        assert!(f[4] > 0.5 && f[5] > 0.3, "{f:?}");
+        // No palette: everything is far.
+        assert_eq!(palette_features(&rgb[..3], &[]), vec![1.0, 1.0]);
     }
 
     #[test]

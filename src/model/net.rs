@@ -93,8 +93,9 @@ enum LevelProjection {
 /// What the mask refinement head reads besides the pyramid, per scene (or per item after
 /// [`Pixels::per_item`]).
 struct Pixels {
-    /// `[S, 3, H, W]` normalised canvas.
+    /// `[S, 3, H, W]` normalised canvas, and raw (0..255).
     image: Tensor,
+    raw: Tensor,
     /// `[S, C, h, w]` finest trunk map.
     trunk: Tensor,
 }
@@ -103,6 +104,7 @@ impl Pixels {
     fn per_item(self, scene_of: &Tensor) -> Result<Self> {
         Ok(Self {
             image: self.image.index_select(scene_of, 0)?,
+            raw: self.raw.index_select(scene_of, 0)?,
             trunk: self.trunk.index_select(scene_of, 0)?,
         })
     }
@@ -421,6 +423,7 @@ impl SkuPatchNet {
         }
         let pixels = self.mask_refine.as_ref().map(|_| Pixels {
             image: x.detach(),
+            raw: images.detach(),
             trunk: feats[0].detach(),
         });
         Ok((out, pixels))
@@ -731,6 +734,8 @@ impl SkuPatchNet {
                     fine_hw: (state.image[0].h, state.image[0].w),
                     trunk: &px.trunk,
                     image: &px.image,
+                    raw: &px.raw,
+                    palettes: &palettes,
                     objects: &out.objects,
                     boxes: &last.boxes,
                     coeffs: &last.masks,

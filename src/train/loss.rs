@@ -39,6 +39,13 @@ pub struct LossConfig {
     /// Weight of the mask refinement head's loss (`train::refine_loss`), for models that have the head.
     #[serde(default = "one")]
     pub mask_refine: f64,
+    /// Box IoU from which a refined query learns an instance's mask (`train::refine_loss`).
+    #[serde(default = "refine_min_iou")]
+    pub refine_min_iou: f64,
+}
+
+fn refine_min_iou() -> f64 {
+    crate::train::refine_loss::MIN_IOU
 }
 
 fn one() -> f64 {
@@ -60,6 +67,7 @@ impl Default for LossConfig {
             proposal: 1.0,
             mask_dice: 0.0,
             mask_refine: 1.0,
+            refine_min_iou: refine_min_iou(),
         }
     }
 }

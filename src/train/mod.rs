@@ -438,7 +438,7 @@ impl Trainer {
             .as_ref()
             .filter(|_| self.cfg.loss.mask_refine > 0.0)
         {
-            let rl = refine_loss(r, &batch.targets)?;
+            let rl = refine_loss(r, &batch.targets, self.cfg.loss.refine_min_iou)?;
             parts.mask_refine = rl.total.to_scalar()?;
             let weighted = (rl.total * self.cfg.loss.mask_refine)?;
             // Trained alone, the rest of the network's losses are reported but not back-propagated.

@@ -1,5 +1,5 @@
 //! Loss of the mask refinement head (`model::mask_refine`). Each refined query whose box overlaps a
-//! ground-truth box at IoU >= [`MIN_IOU`] learns that instance's mask resampled onto its own grid
+//! ground-truth box at IoU >= `min_iou` ([`MIN_IOU`] by default) learns that instance's mask resampled onto its own grid
 //! region, by binary cross-entropy and Dice; the others carry no mask loss (Mask R-CNN's rule for
 //! proposals). Training on the top-scored queries, not the Hungarian matches, trains the head on
 //! exactly the boxes it refines at inference, near-duplicates included.
@@ -10,7 +10,7 @@ use crate::model::mask_refine::RefinedMasks;
 use crate::train::boxes::{cxcywh_to_xyxy, iou_xyxy};
 use crate::train::loss::{dice_loss, Target};
 
-/// Box IoU from which a refined query learns a ground-truth mask.
+/// Box IoU from which a refined query learns a ground-truth mask (`LossConfig::refine_min_iou`).
 pub const MIN_IOU: f64 = 0.5;
 
 pub struct RefineLoss {
@@ -71,7 +71,11 @@ pub fn bce_with_logits(logits: &Tensor, target: &Tensor) -> Result<Tensor> {
     ((logits.relu()? - (logits * target)?)? + softplus)?.mean_all()
 }
 
-pub fn refine_loss(r: &RefinedMasks, targets: &[Target]) -> anyhow::Result<RefineLoss> {
+pub fn refine_loss(
+    r: &RefinedMasks,
+    targets: &[Target],
+    min_iou: f64,
+) -> anyhow::Result<RefineLoss> {
     let (b, t, g, _) = r.logits.dims4()?;
     let dev = r.logits.device();
     if targets.len() != b {
@@ -94,7 +98,7 @@ pub fn refine_loss(r: &RefinedMasks, targets: &[Target]) -> anyhow::Result<Refin
                 .iter()
                 .enumerate()
                 .map(|(gi, gt)| (gi, iou_xyxy(pred, *gt)))
-                .filter(|&(gi, iou)| iou >= MIN_IOU && target.shapes.get(gi).is_some())
+                .filter(|&(gi, iou)| iou >= min_iou && target.shapes.get(gi).is_some())
                 .max_by(|a, b| a.1.total_cmp(&b.1));
             let Some((gi, _)) = best else { continue };
             let region = cxcywh_to_xyxy(f64s(&regions[bi][ti]));
@@ -176,7 +180,11 @@ mod tests {
                 logits: Tensor::from_vec(logits, (1, 2, 4, 4), &dev)?,
             })
         };
-        let good = refine_loss(&refined(agree.clone())?, std::slice::from_ref(&target))?;
+        let good = refine_loss(
+            &refined(agree.clone())?,
+            std::slice::from_ref(&target),
+            MIN_IOU,
+        )?;
         assert_eq!(good.matched, 1);
         assert!(
             good.bce < 1e-3 && good.dice < 1e-3,
@@ -187,13 +195,13 @@ mod tests {
         // Query 1's logits do not matter; query 0's flipped do.
         let mut other = agree.clone();
         other[16..].iter_mut().for_each(|v| *v = -*v);
-        let same = refine_loss(&refined(other)?, std::slice::from_ref(&target))?;
+        let same = refine_loss(&refined(other)?, std::slice::from_ref(&target), MIN_IOU)?;
         assert_eq!(same.bce, good.bce);
         let flipped: Vec<f32> = agree.iter().map(|v| -v).collect();
-        let bad = refine_loss(&refined(flipped)?, std::slice::from_ref(&target))?;
+        let bad = refine_loss(&refined(flipped)?, std::slice::from_ref(&target), MIN_IOU)?;
         assert!(bad.bce > 10.0 && bad.dice > 0.9, "{} {}", bad.bce, bad.dice);
         // No instance: no target, zero loss.
-        let none = refine_loss(&refined(agree)?, &[Target::default()])?;
+        let none = refine_loss(&refined(agree)?, &[Target::default()], MIN_IOU)?;
         assert_eq!((none.matched, none.bce), (0, 0.0));
         Ok(())
     }
