@@ -282,6 +282,26 @@ mod tests {
     use super::*;
 
     #[test]
+    fn recipe_configs_parse_and_validate() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut seen = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let cfg: ModelConfig = serde_json::from_slice(&std::fs::read(&path).unwrap())
+                .unwrap_or_else(|e| {
+                    panic!("{}: {e}", path.display());
+                });
+            cfg.validate().unwrap();
+            seen += 1;
+        }
+        assert!(seen >= 4, "{seen} configs in {}", dir.display());
+        // Stage 9's head predates the palette inputs.
+        let stage9: ModelConfig =
+            serde_json::from_slice(&std::fs::read(dir.join("cpu_stage9.json")).unwrap()).unwrap();
+        assert_eq!(stage9.mask_refine.map(|r| r.palette), Some(false));
+    }
+
+    #[test]
     fn presets_validate_and_bad_thresholds_are_refused() {
         for p in ["cpu", "swin-t", "tiny"] {
             ModelConfig::preset(p).unwrap().validate().unwrap();
