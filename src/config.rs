@@ -62,6 +62,10 @@ pub struct ServeConfig {
     /// threshold, `score_threshold` in its config.json, else 0.3).
     #[arg(long, env = "SKUPATCH_DEFAULT_SCORE_THRESHOLD", value_parser = parse_unit_interval)]
     pub default_score_threshold: Option<f32>,
+    /// Queries per item the checkpoint's mask refinement head refines (unset: the checkpoint's, 10;
+    /// 0: off, DCT masks only, ~15-20 ms less per forward pass at batch 1 on 2 cores, coarser masks).
+    #[arg(long, env = "SKUPATCH_REFINE_TOP")]
+    pub refine_top: Option<usize>,
     /// Instances per request when a request leaves max_instances 0.
     #[arg(long, env = "SKUPATCH_DEFAULT_MAX_INSTANCES", default_value_t = 100)]
     pub default_max_instances: u32,

@@ -198,11 +198,16 @@ pub async fn start(
     let loader_state = state.clone();
     let loader_health = health.clone();
     let model_dir = config.model.clone();
+    let refine_top = config.refine_top;
     let batcher_cfg = config.batcher();
     tokio::spawn(async move {
         let loaded = tokio::task::spawn_blocking(move || -> Result<Engine> {
             let t = Instant::now();
-            let pipeline = Arc::new(Pipeline::load(&model_dir)?);
+            let mut pipeline = Pipeline::load(&model_dir)?;
+            if let Some(top) = refine_top {
+                pipeline.set_refine_top(top);
+            }
+            let pipeline = Arc::new(pipeline);
             let engine = Engine::new(pipeline, batcher_cfg);
             engine.warm_up()?;
             tracing::info!(
