@@ -21,29 +21,12 @@ pub fn bilinear_sample(value: &Tensor, h: usize, w: usize, points: &Tensor) -> R
     {
         return bilinear_sample_plain(value, h, w, points);
     }
-    let value = match value.rank() {
-        3 => value.clone(),
-        4 => {
-            let (_, _, vh, vw) = value.dims4()?;
-            if (vh, vw) != (h, w) {
-                candle_core::bail!("bilinear_sample: map is {vh}x{vw}, told {h}x{w}");
-            }
-            value.flatten_from(2)?.transpose(1, 2)?
-        }
-        r => candle_core::bail!("bilinear_sample: value must be rank 3 or 4, got {r}"),
+    let shape = SampleShape::of(value, h, w, points)?;
+    let value = match shape.channels_first {
+        false => value.clone(),
+        true => value.flatten_from(2)?.transpose(1, 2)?,
     };
-    let (b, n, c) = value.dims3()?;
-    if n != h * w {
-        candle_core::bail!("bilinear_sample: {n} tokens is not {h}x{w}");
-    }
-    let (pb, q, two) = points.dims3()?;
-    if pb != b || two != 2 {
-        candle_core::bail!(
-            "bilinear_sample: points {:?} do not match value {:?}",
-            points.dims(),
-            value.dims()
-        );
-    }
+    let (b, n, c, q) = (shape.b, h * w, shape.c, shape.q);
     let points = points.to_dtype(value.dtype())?;
     // Pixel-centre coordinates (align_corners = False).
     let x = ((points.narrow(2, 0, 1)?.squeeze(2)? * w as f64)? - 0.5)?;
@@ -93,6 +76,51 @@ pub fn bilinear_sample(value: &Tensor, h: usize, w: usize, points: &Tensor) -> R
     gathered.broadcast_mul(&wts)?.sum(2)
 }
 
+/// Sizes of a [`bilinear_sample`] call, checked.
+struct SampleShape {
+    b: usize,
+    c: usize,
+    q: usize,
+    /// `[B, C, H, W]` rather than `[B, H*W, C]`.
+    channels_first: bool,
+}
+
+impl SampleShape {
+    fn of(value: &Tensor, h: usize, w: usize, points: &Tensor) -> Result<Self> {
+        let (b, c, channels_first) = match value.rank() {
+            3 => {
+                let (b, n, c) = value.dims3()?;
+                if n != h * w {
+                    candle_core::bail!("bilinear_sample: {n} tokens is not {h}x{w}");
+                }
+                (b, c, false)
+            }
+            4 => {
+                let (b, c, vh, vw) = value.dims4()?;
+                if (vh, vw) != (h, w) {
+                    candle_core::bail!("bilinear_sample: map is {vh}x{vw}, told {h}x{w}");
+                }
+                (b, c, true)
+            }
+            r => candle_core::bail!("bilinear_sample: value must be rank 3 or 4, got {r}"),
+        };
+        let (pb, q, two) = points.dims3()?;
+        if pb != b || two != 2 {
+            candle_core::bail!(
+                "bilinear_sample: points {:?} do not match value {:?}",
+                points.dims(),
+                value.dims()
+            );
+        }
+        Ok(Self {
+            b,
+            c,
+            q,
+            channels_first,
+        })
+    }
+}
+
 /// Runs `f` on the f32 contents of a CPU tensor (made contiguous f32 first if need be).
 pub(crate) fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     let t = t.to_dtype(DType::F32)?.contiguous()?;
@@ -106,32 +134,14 @@ pub(crate) fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> R) -
 /// [`bilinear_sample`] without autograd for f32 maps, same semantics (zero padding, align_corners =
 /// False).
 fn bilinear_sample_plain(value: &Tensor, h: usize, w: usize, points: &Tensor) -> Result<Tensor> {
-    // (batch, channels, offset of channel c at cell i = i * cell + c * chan)
-    let (b, c, cell, chan) = match value.rank() {
-        3 => {
-            let (b, n, c) = value.dims3()?;
-            if n != h * w {
-                candle_core::bail!("bilinear_sample: {n} tokens is not {h}x{w}");
-            }
-            (b, c, c, 1)
-        }
-        4 => {
-            let (b, c, vh, vw) = value.dims4()?;
-            if (vh, vw) != (h, w) {
-                candle_core::bail!("bilinear_sample: map is {vh}x{vw}, told {h}x{w}");
-            }
-            (b, c, 1, h * w)
-        }
-        r => candle_core::bail!("bilinear_sample: value must be rank 3 or 4, got {r}"),
-    };
-    let (pb, q, two) = points.dims3()?;
-    if pb != b || two != 2 {
-        candle_core::bail!(
-            "bilinear_sample: points {:?} do not match value {:?}",
-            points.dims(),
-            value.dims()
-        );
-    }
+    let SampleShape {
+        b,
+        c,
+        q,
+        channels_first,
+    } = SampleShape::of(value, h, w, points)?;
+    // Offset of channel k at cell i: i * cell + k * chan.
+    let (cell, chan) = if channels_first { (1, h * w) } else { (c, 1) };
     let pts = points
         .to_dtype(DType::F32)?
         .flatten_all()?
