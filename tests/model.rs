@@ -10,7 +10,7 @@ use skupatch::model::backbone::Backbone;
 use skupatch::model::checkpoint;
 use skupatch::model::config::{ModelConfig, ScoreRule};
 use skupatch::model::net::{PatchEmbedding, SkuPatchNet};
-use skupatch::model::sampling::{bilinear_sample, resize_bilinear};
+use skupatch::model::sampling::{bilinear_sample, bilinear_sample_shared, resize_bilinear};
 
 /// A small trunk for fast tests: average pooling to strides 8/16/32 and a 1x1 conv per level.
 struct StandIn {
@@ -337,6 +337,17 @@ fn bilinear_sample_matches_naive_loop() {
     let var = Var::from_tensor(&nchw).unwrap();
     let graph = bilinear_sample(var.as_tensor(), h, w, &points).unwrap();
     assert!(max_abs_diff(&graph, &got) <= 1e-6);
+    // Shared maps: item i reads map map_of[i], as if each item had its own copy; both paths.
+    let map_of = [1usize, 1, 0];
+    let pts3 = Tensor::rand(-0.2f32, 1.2f32, (3, q, 2), &dev).unwrap();
+    let idx = Tensor::from_vec(vec![1u32, 1, 0], 3, &dev).unwrap();
+    let want =
+        bilinear_sample(&var.as_tensor().index_select(&idx, 0).unwrap(), h, w, &pts3).unwrap();
+    for v in [&nchw, var.as_tensor()] {
+        let shared = bilinear_sample_shared(v, h, w, &pts3, &map_of).unwrap();
+        assert!(max_abs_diff(&shared, &want) <= 1e-6);
+    }
+    assert!(bilinear_sample_shared(&nchw, h, w, &pts3, &[0, 2, 0]).is_err());
 }
 
 #[test]

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::model::attention::{linear, linear_const};
 use crate::model::dct::{MaskCodec, MaskCodecConfig};
-use crate::model::sampling::{bilinear_sample, with_f32};
+use crate::model::sampling::{bilinear_sample, bilinear_sample_shared, with_f32};
 
 /// Variable prefix of the head (`train --train-only` names it).
 pub const PREFIX: &str = "mask_refine";
@@ -79,13 +79,15 @@ pub struct RefineInput<'a> {
     /// `[B, h*w, d]` fused finest pyramid level after the decoder.
     pub fine: &'a Tensor,
     pub fine_hw: (usize, usize),
-    /// `[B, C_t, H_t, W_t]` finest trunk map.
+    /// Per scene (item i looks at scene `scene_of[i]`): `[S, C_t, H_t, W_t]` finest trunk map.
     pub trunk: &'a Tensor,
-    /// `[B, 3, H, W]` the normalised input canvas.
+    /// `[S, 3, H, W]` the normalised input canvas.
     pub image: &'a Tensor,
-    /// `[B, 3, H, W]` the same canvas, raw 0..255, and per item its SKU's palette `[P, 3]` (0..1 RGB;
-    /// empty: the model matches no colours). Read only by a head with `palette` on.
+    /// `[S, 3, H, W]` the same canvas, raw 0..255.
     pub raw: &'a Tensor,
+    pub scene_of: &'a [usize],
+    /// Per item its SKU's palette `[P, 3]` (0..1 RGB; empty: the model matches no colours). Read only
+    /// by a head with `palette` on.
     pub palettes: &'a [Tensor],
     /// Final decoder layer: `[B, K, d]` object tokens, `[B, K, 4]` boxes, `[B, K, M]` DCT vectors.
     pub objects: &'a Tensor,
@@ -311,7 +313,7 @@ impl MaskRefiner {
         n: usize,
         g: usize,
     ) -> Result<Tensor> {
-        let b = x.raw.dim(0)?;
+        let b = x.scene_of.len();
         if x.palettes.len() != b {
             candle_core::bail!(
                 "mask refinement: this head matches colours and needs the SKU palettes \
@@ -320,8 +322,13 @@ impl MaskRefiner {
             );
         }
         let (_, _, ih, iw) = x.raw.dims4()?;
-        let rgb =
-            (bilinear_sample(&x.raw.detach().to_dtype(DType::F32)?, ih, iw, points)? / 255.0)?;
+        let rgb = (bilinear_sample_shared(
+            &x.raw.detach().to_dtype(DType::F32)?,
+            ih,
+            iw,
+            points,
+            x.scene_of,
+        )? / 255.0)?;
         let per_item = rgb.dim(1)?;
         let mut feats = Vec::with_capacity(b * per_item * PALETTE_FEATURES);
         for (i, pal) in x.palettes.iter().enumerate() {
@@ -354,8 +361,11 @@ impl MaskRefiner {
     pub fn forward(&self, x: &RefineInput) -> Result<RefinedMasks> {
         let (b, k, d) = x.objects.dims3()?;
         let (qb, t) = x.query.dims2()?;
-        if qb != b {
-            candle_core::bail!("mask_refine: {qb} query rows for {b} items");
+        if qb != b || x.scene_of.len() != b {
+            candle_core::bail!(
+                "mask_refine: {qb} query rows and {} scene indices for {b} items",
+                x.scene_of.len()
+            );
         }
         let g = self.cfg.grid;
         let c = self.cfg.channels;
@@ -397,10 +407,11 @@ impl MaskRefiner {
         let gate = candle_nn::ops::sigmoid(&self.gate.forward(&objects)?)?.unsqueeze(2)?;
         let fine = fine.broadcast_mul(&gate)?.reshape((n, g * g, c))?;
         let (_, _, th, tw) = x.trunk.dims4()?;
-        let trunk = bilinear_sample(&x.trunk.detach(), th, tw, &points)?;
+        let trunk = bilinear_sample_shared(&x.trunk.detach(), th, tw, &points, x.scene_of)?;
         let trunk = self.trunk_proj.forward(&trunk)?.reshape((n, g * g, c))?;
         let (_, _, ih, iw) = x.image.dims4()?;
-        let rgb = bilinear_sample(&x.image.detach(), ih, iw, &points)?.reshape((n, g * g, 3))?;
+        let rgb = bilinear_sample_shared(&x.image.detach(), ih, iw, &points, x.scene_of)?
+            .reshape((n, g * g, 3))?;
 
         // The DCT mask lives on the box; the grid covers the enlarged region around it.
         let r = self.mask_resolution;
@@ -530,6 +541,7 @@ mod tests {
             trunk: &Tensor::randn(0f32, 1.0, (1, 8, 12, 12), &dev)?,
             image: &Tensor::randn(0f32, 1.0, (1, 3, 48, 48), &dev)?,
             raw: &Tensor::rand(0f32, 255.0, (1, 3, 48, 48), &dev)?,
+            scene_of: &[0],
             palettes: &[Tensor::rand(0f32, 1.0, (5, 3), &dev)?],
             objects: &Tensor::randn(0f32, 1.0, (1, 2, 16), &dev)?,
             boxes: &boxes,

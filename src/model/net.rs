@@ -90,24 +90,13 @@ enum LevelProjection {
     Extra { conv: Conv2d, norm: Norm },
 }
 
-/// What the mask refinement head reads besides the pyramid, per scene (or per item after
-/// [`Pixels::per_item`]).
+/// What the mask refinement head reads besides the pyramid, per scene (items share them).
 struct Pixels {
     /// `[S, 3, H, W]` normalised canvas, and raw (0..255).
     image: Tensor,
     raw: Tensor,
     /// `[S, C, h, w]` finest trunk map.
     trunk: Tensor,
-}
-
-impl Pixels {
-    fn per_item(self, scene_of: &Tensor) -> Result<Self> {
-        Ok(Self {
-            image: self.image.index_select(scene_of, 0)?,
-            raw: self.raw.index_select(scene_of, 0)?,
-            trunk: self.trunk.index_select(scene_of, 0)?,
-        })
-    }
 }
 
 pub struct SkuPatchNet {
@@ -602,7 +591,7 @@ impl SkuPatchNet {
             || self.pyramid_timed(scenes, clock),
             || ColourMatch::scene_means(scenes, match_strides),
         );
-        let ((mut maps, mut pixels), scene_means) = (maps?, scene_means?);
+        let ((mut maps, pixels), scene_means) = (maps?, scene_means?);
         if !identity {
             let idx = Tensor::from_vec(
                 scene_of.iter().map(|&i| i as u32).collect::<Vec<_>>(),
@@ -613,7 +602,6 @@ impl SkuPatchNet {
                 .iter()
                 .map(|m| m.index_select(&idx, 0))
                 .collect::<Result<_>>()?;
-            pixels = pixels.map(|p| p.per_item(&idx)).transpose()?;
         }
         let keys = self
             .similarity
@@ -735,6 +723,7 @@ impl SkuPatchNet {
                     trunk: &px.trunk,
                     image: &px.image,
                     raw: &px.raw,
+                    scene_of,
                     palettes: &palettes,
                     objects: &out.objects,
                     boxes: &last.boxes,

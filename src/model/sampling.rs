@@ -19,9 +19,10 @@ pub fn bilinear_sample(value: &Tensor, h: usize, w: usize, points: &Tensor) -> R
         && value.device().is_cpu()
         && value.dtype() == DType::F32
     {
-        return bilinear_sample_plain(value, h, w, points);
+        let b = value.dim(0)?;
+        return bilinear_sample_plain(value, h, w, points, &(0..b).collect::<Vec<_>>());
     }
-    let shape = SampleShape::of(value, h, w, points)?;
+    let shape = SampleShape::of(value, h, w, points, None)?;
     let value = match shape.channels_first {
         false => value.clone(),
         true => value.flatten_from(2)?.transpose(1, 2)?,
@@ -86,7 +87,14 @@ struct SampleShape {
 }
 
 impl SampleShape {
-    fn of(value: &Tensor, h: usize, w: usize, points: &Tensor) -> Result<Self> {
+    /// `map_of`: which map each row of points reads (default: the same index).
+    fn of(
+        value: &Tensor,
+        h: usize,
+        w: usize,
+        points: &Tensor,
+        map_of: Option<&[usize]>,
+    ) -> Result<Self> {
         let (b, c, channels_first) = match value.rank() {
             3 => {
                 let (b, n, c) = value.dims3()?;
@@ -105,7 +113,11 @@ impl SampleShape {
             r => candle_core::bail!("bilinear_sample: value must be rank 3 or 4, got {r}"),
         };
         let (pb, q, two) = points.dims3()?;
-        if pb != b || two != 2 {
+        let fits = match map_of {
+            None => pb == b,
+            Some(m) => m.len() == pb && m.iter().all(|&i| i < b),
+        };
+        if !fits || two != 2 {
             candle_core::bail!(
                 "bilinear_sample: points {:?} do not match value {:?}",
                 points.dims(),
@@ -121,6 +133,28 @@ impl SampleShape {
     }
 }
 
+/// [`bilinear_sample`] of maps shared by several items: row i of `points` `[B, Q, 2]` reads map
+/// `map_of[i]` of `value` (`[S, ..]`), without copying a map per item. For maps that need no
+/// gradient; others are gathered per item and sampled as usual.
+pub fn bilinear_sample_shared(
+    value: &Tensor,
+    h: usize,
+    w: usize,
+    points: &Tensor,
+    map_of: &[usize],
+) -> Result<Tensor> {
+    if !value.track_op()
+        && !points.track_op()
+        && value.device().is_cpu()
+        && value.dtype() == DType::F32
+    {
+        return bilinear_sample_plain(value, h, w, points, map_of);
+    }
+    let idx: Vec<u32> = map_of.iter().map(|&i| i as u32).collect();
+    let idx = Tensor::from_vec(idx, map_of.len(), value.device())?;
+    bilinear_sample(&value.index_select(&idx, 0)?, h, w, points)
+}
+
 /// Runs `f` on the f32 contents of a CPU tensor (made contiguous f32 first if need be).
 pub(crate) fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
     let t = t.to_dtype(DType::F32)?.contiguous()?;
@@ -133,13 +167,20 @@ pub(crate) fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> R) -
 
 /// [`bilinear_sample`] without autograd for f32 maps, same semantics (zero padding, align_corners =
 /// False).
-fn bilinear_sample_plain(value: &Tensor, h: usize, w: usize, points: &Tensor) -> Result<Tensor> {
+fn bilinear_sample_plain(
+    value: &Tensor,
+    h: usize,
+    w: usize,
+    points: &Tensor,
+    map_of: &[usize],
+) -> Result<Tensor> {
     let SampleShape {
-        b,
         c,
         q,
         channels_first,
-    } = SampleShape::of(value, h, w, points)?;
+        ..
+    } = SampleShape::of(value, h, w, points, Some(map_of))?;
+    let b = map_of.len();
     // Offset of channel k at cell i: i * cell + k * chan.
     let (cell, chan) = if channels_first { (1, h * w) } else { (c, 1) };
     let pts = points
@@ -157,7 +198,7 @@ fn bilinear_sample_plain(value: &Tensor, h: usize, w: usize, points: &Tensor) ->
             .for_each(|(ci, dst)| {
                 for (j, o) in dst.chunks_mut(c).enumerate() {
                     let p = ci * chunk + j;
-                    let bi = p / q;
+                    let bi = map_of[p / q];
                     let x = pts[2 * p] * w as f32 - 0.5;
                     let y = pts[2 * p + 1] * h as f32 - 0.5;
                     if !x.is_finite() || !y.is_finite() {
