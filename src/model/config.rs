@@ -272,6 +272,12 @@ impl ModelConfig {
         }
         if let Some(r) = &self.mask_refine {
             r.validate()?;
+            if r.palette && !self.colour_match {
+                return Err(
+                    "mask_refine.palette compares colours with the SKU palette: it needs colour_match"
+                        .into(),
+                );
+            }
         }
         Ok(())
     }

@@ -371,6 +371,16 @@ impl MaskRefiner {
         let c = self.cfg.channels;
         let dev = x.objects.device();
         let n = b * t;
+        if n == 0 {
+            // No query to refine (an empty selection): nothing to compute, every query keeps its
+            // DCT mask.
+            return Ok(RefinedMasks {
+                query: Tensor::zeros((b, t), DType::U32, dev)?,
+                boxes: Tensor::zeros((b, t, 4), DType::F32, dev)?,
+                regions: Tensor::zeros((b, t, 4), DType::F32, dev)?,
+                logits: Tensor::zeros((b, t, g, g), DType::F32, dev)?,
+            });
+        }
         // Rows of the flattened [B*K, ..] tensors.
         let offsets = Tensor::arange(0u32, b as u32, dev)?
             .affine(k as f64, 0.0)?
@@ -500,6 +510,25 @@ mod tests {
             },
         );
         assert_eq!(h.top_queries(&s)?.dims(), &[2, 3]);
+        // No queries at all: nothing refined, no error.
+        let none = Tensor::zeros((1, 0), DType::F32, &Device::Cpu)?;
+        let q = h.top_queries(&none)?;
+        assert_eq!(q.dims(), &[1, 0]);
+        let dev = Device::Cpu;
+        let out = h.forward(&RefineInput {
+            fine: &Tensor::zeros((1, 36, 16), DType::F32, &dev)?,
+            fine_hw: (6, 6),
+            trunk: &Tensor::zeros((1, 8, 12, 12), DType::F32, &dev)?,
+            image: &Tensor::zeros((1, 3, 48, 48), DType::F32, &dev)?,
+            raw: &Tensor::zeros((1, 3, 48, 48), DType::F32, &dev)?,
+            scene_of: &[0],
+            palettes: &[Tensor::zeros((1, 3), DType::F32, &dev)?],
+            objects: &Tensor::zeros((1, 0, 16), DType::F32, &dev)?,
+            boxes: &Tensor::zeros((1, 0, 4), DType::F32, &dev)?,
+            coeffs: &Tensor::zeros((1, 0, 256), DType::F32, &dev)?,
+            query: &q,
+        })?;
+        assert_eq!(out.logits.dims(), &[1, 0, 32, 32]);
         Ok(())
     }
 
