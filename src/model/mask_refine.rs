@@ -192,40 +192,60 @@ pub const PALETTE_FEATURES: usize = 2;
 /// that separates the asked item from the one lying across it.
 pub fn palette_features(rgb: &[f32], palette: &[f32]) -> Vec<f32> {
     use rayon::prelude::*;
+    /// Palette colours per step: the inner loop runs over 8 at once (it vectorises), a pixel's cost
+    /// was ~200 scalar distance pairs and the largest part of the head at serving time.
+    const LANES: usize = 8;
     let eps = crate::model::colour_match::CHROMA_EPS as f32;
     let chroma = |c: &[f32]| {
         let s = c[0] + c[1] + c[2] + eps;
         [c[0] / s, c[1] / s, c[2] / s]
     };
-    let pal: Vec<([f32; 3], [f32; 3])> = palette
-        .chunks_exact(3)
-        .map(|c| ([c[0], c[1], c[2]], chroma(c)))
-        .collect();
-    let mut out = vec![0f32; rgb.len() / 3 * PALETTE_FEATURES];
+    let n = rgb.len() / 3;
+    if palette.len() < 3 {
+        // No palette: as far as colours get.
+        return vec![1.0; n * PALETTE_FEATURES];
+    }
+    // Palette as six padded columns (RGB, chromaticity); padding is far from every colour.
+    let len = (palette.len() / 3).div_ceil(LANES) * LANES;
+    let mut cols = vec![vec![1e18f32; len]; 6];
+    for (j, c) in palette.chunks_exact(3).enumerate() {
+        let q = chroma(c);
+        for k in 0..3 {
+            cols[k][j] = c[k];
+            cols[3 + k][j] = q[k];
+        }
+    }
+    let lanes = |v: &[f32], k: usize| -> [f32; LANES] {
+        v[k..k + LANES].try_into().expect("padded to whole lanes")
+    };
+    let mut out = vec![0f32; n * PALETTE_FEATURES];
     out.par_chunks_mut(PALETTE_FEATURES * 256)
         .zip(rgb.par_chunks(3 * 256))
         .for_each(|(dst, src)| {
             for (o, c) in dst.chunks_mut(PALETTE_FEATURES).zip(src.chunks_exact(3)) {
                 let q = chroma(c);
-                let d2 = |a: &[f32; 3], b: &[f32]| {
-                    (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)
-                };
-                let (mut best_rgb, mut best_chroma) = (f32::INFINITY, f32::INFINITY);
-                for (p, pc) in &pal {
-                    best_rgb = best_rgb.min(d2(p, c));
-                    best_chroma = best_chroma.min(d2(pc, &q));
+                let (mut m_rgb, mut m_chroma) = ([f32::INFINITY; LANES], [f32::INFINITY; LANES]);
+                for k in (0..len).step_by(LANES) {
+                    let (r, g, b) = (lanes(&cols[0], k), lanes(&cols[1], k), lanes(&cols[2], k));
+                    let (cr, cg, cb) = (lanes(&cols[3], k), lanes(&cols[4], k), lanes(&cols[5], k));
+                    for l in 0..LANES {
+                        let d = (r[l] - c[0]) * (r[l] - c[0])
+                            + (g[l] - c[1]) * (g[l] - c[1])
+                            + (b[l] - c[2]) * (b[l] - c[2]);
+                        if d < m_rgb[l] {
+                            m_rgb[l] = d;
+                        }
+                        let d = (cr[l] - q[0]) * (cr[l] - q[0])
+                            + (cg[l] - q[1]) * (cg[l] - q[1])
+                            + (cb[l] - q[2]) * (cb[l] - q[2]);
+                        if d < m_chroma[l] {
+                            m_chroma[l] = d;
+                        }
+                    }
                 }
-                // No palette: as far as colours get.
-                o[0] = if best_rgb.is_finite() {
-                    best_rgb.sqrt()
-                } else {
-                    1.0
-                };
-                o[1] = if best_chroma.is_finite() {
-                    best_chroma.sqrt()
-                } else {
-                    1.0
-                };
+                let min = |m: [f32; LANES]| m.into_iter().fold(f32::INFINITY, f32::min);
+                o[0] = min(m_rgb).sqrt();
+                o[1] = min(m_chroma).sqrt();
             }
         });
     out
@@ -609,6 +629,36 @@ mod tests {
         assert!(f[4] > 0.5 && f[5] > 0.3, "{f:?}");
         // No palette: everything is far.
         assert_eq!(palette_features(&rgb[..3], &[]), vec![1.0, 1.0]);
+    }
+
+    #[test]
+    fn palette_features_equal_a_scalar_loop() {
+        // 37 colours: not a whole number of lanes.
+        let mut x = 0.37f32;
+        let mut next = || {
+            x = (x * 997.0 + 0.123).fract();
+            x
+        };
+        let palette: Vec<f32> = (0..37 * 3).map(|_| next()).collect();
+        let rgb: Vec<f32> = (0..600 * 3).map(|_| next()).collect();
+        let eps = crate::model::colour_match::CHROMA_EPS as f32;
+        let chroma = |c: &[f32]| {
+            let s = c[0] + c[1] + c[2] + eps;
+            [c[0] / s, c[1] / s, c[2] / s]
+        };
+        let d2 =
+            |a: &[f32], b: &[f32]| -> f32 { (0..3).map(|k| (a[k] - b[k]) * (a[k] - b[k])).sum() };
+        let got = palette_features(&rgb, &palette);
+        for (i, c) in rgb.chunks_exact(3).enumerate() {
+            let q = chroma(c);
+            let (mut a, mut b) = (f32::INFINITY, f32::INFINITY);
+            for p in palette.chunks_exact(3) {
+                a = a.min(d2(p, c));
+                b = b.min(d2(&chroma(p), &q));
+            }
+            assert!((got[2 * i] - a.sqrt()).abs() < 1e-6, "pixel {i}");
+            assert!((got[2 * i + 1] - b.sqrt()).abs() < 1e-6, "pixel {i}");
+        }
     }
 
     #[test]
