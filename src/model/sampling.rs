@@ -14,11 +14,7 @@ use candle_core::{DType, Device, Result, Tensor};
 pub fn bilinear_sample(value: &Tensor, h: usize, w: usize, points: &Tensor) -> Result<Tensor> {
     // Nothing to differentiate (serving, or detached inputs in training): one plain loop instead of
     // a dozen tensor ops, whose [B, Q, 4, C] gather and middle-axis sum dominated the refinement head.
-    if !value.track_op()
-        && !points.track_op()
-        && value.device().is_cpu()
-        && value.dtype() == DType::F32
-    {
+    if plain_path(value, points) {
         let b = value.dim(0)?;
         return bilinear_sample_plain(value, h, w, points, &(0..b).collect::<Vec<_>>());
     }
@@ -133,6 +129,14 @@ impl SampleShape {
     }
 }
 
+/// Whether a sampling call can take the plain loop: nothing to differentiate, f32 maps on the CPU.
+fn plain_path(value: &Tensor, points: &Tensor) -> bool {
+    !value.track_op()
+        && !points.track_op()
+        && value.device().is_cpu()
+        && value.dtype() == DType::F32
+}
+
 /// [`bilinear_sample`] of maps shared by several items: row i of `points` `[B, Q, 2]` reads map
 /// `map_of[i]` of `value` (`[S, ..]`), without copying a map per item. For maps that need no
 /// gradient; others are gathered per item and sampled as usual.
@@ -143,11 +147,7 @@ pub fn bilinear_sample_shared(
     points: &Tensor,
     map_of: &[usize],
 ) -> Result<Tensor> {
-    if !value.track_op()
-        && !points.track_op()
-        && value.device().is_cpu()
-        && value.dtype() == DType::F32
-    {
+    if plain_path(value, points) {
         return bilinear_sample_plain(value, h, w, points, map_of);
     }
     let idx: Vec<u32> = map_of.iter().map(|&i| i as u32).collect();
