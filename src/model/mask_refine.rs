@@ -266,9 +266,33 @@ pub struct MaskRefiner {
     convs: Vec<Conv3x3>,
     /// `c -> 1`, zero at first (the head starts as the DCT mask).
     out: Linear,
-    /// `[M, R*R]` DCT decoder matrix (coefficients -> box-relative R x R mask).
-    basis: Tensor,
-    mask_resolution: usize,
+    /// `[M, G*G]` DCT decoder sampled at the grid cells: coefficients -> the DCT mask on this head's
+    /// grid over the enlarged region (decoding and bilinear sampling are both linear, so they fold
+    /// into one matrix, built once).
+    grid_basis: Tensor,
+    /// `[G]` cell centres as offsets in (-0.5, 0.5) of the region.
+    cell_offsets: Tensor,
+}
+
+/// The codec's `[M, R*R]` decoder sampled at the `g x g` cell centres of a region `expand` times the
+/// box, as `[M, g*g]` (zero outside the box, like the sampling everywhere else).
+fn grid_basis(
+    codec: &MaskCodec,
+    g: usize,
+    expand: f32,
+    dev: &candle_core::Device,
+) -> Result<Tensor> {
+    let mc = codec.config();
+    let (m, r) = (mc.coefficients, mc.resolution);
+    let basis = Tensor::from_vec(codec.basis(), (m, r * r, 1), dev)?;
+    let at = |i: usize| ((i as f32 + 0.5) / g as f32 - 0.5) * expand + 0.5;
+    let inner: Vec<f32> = (0..g)
+        .flat_map(|i| (0..g).flat_map(move |j| [at(j), at(i)]))
+        .collect();
+    let inner = Tensor::from_vec(inner, (1, g * g, 2), dev)?
+        .broadcast_as((m, g * g, 2))?
+        .contiguous()?;
+    bilinear_sample(&basis, r, r, &inner)?.reshape((m, g * g))
 }
 
 impl MaskRefiner {
@@ -287,7 +311,6 @@ impl MaskRefiner {
             .map(|i| Conv3x3::new(vb.pp(format!("conv.{i}")), c, c))
             .collect::<Result<_>>()?;
         let codec = MaskCodec::new(mask);
-        let mc = codec.config();
         Ok(Self {
             cfg,
             fine_proj: linear(vb.pp("fine_proj"), dim, c)?,
@@ -307,12 +330,14 @@ impl MaskRefiner {
             },
             convs,
             out: linear_const(vb.pp("out"), c, 1, 0.0, 0.0)?,
-            basis: Tensor::from_vec(
-                codec.basis(),
-                (mc.coefficients, mc.resolution * mc.resolution),
+            grid_basis: grid_basis(&codec, cfg.grid, cfg.expand, vb.device())?,
+            cell_offsets: Tensor::from_vec(
+                (0..cfg.grid)
+                    .map(|i| (i as f32 + 0.5) / cfg.grid as f32 - 0.5)
+                    .collect(),
+                cfg.grid,
                 vb.device(),
             )?,
-            mask_resolution: mc.resolution,
         })
     }
 
@@ -422,10 +447,14 @@ impl MaskRefiner {
         let regions = Tensor::cat(&[&centre, &size], 2)?;
 
         // Cell centres: offsets in (-0.5, 0.5) of the region, x along a row.
-        let steps: Vec<f32> = (0..g).map(|i| (i as f32 + 0.5) / g as f32 - 0.5).collect();
-        let steps = Tensor::from_vec(steps, g, dev)?;
-        let ox = steps.reshape((1, 1, 1, g))?.broadcast_as((b, t, g, g))?;
-        let oy = steps.reshape((1, 1, g, 1))?.broadcast_as((b, t, g, g))?;
+        let ox = self
+            .cell_offsets
+            .reshape((1, 1, 1, g))?
+            .broadcast_as((b, t, g, g))?;
+        let oy = self
+            .cell_offsets
+            .reshape((1, 1, g, 1))?
+            .broadcast_as((b, t, g, g))?;
         let col = |v: &Tensor, i: usize| -> Result<Tensor> { v.narrow(2, i, 1)?.unsqueeze(3) };
         let px = col(&regions, 0)?.broadcast_add(&ox.broadcast_mul(&col(&regions, 2)?)?)?;
         let py = col(&regions, 1)?.broadcast_add(&oy.broadcast_mul(&col(&regions, 3)?)?)?;
@@ -444,18 +473,9 @@ impl MaskRefiner {
             .reshape((n, g * g, 3))?;
 
         // The DCT mask lives on the box; the grid covers the enlarged region around it.
-        let r = self.mask_resolution;
-        let coarse = coeffs.matmul(&self.basis)?.reshape((n, r * r, 1))?;
-        let inner: Vec<f32> = (0..g)
-            .flat_map(|i| {
-                let v = ((i as f32 + 0.5) / g as f32 - 0.5) * e as f32 + 0.5;
-                (0..g)
-                    .map(move |j| ((j as f32 + 0.5) / g as f32 - 0.5) * e as f32 + 0.5)
-                    .flat_map(move |u| [u, v])
-            })
-            .collect();
-        let inner = Tensor::from_vec(inner, (1, g * g, 2), dev)?.broadcast_as((n, g * g, 2))?;
-        let coarse = bilinear_sample(&coarse, r, r, &inner.contiguous()?)?
+        let coarse = coeffs
+            .matmul(&self.grid_basis)?
+            .reshape((n, g * g, 1))?
             .clamp(LOGIT_EPS, 1.0 - LOGIT_EPS)?;
         let coarse = (coarse.log()? - coarse.affine(-1.0, 1.0)?.log()?)?; // [n, G*G, 1]
 
