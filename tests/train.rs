@@ -144,6 +144,16 @@ fn tiny_config(data: &Path, out: &Path) -> TrainConfig {
     cfg
 }
 
+/// A batch of one sample: scene 2 (instances of SKUs 2, 0, 1) asked for SKU 2, drawn with `seed`.
+fn sku2_batch(data: &TrainData, seed: u64) -> Result<Batch> {
+    let pair = Pair {
+        image: 2,
+        category_id: 3,
+    };
+    let sample = data.make_sample(pair, &mut SmallRng::seed_from_u64(seed))?;
+    Batch::from_samples(vec![sample])
+}
+
 /// Brute force over all injective assignments of the smaller side.
 fn brute_force(cost: &[f64], rows: usize, cols: usize) -> f64 {
     fn rec(
@@ -477,14 +487,7 @@ fn init_weights_fine_tunes_a_run_without_the_prior_and_refuses_foreign_tensors()
     new.init_weights = Some(weights.clone());
     let new_trainer = Trainer::new(new.clone())?;
     let data = TrainData::open(dir.path(), new_trainer.data_config())?;
-    let sample = data.make_sample(
-        Pair {
-            image: 2,
-            category_id: 3,
-        },
-        &mut SmallRng::seed_from_u64(4),
-    )?;
-    let batch = Batch::from_samples(vec![sample])?;
+    let batch = sku2_batch(&data, 4)?;
     let a: f32 = old_trainer.loss(&batch)?.total.to_scalar()?;
     let b: f32 = new_trainer.loss(&batch)?.total.to_scalar()?;
     assert!(a.is_finite() && a > 0.0);
@@ -575,15 +578,7 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
     let base = Trainer::new(tiny_config(dir.path(), &dir.path().join("base")))?;
     base.save()?;
     let data = TrainData::open(dir.path(), base.data_config())?;
-    // Scene 2 holds SKU 2's instance.
-    let sample = data.make_sample(
-        Pair {
-            image: 2,
-            category_id: 3,
-        },
-        &mut SmallRng::seed_from_u64(4),
-    )?;
-    let batch = Batch::from_samples(vec![sample])?;
+    let batch = sku2_batch(&data, 4)?;
     let mut cfg = tiny_config(dir.path(), &dir.path().join("refine"));
     cfg.model = Some(ModelConfig {
         mask_refine: Some(MaskRefineConfig {
