@@ -782,6 +782,7 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
             top: 3,
             expand: 1.2,
             palette: true,
+            others: true,
         }),
         ..ModelConfig::tiny()
     };

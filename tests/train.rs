@@ -587,6 +587,7 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
             top: 10,
             expand: 1.2,
             palette: true,
+            others: true,
         }),
         ..test_model()
     });

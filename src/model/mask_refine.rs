@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::model::attention::{linear, linear_const};
 use crate::model::dct::{MaskCodec, MaskCodecConfig};
+use crate::model::other_instances::{self, other_instances, QueryMasks};
 use crate::model::sampling::{bilinear_sample, bilinear_sample_shared, with_f32};
 
 /// Variable prefix of the head (`train --train-only` names it).
@@ -42,6 +43,10 @@ pub struct MaskRefineConfig {
     /// Absent in the first refinement checkpoints: off.
     #[serde(default)]
     pub palette: bool,
+    /// Where the item's other refined queries put their masks ([`other_instances`]) as two more
+    /// inputs: the cue that splits two touching instances of one SKU. Absent before stage 12: off.
+    #[serde(default)]
+    pub others: bool,
 }
 
 impl Default for MaskRefineConfig {
@@ -52,6 +57,9 @@ impl Default for MaskRefineConfig {
             top: 10,
             expand: 1.2,
             palette: true,
+            // Stages 10 and 11 (`--preset cpu --mask-refine`) ran without it; configs/cpu_stage12.json
+            // turns it on.
+            others: false,
         }
     }
 }
@@ -93,6 +101,8 @@ pub struct RefineInput<'a> {
     pub objects: &'a Tensor,
     pub boxes: &'a Tensor,
     pub coeffs: &'a Tensor,
+    /// `[B, K]` detection scores in [0, 1] (read by a head with `others` on).
+    pub scores: &'a Tensor,
     /// `[B, T]` u32: which queries to refine.
     pub query: &'a Tensor,
 }
@@ -108,6 +118,17 @@ pub struct RefinedMasks {
     pub regions: Tensor,
     /// `[B, T, G, G]` mask logits over the region, row-major.
     pub logits: Tensor,
+}
+
+/// The refined queries' rows of the flattened `[B*K, ..]` tensors and what was picked with them.
+struct Picked {
+    rows: Tensor,
+    n_all: usize,
+    per_item: usize,
+    /// `[B, T, 4]`
+    boxes: Tensor,
+    /// `[B*T, M]`
+    coeffs: Tensor,
 }
 
 /// 3x3 convolution (zero padding) on channels-last maps `[n, G, G, C]` as one matmul over the nine
@@ -263,6 +284,10 @@ pub struct MaskRefiner {
     /// Palette features -> `channels`, added to `mix`; zero at first, so a head trained without them
     /// starts from its own predictions.
     palette_proj: Option<Linear>,
+    /// Other-instance features -> `channels`, added to `mix`; zero at first, like `palette_proj`.
+    others_proj: Option<Linear>,
+    /// `[M, R*R]` the DCT decoder, for the other queries' masks (heads with `others`).
+    mask_basis: Option<(Tensor, usize)>,
     convs: Vec<Conv3x3>,
     /// `c -> 1`, zero at first (the head starts as the DCT mask).
     out: Linear,
@@ -328,6 +353,24 @@ impl MaskRefiner {
             } else {
                 None
             },
+            others_proj: if cfg.others {
+                Some(linear_const(
+                    vb.pp("others_proj"),
+                    other_instances::FEATURES,
+                    c,
+                    0.0,
+                    0.0,
+                )?)
+            } else {
+                None
+            },
+            mask_basis: if cfg.others {
+                let r = codec.config().resolution;
+                let m = codec.config().coefficients;
+                Some((Tensor::from_vec(codec.basis(), (m, r * r), vb.device())?, r))
+            } else {
+                None
+            },
             convs,
             out: linear_const(vb.pp("out"), c, 1, 0.0, 0.0)?,
             grid_basis: grid_basis(&codec, cfg.grid, cfg.expand, vb.device())?,
@@ -382,6 +425,42 @@ impl MaskRefiner {
             feats.extend(palette_features(&px, &pal));
         }
         Tensor::from_vec(feats, (n, g * g, PALETTE_FEATURES), x.raw.device())
+    }
+
+    /// `[n, G*G, other_instances::FEATURES]` where the item's other refined queries put their DCT
+    /// masks, at this query's grid points (no gradient: a cue, like the colours).
+    fn others_input(&self, x: &RefineInput, pick: &Picked, points: &Tensor) -> Result<Tensor> {
+        let Some((basis, resolution)) = &self.mask_basis else {
+            candle_core::bail!("mask refinement: this head has no other-instance inputs");
+        };
+        let vec = |t: &Tensor| -> Result<Vec<f32>> {
+            t.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+        };
+        let masks = pick
+            .coeffs
+            .detach()
+            .to_dtype(DType::F32)?
+            .matmul(basis)?
+            .clamp(0.0, 1.0)?;
+        let scores = x
+            .scores
+            .detach()
+            .reshape((pick.n_all, 1))?
+            .index_select(&pick.rows, 0)?;
+        let g2 = self.cfg.grid * self.cfg.grid;
+        let feats = other_instances(
+            &QueryMasks {
+                per_item: pick.per_item,
+                boxes: &vec(&pick.boxes)?,
+                masks: &vec(&masks)?,
+                resolution: *resolution,
+                scores: &vec(&scores)?,
+            },
+            &vec(points)?,
+            g2,
+        );
+        let n = pick.rows.dim(0)?;
+        Tensor::from_vec(feats, (n, g2, other_instances::FEATURES), points.device())
     }
 
     /// The `top` best queries of each row of `scores` `[B, K]`, best first, as `[B, T]` u32.
@@ -441,6 +520,13 @@ impl MaskRefiner {
         let objects = pick(x.objects, d)?.reshape((b, t, d))?;
         let boxes = pick(x.boxes, 4)?.reshape((b, t, 4))?;
         let coeffs = pick(x.coeffs, x.coeffs.dim(2)?)?;
+        let picked = Picked {
+            rows: rows.clone(),
+            n_all: b * k,
+            per_item: t,
+            boxes: boxes.clone(),
+            coeffs: coeffs.clone(),
+        };
         let e = self.cfg.expand as f64;
         let centre = boxes.narrow(2, 0, 2)?;
         let size = (boxes.narrow(2, 2, 2)? * e)?;
@@ -484,6 +570,10 @@ impl MaskRefiner {
             Some(_) => Some(self.palette_input(x, &points, n, g)?),
             None => None,
         };
+        let others = match &self.others_proj {
+            Some(_) => Some(self.others_input(x, &picked, &points)?),
+            None => None,
+        };
         // The conv stack in chunks of queries: its im2col buffer (9 x channels floats per cell) is
         // the head's largest tensor and would otherwise grow with the batch.
         let mut deltas = Vec::with_capacity(n.div_ceil(CONV_CHUNK));
@@ -493,6 +583,9 @@ impl MaskRefiner {
             let mut h = self.mix.forward(&part)?;
             if let (Some(proj), Some(p)) = (&self.palette_proj, &palette) {
                 h = (h + proj.forward(&p.narrow(0, start, len)?)?)?;
+            }
+            if let (Some(proj), Some(o)) = (&self.others_proj, &others) {
+                h = (h + proj.forward(&o.narrow(0, start, len)?)?)?;
             }
             let mut h = h.relu()?.reshape((len, g, g, c))?;
             for conv in &self.convs {
@@ -566,6 +659,7 @@ mod tests {
             objects: &Tensor::zeros((1, 0, 16), DType::F32, &dev)?,
             boxes: &Tensor::zeros((1, 0, 4), DType::F32, &dev)?,
             coeffs: &Tensor::zeros((1, 0, 256), DType::F32, &dev)?,
+            scores: &none,
             query: &q,
         })?;
         assert_eq!(out.logits.dims(), &[1, 0, 32, 32]);
@@ -574,14 +668,15 @@ mod tests {
 
     #[test]
     fn untrained_head_is_the_dct_mask_on_the_enlarged_region() -> Result<()> {
-        // With and without the palette inputs (the first refinement checkpoints have none).
-        for palette in [false, true] {
-            untrained_head_case(palette)?;
+        // With and without the palette and other-instance inputs (the first refinement checkpoints
+        // have neither).
+        for (palette, others) in [(false, false), (true, false), (true, true)] {
+            untrained_head_case(palette, others)?;
         }
         Ok(())
     }
 
-    fn untrained_head_case(palette: bool) -> Result<()> {
+    fn untrained_head_case(palette: bool, others: bool) -> Result<()> {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let cfg = MaskRefineConfig {
@@ -590,9 +685,13 @@ mod tests {
             top: 2,
             expand: 1.25,
             palette,
+            others,
         };
         let h = head(&vm, cfg);
-        assert_eq!(vm.all_vars().len(), if palette { 16 } else { 14 });
+        assert_eq!(
+            vm.all_vars().len(),
+            14 + 2 * usize::from(palette) + 2 * usize::from(others)
+        );
         let codec = MaskCodec::new(MaskCodecConfig::default());
         // Query 0: the whole box; query 1: its left half.
         let full = codec.encode(&vec![1.0; 64 * 64]);
@@ -615,6 +714,7 @@ mod tests {
             objects: &Tensor::randn(0f32, 1.0, (1, 2, 16), &dev)?,
             boxes: &boxes,
             coeffs: &coeffs,
+            scores: &Tensor::from_slice(&[0.9f32, 0.6], (1, 2), &dev)?,
             query: &Tensor::from_slice(&[1u32, 0], (1, 2), &dev)?,
         })?;
         assert_eq!(out.logits.dims(), &[1, 2, 20, 20]);

@@ -28,6 +28,7 @@ pub mod heads;
 pub mod mask_refine;
 pub mod mbconv_bands;
 pub mod n_to_1;
+pub mod other_instances;
 pub mod net;
 pub mod preprocess;
 pub mod proposals;

@@ -728,6 +728,7 @@ impl SkuPatchNet {
                     objects: &out.objects,
                     boxes: &last.boxes,
                     coeffs: &last.masks,
+                    scores: &scores,
                     query: &query,
                 })?;
                 clock.mark("mask refinement");
