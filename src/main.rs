@@ -185,6 +185,13 @@ struct EvalArgs {
     /// masks only; models without the head ignore it).
     #[arg(long)]
     refine_top: Option<usize>,
+    /// Colour re-scoring's chromaticity radius instead of the checkpoint's (turns it on with the
+    /// default power for a head that has palette inputs).
+    #[arg(long)]
+    colour_radius: Option<f32>,
+    /// Colour re-scoring's exponent instead of the checkpoint's (0: off, the class scores alone).
+    #[arg(long)]
+    colour_power: Option<f32>,
     /// Folder to write each run's detections to (COCO results JSON, `detections_<N>patches.json`).
     #[arg(long)]
     detections: Option<PathBuf>,
@@ -412,6 +419,17 @@ fn eval(a: EvalArgs) -> Result<()> {
     }
     if let Some(top) = a.refine_top {
         pipeline.set_refine_top(top);
+    }
+    if a.colour_radius.is_some() || a.colour_power.is_some() {
+        let mut c = pipeline
+            .config()
+            .mask_refine
+            .and_then(|r| r.colour_rescore)
+            .unwrap_or_default();
+        c.chroma_radius = a.colour_radius.unwrap_or(c.chroma_radius);
+        c.power = a.colour_power.unwrap_or(c.power);
+        c.validate().map_err(anyhow::Error::msg)?;
+        pipeline.set_colour_rescore((c.power > 0.0).then_some(c));
     }
     let report = skupatch::eval::predict::evaluate_model(
         &pipeline,

@@ -63,6 +63,14 @@ impl Pipeline {
         self.net.set_refine_top(top);
     }
 
+    /// See [`SkuPatchNet::set_colour_rescore`].
+    pub fn set_colour_rescore(
+        &mut self,
+        rescore: Option<crate::model::colour_rescore::ColourRescoreConfig>,
+    ) {
+        self.net.set_colour_rescore(rescore);
+    }
+
     /// See [`SkuPatchNet::set_selection_nms`].
     pub fn set_selection_nms(&mut self, iou: f32) {
         self.net.set_selection_nms(iou);

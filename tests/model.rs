@@ -783,6 +783,7 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
             expand: 1.2,
             palette: true,
             others: true,
+            colour_rescore: None,
         }),
         ..ModelConfig::tiny()
     };
@@ -828,6 +829,37 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
         assert_eq!(one.query.to_vec2::<u32>().unwrap()[0], query[i]);
         let d = max_abs_diff(&r.logits.narrow(0, i, 1).unwrap(), &one.logits);
         assert!(d <= 1e-3 * max_abs(&one.logits).max(1.0), "item {i}: {d}");
+    }
+    // Colour re-scoring (the same weights): every score scaled by a factor in [0.02, 1.02], the
+    // queries left unrefined by their item's smallest, so their order among themselves holds; and
+    // the same in a batch as alone.
+    let mut rescoring = cfg.clone();
+    if let Some(r) = &mut rescoring.mask_refine {
+        r.colour_rescore = Some(Default::default());
+    }
+    let net = tiny_net(&vm, &rescoring);
+    let rescored = net.scores(&batched).unwrap().to_vec2::<f32>().unwrap();
+    for ((raw, new), q) in scores.iter().zip(&rescored).zip(&query) {
+        let unrefined: Vec<usize> = (0..raw.len())
+            .filter(|k| !q.contains(&(*k as u32)))
+            .collect();
+        for (k, (&a, &b)) in raw.iter().zip(new).enumerate() {
+            assert!(
+                b <= a * 1.02 + 1e-6 && b >= a * 0.02 - 1e-6,
+                "query {k}: {a} -> {b}"
+            );
+        }
+        for w in unrefined.windows(2) {
+            let (a, b) = (w[0], w[1]);
+            assert_eq!(raw[a] < raw[b], new[a] < new[b], "queries {a}, {b}");
+        }
+    }
+    for (i, (&s, e)) in scene_of.iter().zip(items).enumerate() {
+        let single = net.forward(&scenes.narrow(0, s, 1).unwrap(), &[e]).unwrap();
+        let one = net.scores(&single).unwrap().to_vec2::<f32>().unwrap();
+        for (a, b) in one[0].iter().zip(&rescored[i]) {
+            assert!((a - b).abs() < 1e-4, "item {i}: {a} vs {b}");
+        }
     }
     // A checkpoint without the head loads as before: no refined masks.
     let plain = tiny_net(&VarMap::new(), &ModelConfig::tiny());

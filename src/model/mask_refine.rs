@@ -15,6 +15,7 @@ use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::model::attention::{linear, linear_const};
+use crate::model::colour_rescore::ColourRescoreConfig;
 use crate::model::dct::{MaskCodec, MaskCodecConfig};
 use crate::model::other_instances::{self, other_instances, QueryMasks};
 use crate::model::sampling::{bilinear_sample, bilinear_sample_shared, with_f32};
@@ -47,6 +48,10 @@ pub struct MaskRefineConfig {
     /// inputs: the cue that splits two touching instances of one SKU. Absent before stage 12: off.
     #[serde(default)]
     pub others: bool,
+    /// Detection scores re-weighted by how much of the refined mask has the SKU's colours
+    /// (`colour_rescore`; needs `palette`). Absent in checkpoints before it: off.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub colour_rescore: Option<ColourRescoreConfig>,
 }
 
 impl Default for MaskRefineConfig {
@@ -60,6 +65,7 @@ impl Default for MaskRefineConfig {
             // Stages 10 and 11 (`--preset cpu --mask-refine`) ran without it; configs/cpu_stage12.json
             // turns it on.
             others: false,
+            colour_rescore: Some(ColourRescoreConfig::default()),
         }
     }
 }
@@ -71,6 +77,15 @@ impl MaskRefineConfig {
                 "mask_refine: grid {} must be in 4..=128, channels and top positive",
                 self.grid
             ));
+        }
+        if let Some(c) = &self.colour_rescore {
+            c.validate()?;
+            if !self.palette {
+                return Err(
+                    "mask_refine.colour_rescore reads the head's palette distances: it needs palette"
+                        .into(),
+                );
+            }
         }
         if !(self.expand >= 1.0 && self.expand <= 2.0) {
             return Err(format!(
@@ -118,6 +133,9 @@ pub struct RefinedMasks {
     pub regions: Tensor,
     /// `[B, T, G, G]` mask logits over the region, row-major.
     pub logits: Tensor,
+    /// `[B, T, G*G]` each cell's chromaticity distance to the SKU palette (heads with `palette`):
+    /// what `colour_rescore` reads.
+    pub palette_chroma: Option<Tensor>,
 }
 
 /// The refined queries' rows of the flattened `[B*K, ..]` tensors and what was picked with them.
@@ -434,7 +452,10 @@ impl MaskRefiner {
             candle_core::bail!("mask refinement: this head has no other-instance inputs");
         };
         let vec = |t: &Tensor| -> Result<Vec<f32>> {
-            t.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+            t.detach()
+                .to_dtype(DType::F32)?
+                .flatten_all()?
+                .to_vec1::<f32>()
         };
         let masks = pick
             .coeffs
@@ -503,6 +524,7 @@ impl MaskRefiner {
                 boxes: Tensor::zeros((b, t, 4), DType::F32, dev)?,
                 regions: Tensor::zeros((b, t, 4), DType::F32, dev)?,
                 logits: Tensor::zeros((b, t, g, g), DType::F32, dev)?,
+                palette_chroma: None,
             });
         }
         // Rows of the flattened [B*K, ..] tensors.
@@ -595,11 +617,16 @@ impl MaskRefiner {
         }
         let delta = Tensor::cat(&deltas, 0)?;
         let logits = (delta.reshape((n, g * g, 1))? + coarse)?.reshape((b, t, g, g))?;
+        let palette_chroma = match &palette {
+            Some(p) => Some(p.narrow(2, 1, 1)?.reshape((b, t, g * g))?),
+            None => None,
+        };
         Ok(RefinedMasks {
             query: x.query.to_dtype(DType::U32)?,
             boxes,
             regions,
             logits,
+            palette_chroma,
         })
     }
 }
@@ -686,6 +713,7 @@ mod tests {
             expand: 1.25,
             palette,
             others,
+            colour_rescore: None,
         };
         let h = head(&vm, cfg);
         assert_eq!(

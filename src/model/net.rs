@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use candle_core::{Device, Module, Result, Tensor};
+use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
 
 use crate::model::attention::{linear, sine_position_encoding, Norm};
@@ -13,6 +13,7 @@ use crate::model::backbone::Backbone;
 use crate::model::batch_halves;
 use crate::model::colour::ColourTokens;
 use crate::model::colour_match::{self, ColourMatch};
+use crate::model::colour_rescore::{self, ColourRescoreConfig};
 use crate::model::config::{BackboneKind, ModelConfig, ScoreRule};
 use crate::model::decoder::{Decoder, DecoderConfig, DecoderInput};
 pub use crate::model::embedding::PatchEmbedding;
@@ -315,9 +316,27 @@ impl SkuPatchNet {
         }
     }
 
-    /// `[B, K]` detection scores in [0, 1] per the config's [`ScoreRule`].
+    /// Turn the refinement head's colour re-scoring on with these settings, or off (`None`).
+    pub fn set_colour_rescore(&mut self, rescore: Option<ColourRescoreConfig>) {
+        if let Some(cfg) = &mut self.cfg.mask_refine {
+            cfg.colour_rescore = rescore;
+        }
+    }
+
+    /// `[B, K]` detection scores in [0, 1] per the config's [`ScoreRule`], re-scored by the refined
+    /// masks' colours when the head is configured to (`colour_rescore`).
     pub fn scores(&self, pred: &Predictions) -> Result<Tensor> {
-        self.score_of(&pred.logits, pred.query_proposal_logits.as_ref())
+        let raw = self.score_of(&pred.logits, pred.query_proposal_logits.as_ref())?;
+        let rescore = self.cfg.mask_refine.as_ref().and_then(|r| r.colour_rescore);
+        match (rescore, &pred.refined) {
+            (Some(cfg), Some(refined)) if refined.palette_chroma.is_some() => {
+                let (b, k) = raw.dims2()?;
+                let mut s = raw.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+                colour_rescore::rescore(&mut s, refined, &cfg)?;
+                Tensor::from_vec(s.concat(), (b, k), raw.device())
+            }
+            _ => Ok(raw),
+        }
     }
 
     fn score_of(&self, logits: &Tensor, query_proposal_logits: Option<&Tensor>) -> Result<Tensor> {
