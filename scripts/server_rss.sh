@@ -18,7 +18,7 @@ addr=127.0.0.1:$((20000 + RANDOM % 20000))
 pid=$!
 trap 'kill $pid 2>/dev/null || true; wait $pid 2>/dev/null || true; rm -rf "$tmp"' EXIT
 for _ in $(seq 1 300); do
-  "$grpcurl" -plaintext "$addr" grpc.health.v1.Health/Check 2>/dev/null | grep -q SERVING && break
+  "$grpcurl" -plaintext "$addr" grpc.health.v1.Health/Check 2>/dev/null | grep -q '"SERVING"' && break
   sleep 0.2
 done
 idle_kb=$(awk '/VmRSS/ {print $2}' /proc/$pid/status)

@@ -26,6 +26,11 @@ pub const PREFIX: &str = "mask_refine";
 /// Queries per pass of the conv stack: 8 x 32 x 32 cells of im2col take 9.4 MB at 32 channels.
 const CONV_CHUNK: usize = 8;
 
+/// Items per pass of the whole head. Its sampled inputs take ~7 MB per item (10 queries x 32 x 32
+/// cells x ~70 channels, before and after projection); all at once they put ~90 MB on the server's
+/// peak at batch 8 (stage 12: 445 MB against 349 MB without the head).
+const ITEM_CHUNK: usize = 1;
+
 /// Soft masks are clamped to this margin before the logit, so an empty or full DCT cell stays finite.
 const LOGIT_EPS: f64 = 1e-2;
 
@@ -503,7 +508,57 @@ impl MaskRefiner {
         Tensor::from_vec(idx, (rows.len(), t), scores.device())
     }
 
+    /// Refines `x.query` of every item, [`ITEM_CHUNK`] items at a time (items are independent:
+    /// other-instance inputs look within an item only).
     pub fn forward(&self, x: &RefineInput) -> Result<RefinedMasks> {
+        let b = x.objects.dim(0)?;
+        if b <= ITEM_CHUNK {
+            return self.forward_items(x);
+        }
+        let mut parts = Vec::with_capacity(b.div_ceil(ITEM_CHUNK));
+        for start in (0..b).step_by(ITEM_CHUNK) {
+            let len = ITEM_CHUNK.min(b - start);
+            let rows = |t: &Tensor| t.narrow(0, start, len);
+            let part = RefineInput {
+                fine: &rows(x.fine)?,
+                fine_hw: x.fine_hw,
+                trunk: x.trunk,
+                image: x.image,
+                raw: x.raw,
+                scene_of: x.scene_of.get(start..start + len).unwrap_or(&[]),
+                palettes: x.palettes.get(start..start + len).unwrap_or(&[]),
+                objects: &rows(x.objects)?,
+                boxes: &rows(x.boxes)?,
+                coeffs: &rows(x.coeffs)?,
+                scores: &rows(x.scores)?,
+                query: &rows(x.query)?,
+            };
+            parts.push(self.forward_items(&part)?);
+        }
+        let cat = |f: fn(&RefinedMasks) -> &Tensor| -> Result<Tensor> {
+            Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0)
+        };
+        let palette_chroma = if parts.iter().all(|p| p.palette_chroma.is_some()) {
+            Some(Tensor::cat(
+                &parts
+                    .iter()
+                    .filter_map(|p| p.palette_chroma.as_ref())
+                    .collect::<Vec<_>>(),
+                0,
+            )?)
+        } else {
+            None
+        };
+        Ok(RefinedMasks {
+            query: cat(|p| &p.query)?,
+            boxes: cat(|p| &p.boxes)?,
+            regions: cat(|p| &p.regions)?,
+            logits: cat(|p| &p.logits)?,
+            palette_chroma,
+        })
+    }
+
+    fn forward_items(&self, x: &RefineInput) -> Result<RefinedMasks> {
         let (b, k, d) = x.objects.dims3()?;
         let (qb, t) = x.query.dims2()?;
         if qb != b || x.scene_of.len() != b {
