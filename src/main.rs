@@ -192,10 +192,6 @@ struct EvalArgs {
     /// Colour re-scoring's exponent instead of the checkpoint's (0: off, the class scores alone).
     #[arg(long)]
     colour_power: Option<f32>,
-    /// Exponent on the refined masks' predicted IoU instead of the checkpoint's (0: unused; heads
-    /// with mask quality only).
-    #[arg(long)]
-    quality_power: Option<f32>,
     /// Folder to write each run's detections to (COCO results JSON, `detections_<N>patches.json`).
     #[arg(long)]
     detections: Option<PathBuf>,
@@ -424,7 +420,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     if let Some(top) = a.refine_top {
         pipeline.set_refine_top(top);
     }
-    if a.colour_radius.is_some() || a.colour_power.is_some() || a.quality_power.is_some() {
+    if a.colour_radius.is_some() || a.colour_power.is_some() {
         let mut c = pipeline
             .config()
             .mask_refine
@@ -432,9 +428,8 @@ fn eval(a: EvalArgs) -> Result<()> {
             .unwrap_or_default();
         c.chroma_radius = a.colour_radius.unwrap_or(c.chroma_radius);
         c.power = a.colour_power.unwrap_or(c.power);
-        c.quality_power = a.quality_power.unwrap_or(c.quality_power);
         c.validate().map_err(anyhow::Error::msg)?;
-        pipeline.set_colour_rescore((c.power > 0.0 || c.quality_power > 0.0).then_some(c));
+        pipeline.set_colour_rescore((c.power > 0.0).then_some(c));
     }
     let report = skupatch::eval::predict::evaluate_model(
         &pipeline,

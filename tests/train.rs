@@ -588,7 +588,6 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
             expand: 1.2,
             palette: true,
             others: true,
-            quality: true,
             colour_rescore: None,
         }),
         ..test_model()

@@ -119,10 +119,6 @@ pub fn join(halves: &[Half; 2], parts: [Predictions; 2], device: &Device) -> Res
                 (Some(p), Some(q)) => Some(cat(p, q)?),
                 _ => None,
             },
-            quality: match (&x.quality, &y.quality) {
-                (Some(p), Some(q)) => Some(cat(p, q)?),
-                _ => None,
-            },
         }),
         _ => None,
     };

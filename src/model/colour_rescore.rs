@@ -27,10 +27,6 @@ pub struct ColourRescoreConfig {
     pub chroma_radius: f32,
     /// Exponent on the share.
     pub power: f32,
-    /// Exponent on the refined mask's predicted IoU (`mask_quality`, heads with `quality`), a
-    /// second factor; 0 (and absent before stage 13): unused.
-    #[serde(default)]
-    pub quality_power: f32,
 }
 
 impl Default for ColourRescoreConfig {
@@ -39,7 +35,6 @@ impl Default for ColourRescoreConfig {
         Self {
             chroma_radius: 0.04,
             power: 1.0,
-            quality_power: 0.0,
         }
     }
 }
@@ -47,13 +42,11 @@ impl Default for ColourRescoreConfig {
 impl ColourRescoreConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
         let radius_ok = self.chroma_radius > 0.0 && self.chroma_radius <= 1.0;
-        let power_ok =
-            (0.0..=8.0).contains(&self.power) && (0.0..=8.0).contains(&self.quality_power);
+        let power_ok = self.power >= 0.0 && self.power <= 8.0;
         if !(radius_ok && power_ok) {
             return Err(format!(
-                "colour_rescore: chroma_radius {} must be in (0, 1], power {} and quality_power {} \
-                 in [0, 8]",
-                self.chroma_radius, self.power, self.quality_power
+                "colour_rescore: chroma_radius {} must be in (0, 1] and power {} in [0, 8]",
+                self.chroma_radius, self.power
             ));
         }
         Ok(())
@@ -90,32 +83,14 @@ pub fn rescore(
     let query = refined.query.to_vec2::<u32>()?;
     let logits = refined.logits.flatten_from(2)?.to_vec3::<f32>()?;
     let chroma = chroma.to_vec3::<f32>()?;
-    let quality = match (&refined.quality, cfg.quality_power > 0.0) {
-        (Some(q), true) => Some(candle_nn::ops::sigmoid(q)?.to_vec2::<f32>()?),
-        _ => None,
-    };
-    for (i, (((row, q), l), c)) in scores
-        .iter_mut()
-        .zip(&query)
-        .zip(&logits)
-        .zip(&chroma)
-        .enumerate()
-    {
+    for (((row, q), l), c) in scores.iter_mut().zip(&query).zip(&logits).zip(&chroma) {
         if q.is_empty() {
             continue;
         }
         let factors: Vec<f32> = l
             .iter()
             .zip(c)
-            .enumerate()
-            .map(|(t, (l, c))| {
-                let colour = (colour_share(l, c, cfg.chroma_radius) + FLOOR).powf(cfg.power);
-                let iou = quality
-                    .as_ref()
-                    .and_then(|v| v.get(i)?.get(t).copied())
-                    .map_or(1.0, |p| p.powf(cfg.quality_power));
-                colour * iou
-            })
+            .map(|(l, c)| (colour_share(l, c, cfg.chroma_radius) + FLOOR).powf(cfg.power))
             .collect();
         let least = factors.iter().copied().fold(f32::INFINITY, f32::min);
         let mut refined_here = vec![None; row.len()];
@@ -160,14 +135,11 @@ mod tests {
                 (1, 2, 2),
                 &dev,
             )?),
-            // Predicted IoU logits: 0 (0.5) for query 2, a sure 1 for query 0.
-            quality: Some(Tensor::from_slice(&[0.0f32, 30.0], (1, 2), &dev)?),
         };
         let mut scores = vec![vec![0.8f32, 0.5, 0.9, 0.1]];
         let cfg = ColourRescoreConfig {
             chroma_radius: 0.04,
             power: 1.0,
-            quality_power: 0.0,
         };
         rescore(&mut scores, &refined, &cfg)?;
         let want = [0.8 * 1.02, 0.5 * 0.52, 0.9 * 0.52, 0.1 * 0.52];
@@ -182,36 +154,15 @@ mod tests {
             &ColourRescoreConfig { power: 0.0, ..cfg },
         )?;
         assert_eq!(same, vec![vec![0.8f32, 0.5, 0.9, 0.1]]);
-        // With the predicted IoU too: query 2's factor halves, and the unrefined follow the least.
-        let mut both = vec![vec![0.8f32, 0.5, 0.9, 0.1]];
-        rescore(
-            &mut both,
-            &refined,
-            &ColourRescoreConfig {
-                quality_power: 1.0,
-                ..cfg
-            },
-        )?;
-        let want = [0.8 * 1.02, 0.5 * 0.26, 0.9 * 0.26, 0.1 * 0.26];
-        for (g, w) in both[0].iter().zip(want) {
-            assert!((g - w).abs() < 1e-5, "{both:?}");
-        }
         Ok(())
     }
 
     #[test]
     fn bad_settings_are_refused() {
-        for (chroma_radius, power, quality_power) in [
-            (0.0, 1.0, 0.0),
-            (f32::NAN, 1.0, 0.0),
-            (0.04, -1.0, 0.0),
-            (0.04, 100.0, 0.0),
-            (0.04, 1.0, f32::NAN),
-        ] {
+        for (chroma_radius, power) in [(0.0, 1.0), (f32::NAN, 1.0), (0.04, -1.0), (0.04, 100.0)] {
             let cfg = ColourRescoreConfig {
                 chroma_radius,
                 power,
-                quality_power,
             };
             assert!(cfg.validate().is_err(), "{cfg:?}");
         }

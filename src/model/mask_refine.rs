@@ -17,7 +17,6 @@ use serde::{Deserialize, Serialize};
 use crate::model::attention::{linear, linear_const};
 use crate::model::colour_rescore::ColourRescoreConfig;
 use crate::model::dct::{MaskCodec, MaskCodecConfig};
-use crate::model::mask_quality::MaskQuality;
 use crate::model::other_instances::{self, other_instances, QueryMasks};
 use crate::model::sampling::{bilinear_sample, bilinear_sample_shared, with_f32};
 
@@ -54,10 +53,6 @@ pub struct MaskRefineConfig {
     /// inputs: the cue that splits two touching instances of one SKU. Absent before stage 12: off.
     #[serde(default)]
     pub others: bool,
-    /// A predicted mask IoU per refined query ([`MaskQuality`]), for re-scoring
-    /// (`colour_rescore.quality_power`). Absent before stage 13: off.
-    #[serde(default)]
-    pub quality: bool,
     /// Detection scores re-weighted by how much of the refined mask has the SKU's colours
     /// (`colour_rescore`; needs `palette`). Absent in checkpoints before it: off.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -75,7 +70,6 @@ impl Default for MaskRefineConfig {
             // Stages 10 and 11 (`--preset cpu --mask-refine`) ran without it; configs/cpu_stage12.json
             // turns it on.
             others: false,
-            quality: false,
             colour_rescore: Some(ColourRescoreConfig::default()),
         }
     }
@@ -147,8 +141,6 @@ pub struct RefinedMasks {
     /// `[B, T, G*G]` each cell's chromaticity distance to the SKU palette (heads with `palette`):
     /// what `colour_rescore` reads.
     pub palette_chroma: Option<Tensor>,
-    /// `[B, T]` logits of each refined mask's predicted IoU (heads with `quality`).
-    pub quality: Option<Tensor>,
 }
 
 /// The refined queries' rows of the flattened `[B*K, ..]` tensors and what was picked with them.
@@ -319,7 +311,6 @@ pub struct MaskRefiner {
     others_proj: Option<Linear>,
     /// `[M, R*R]` the DCT decoder, for the other queries' masks (heads with `others`).
     mask_basis: Option<(Tensor, usize)>,
-    quality: Option<MaskQuality>,
     convs: Vec<Conv3x3>,
     /// `c -> 1`, zero at first (the head starts as the DCT mask).
     out: Linear,
@@ -400,11 +391,6 @@ impl MaskRefiner {
                 let r = codec.config().resolution;
                 let m = codec.config().coefficients;
                 Some((Tensor::from_vec(codec.basis(), (m, r * r), vb.device())?, r))
-            } else {
-                None
-            },
-            quality: if cfg.quality {
-                Some(MaskQuality::new(vb.pp("quality"), c)?)
             } else {
                 None
             },
@@ -552,17 +538,23 @@ impl MaskRefiner {
         let cat = |f: fn(&RefinedMasks) -> &Tensor| -> Result<Tensor> {
             Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0)
         };
-        let cat_optional = |f: fn(&RefinedMasks) -> Option<&Tensor>| -> Result<Option<Tensor>> {
-            let all: Option<Vec<&Tensor>> = parts.iter().map(f).collect();
-            all.map(|v| Tensor::cat(&v, 0)).transpose()
+        let palette_chroma = if parts.iter().all(|p| p.palette_chroma.is_some()) {
+            Some(Tensor::cat(
+                &parts
+                    .iter()
+                    .filter_map(|p| p.palette_chroma.as_ref())
+                    .collect::<Vec<_>>(),
+                0,
+            )?)
+        } else {
+            None
         };
         Ok(RefinedMasks {
             query: cat(|p| &p.query)?,
             boxes: cat(|p| &p.boxes)?,
             regions: cat(|p| &p.regions)?,
             logits: cat(|p| &p.logits)?,
-            palette_chroma: cat_optional(|p| p.palette_chroma.as_ref())?,
-            quality: cat_optional(|p| p.quality.as_ref())?,
+            palette_chroma,
         })
     }
 
@@ -588,7 +580,6 @@ impl MaskRefiner {
                 regions: Tensor::zeros((b, t, 4), DType::F32, dev)?,
                 logits: Tensor::zeros((b, t, g, g), DType::F32, dev)?,
                 palette_chroma: None,
-                quality: None,
             });
         }
         // Rows of the flattened [B*K, ..] tensors.
@@ -663,7 +654,6 @@ impl MaskRefiner {
         // The conv stack in chunks of queries: its im2col buffer (9 x channels floats per cell) is
         // the head's largest tensor and would otherwise grow with the batch.
         let mut deltas = Vec::with_capacity(n.div_ceil(CONV_CHUNK));
-        let mut qualities = Vec::new();
         for start in (0..n).step_by(CONV_CHUNK) {
             let len = CONV_CHUNK.min(n - start);
             let part = stacked.narrow(0, start, len)?;
@@ -678,19 +668,8 @@ impl MaskRefiner {
             for conv in &self.convs {
                 h = conv.forward(&h)?.relu()?;
             }
-            let delta = self.out.forward(&h.reshape((len * g * g, c))?)?;
-            if let Some(q) = &self.quality {
-                let logits = (delta.reshape((len, g * g))?
-                    + coarse.narrow(0, start, len)?.reshape((len, g * g))?)?;
-                qualities.push(q.forward(&h.reshape((len, g * g, c))?, &logits)?);
-            }
-            deltas.push(delta);
+            deltas.push(self.out.forward(&h.reshape((len * g * g, c))?)?);
         }
-        let quality = if qualities.is_empty() {
-            None
-        } else {
-            Some(Tensor::cat(&qualities, 0)?.reshape((b, t))?)
-        };
         let delta = Tensor::cat(&deltas, 0)?;
         let logits = (delta.reshape((n, g * g, 1))? + coarse)?.reshape((b, t, g, g))?;
         let palette_chroma = match &palette {
@@ -703,7 +682,6 @@ impl MaskRefiner {
             regions,
             logits,
             palette_chroma,
-            quality,
         })
     }
 }
@@ -790,13 +768,12 @@ mod tests {
             expand: 1.25,
             palette,
             others,
-            quality: others,
             colour_rescore: None,
         };
         let h = head(&vm, cfg);
         assert_eq!(
             vm.all_vars().len(),
-            14 + 2 * usize::from(palette) + 6 * usize::from(others)
+            14 + 2 * usize::from(palette) + 2 * usize::from(others)
         );
         let codec = MaskCodec::new(MaskCodecConfig::default());
         // Query 0: the whole box; query 1: its left half.

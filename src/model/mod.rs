@@ -26,7 +26,6 @@ pub mod efficientnet;
 pub mod embedding;
 pub mod encoder;
 pub mod heads;
-pub mod mask_quality;
 pub mod mask_refine;
 pub mod mbconv_bands;
 pub mod n_to_1;

@@ -6,7 +6,6 @@
 
 use candle_core::{Result, Tensor};
 
-use crate::model::mask_quality::grid_iou;
 use crate::model::mask_refine::RefinedMasks;
 use crate::train::boxes::{cxcywh_to_xyxy, iou_xyxy};
 use crate::train::loss::{dice_loss, Target};
@@ -19,8 +18,6 @@ pub struct RefineLoss {
     pub total: Tensor,
     pub bce: f32,
     pub dice: f32,
-    /// BCE of the predicted mask IoU (heads with `quality`; 0 without).
-    pub quality: f32,
     /// Refined queries that had a target.
     pub matched: usize,
 }
@@ -89,16 +86,6 @@ pub fn refine_loss(
     let f64s = |v: &[f32]| [v[0] as f64, v[1] as f64, v[2] as f64, v[3] as f64];
     let mut rows = Vec::new();
     let mut tgt = Vec::new();
-    // Per refined query, the IoU of its mask with the best instance (the quality head's target).
-    let probs = match &r.quality {
-        Some(_) => Some(
-            candle_nn::ops::sigmoid(&r.logits.detach())?
-                .flatten_from(2)?
-                .to_vec3::<f32>()?,
-        ),
-        None => None,
-    };
-    let mut quality_target = Vec::with_capacity(b * t);
     for (bi, target) in targets.iter().enumerate() {
         let gts: Vec<[f64; 4]> = target
             .boxes
@@ -107,15 +94,6 @@ pub fn refine_loss(
             .collect();
         for ti in 0..t {
             let pred = cxcywh_to_xyxy(f64s(&boxes[bi][ti]));
-            if let Some(p) = &probs {
-                let region = cxcywh_to_xyxy(f64s(&regions[bi][ti]));
-                let best = gts
-                    .iter()
-                    .zip(&target.shapes)
-                    .map(|(gt, shape)| grid_iou(&p[bi][ti], &regrid(shape, *gt, region, g)))
-                    .fold(0f32, f32::max);
-                quality_target.push(best);
-            }
             let best = gts
                 .iter()
                 .enumerate()
@@ -128,28 +106,13 @@ pub fn refine_loss(
             rows.push((bi * t + ti) as u32);
         }
     }
-    let quality = match &r.quality {
-        Some(q) if !quality_target.is_empty() => {
-            let target = Tensor::from_vec(quality_target, b * t, dev)?;
-            Some(bce_with_logits(&q.flatten_all()?, &target)?)
-        }
-        _ => None,
-    };
-    let quality_value = match &quality {
-        Some(q) => q.to_scalar::<f32>()?,
-        None => 0.0,
-    };
     let n = rows.len();
     if n == 0 {
-        let total = match quality {
-            Some(q) => q,
-            None => Tensor::zeros((), candle_core::DType::F32, dev)?,
-        };
+        let zero = Tensor::zeros((), candle_core::DType::F32, dev)?;
         return Ok(RefineLoss {
-            total,
+            total: zero,
             bce: 0.0,
             dice: 0.0,
-            quality: quality_value,
             matched: 0,
         });
     }
@@ -158,15 +121,10 @@ pub fn refine_loss(
     let target = Tensor::from_vec(tgt, (n, g * g), dev)?;
     let bce = bce_with_logits(&logits, &target)?;
     let dice = (dice_loss(&candle_nn::ops::sigmoid(&logits)?, &target)? / n as f64)?;
-    let mut total = (&bce + &dice)?;
-    if let Some(q) = quality {
-        total = (total + q)?;
-    }
     Ok(RefineLoss {
         bce: bce.to_scalar()?,
         dice: dice.to_scalar()?,
-        total,
-        quality: quality_value,
+        total: (bce + dice)?,
         matched: n,
     })
 }
@@ -221,7 +179,6 @@ mod tests {
                 regions: boxes.clone(),
                 logits: Tensor::from_vec(logits, (1, 2, 4, 4), &dev)?,
                 palette_chroma: None,
-                quality: None,
             })
         };
         let good = refine_loss(
@@ -247,42 +204,6 @@ mod tests {
         // No instance: no target, zero loss.
         let none = refine_loss(&refined(agree)?, &[Target::default()], MIN_IOU)?;
         assert_eq!((none.matched, none.bce), (0, 0.0));
-        Ok(())
-    }
-
-    #[test]
-    fn quality_learns_each_refined_masks_iou() -> anyhow::Result<()> {
-        let dev = candle_core::Device::Cpu;
-        let gt = [0.5f32, 0.5, 0.4, 0.4];
-        let target = Target {
-            boxes: vec![gt],
-            shapes: vec![vec![1.0f32; 64]],
-            ..Default::default()
-        };
-        // Query 0 covers the instance exactly (IoU 1), query 1 lies elsewhere (IoU 0).
-        let boxes = Tensor::from_slice(
-            &[0.5f32, 0.5, 0.4, 0.4, 0.1, 0.1, 0.1, 0.1],
-            (1, 2, 4),
-            &dev,
-        )?;
-        let loss = |quality: [f32; 2]| -> anyhow::Result<RefineLoss> {
-            let r = RefinedMasks {
-                query: Tensor::from_slice(&[0u32, 1], (1, 2), &dev)?,
-                boxes: boxes.clone(),
-                regions: boxes.clone(),
-                logits: Tensor::from_vec(vec![20.0f32; 32], (1, 2, 4, 4), &dev)?,
-                palette_chroma: None,
-                quality: Some(Tensor::from_slice(&quality, (1, 2), &dev)?),
-            };
-            refine_loss(&r, std::slice::from_ref(&target), MIN_IOU)
-        };
-        let right = loss([20.0, -20.0])?;
-        let wrong = loss([-20.0, 20.0])?;
-        assert!(right.quality < 1e-3, "{}", right.quality);
-        assert!(wrong.quality > 10.0, "{}", wrong.quality);
-        // It is part of the total.
-        let total = |l: &RefineLoss| l.total.to_scalar::<f32>();
-        assert!((total(&wrong)? - total(&right)? - (wrong.quality - right.quality)).abs() < 1e-3);
         Ok(())
     }
 
