@@ -789,6 +789,14 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
     };
     let vm = VarMap::new();
     let net = tiny_net(&vm, &cfg);
+    // The head's zero-initialised outputs made random, so its residual and other-instance inputs
+    // reach the masks compared below.
+    for (name, v) in vm.data().lock().unwrap().iter() {
+        if name.starts_with("mask_refine.") && name.ends_with("weight") {
+            v.set(&Tensor::randn(0f32, 0.3, v.dims(), &Device::Cpu).unwrap())
+                .unwrap();
+        }
+    }
     let p = cfg.patch_size as usize;
     let embs: Vec<PatchEmbedding> = (0..2)
         .map(|k| {
