@@ -102,8 +102,12 @@ pub struct SoftMask {
 /// rarely share half their pixels; two queries on one item often do.
 pub const DEFAULT_NMS_IOU: f32 = 0.5;
 
-/// Soft-mask level at which a pixel is object (service, `segment` and `eval` alike).
-pub const DEFAULT_MASK_THRESHOLD: f32 = 0.5;
+/// Soft-mask level at which a pixel is object (service, `segment` and `eval` alike). 0.45 rather than
+/// 0.5 since the refinement head (trained with BCE + Dice, a little shy at edges): chosen on `data/val`
+/// (stage 12, 5 patches: mask mAP50 easy / hard 0.941 / 0.671 -> 0.941 / 0.677, mAP75 0.855 / 0.398 ->
+/// 0.862 / 0.401; 0.4 and 0.55 were worse on hard), then `data/heldout` moved 0.989 / 0.770 -> 0.989 /
+/// 0.771, mAP75 0.981 / 0.465 -> 0.985 / 0.476.
+pub const DEFAULT_MASK_THRESHOLD: f32 = 0.45;
 
 #[derive(Debug, Clone, Copy)]
 pub struct PostprocessConfig {
@@ -712,7 +716,12 @@ mod tests {
                 None,
             ],
         };
-        let out = instances(&raw, &lb, &codec, &PostprocessConfig::default());
+        // At 0.5 the half-and-half grid's edge falls on a pixel boundary.
+        let cfg = PostprocessConfig {
+            mask_threshold: 0.5,
+            ..Default::default()
+        };
+        let out = instances(&raw, &lb, &codec, &cfg);
         assert_eq!(out.len(), 2);
         // Refined: x in 0..80 (reaching left of its box), rows 40..120.
         let m = out[0].mask.to_mask();
