@@ -192,6 +192,9 @@ struct EvalArgs {
     /// Colour re-scoring's exponent instead of the checkpoint's (0: off, the class scores alone).
     #[arg(long)]
     colour_power: Option<f32>,
+    /// Colour re-scoring's exponent on the palette coverage instead of the checkpoint's (0: unused).
+    #[arg(long)]
+    coverage_power: Option<f32>,
     /// Folder to write each run's detections to (COCO results JSON, `detections_<N>patches.json`).
     #[arg(long)]
     detections: Option<PathBuf>,
@@ -420,7 +423,7 @@ fn eval(a: EvalArgs) -> Result<()> {
     if let Some(top) = a.refine_top {
         pipeline.set_refine_top(top);
     }
-    if a.colour_radius.is_some() || a.colour_power.is_some() {
+    if a.colour_radius.is_some() || a.colour_power.is_some() || a.coverage_power.is_some() {
         let mut c = pipeline
             .config()
             .mask_refine
@@ -428,8 +431,9 @@ fn eval(a: EvalArgs) -> Result<()> {
             .unwrap_or_default();
         c.chroma_radius = a.colour_radius.unwrap_or(c.chroma_radius);
         c.power = a.colour_power.unwrap_or(c.power);
+        c.coverage_power = a.coverage_power.unwrap_or(c.coverage_power);
         c.validate().map_err(anyhow::Error::msg)?;
-        pipeline.set_colour_rescore((c.power > 0.0).then_some(c));
+        pipeline.set_colour_rescore((c.power > 0.0 || c.coverage_power > 0.0).then_some(c));
     }
     let report = skupatch::eval::predict::evaluate_model(
         &pipeline,

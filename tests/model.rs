@@ -838,22 +838,34 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
         let d = max_abs_diff(&r.logits.narrow(0, i, 1).unwrap(), &one.logits);
         assert!(d <= 1e-3 * max_abs(&one.logits).max(1.0), "item {i}: {d}");
     }
-    // Colour re-scoring (the same weights): every score scaled by a factor in [0.02, 1.02], the
-    // queries left unrefined by their item's smallest, so their order among themselves holds; and
-    // the same in a batch as alone.
+    // Colour re-scoring (the same weights): every score scaled by the share's factor in [0.02, 1.02]
+    // times the coverage's in [0.02^2, 1.02^2] (the patch embeddings pool one and two photos: only
+    // the second has coverage), the queries left unrefined by their item's smallest, so their order
+    // among themselves holds; and the same in a batch as alone.
     let mut rescoring = cfg.clone();
     if let Some(r) = &mut rescoring.mask_refine {
         r.colour_rescore = Some(Default::default());
     }
     let net = tiny_net(&vm, &rescoring);
-    let rescored = net.scores(&batched).unwrap().to_vec2::<f32>().unwrap();
+    let again = net.forward_scenes(&scenes, &scene_of, &items).unwrap();
+    let coverage = again.refined.as_ref().unwrap().palette_coverage.as_ref();
+    let coverage = coverage.unwrap().to_vec2::<f32>().unwrap();
+    assert!(
+        coverage[0].iter().all(|v| v.is_nan()),
+        "one photo: not measured"
+    );
+    assert!(
+        coverage[1].iter().all(|v| (0.0..=1.0).contains(v)),
+        "{coverage:?}"
+    );
+    let rescored = net.scores(&again).unwrap().to_vec2::<f32>().unwrap();
     for ((raw, new), q) in scores.iter().zip(&rescored).zip(&query) {
         let unrefined: Vec<usize> = (0..raw.len())
             .filter(|k| !q.contains(&(*k as u32)))
             .collect();
         for (k, (&a, &b)) in raw.iter().zip(new).enumerate() {
             assert!(
-                b <= a * 1.02 + 1e-6 && b >= a * 0.02 - 1e-6,
+                b <= a * 1.02f32.powi(3) + 1e-6 && b >= a * 0.02f32.powi(3) - 1e-9,
                 "query {k}: {a} -> {b}"
             );
         }

@@ -119,6 +119,10 @@ pub fn join(halves: &[Half; 2], parts: [Predictions; 2], device: &Device) -> Res
                 (Some(p), Some(q)) => Some(cat(p, q)?),
                 _ => None,
             },
+            palette_coverage: match (&x.palette_coverage, &y.palette_coverage) {
+                (Some(p), Some(q)) => Some(cat(p, q)?),
+                _ => None,
+            },
         }),
         _ => None,
     };

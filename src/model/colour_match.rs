@@ -84,6 +84,22 @@ impl ColourMatch {
         (0..n).map(|j| all.get(j)).collect()
     }
 
+    /// Rows [`ColourMatch::palettes`] gives one square patch of this side: a union palette of N
+    /// photos has N times as many.
+    pub fn palette_rows(patch_size: usize) -> usize {
+        PALETTE_STRIDES
+            .iter()
+            .map(|&s| {
+                let h = patch_size / s.clamp(1, patch_size.max(1));
+                if h > 2 {
+                    (h - 2) * (h - 2)
+                } else {
+                    h * h
+                }
+            })
+            .sum()
+    }
+
     /// Mean scene colours per level: raw 0..255 scenes `[S, 3, H, W]` -> `[S, 3, h', w']` (0..1) for
     /// each stride; [`ColourMatch::cells`] fits them to the level grids.
     pub fn scene_means(scenes: &Tensor, strides: &[usize]) -> Result<Vec<Tensor>> {
@@ -171,6 +187,17 @@ mod tests {
         // Saturation: red and green are far from grey, the grey cell is not.
         assert!(dark[4] > 0.3 && f[2][4] < 0.02, "{f:?}");
         assert!((f[2][5] - 0.5).abs() < 1e-6);
+        Ok(())
+    }
+
+    #[test]
+    fn palette_rows_count_what_palettes_gives() -> Result<()> {
+        for p in [128usize, 96, 40, 20] {
+            let patches = Tensor::zeros((2, 3, p, p), DType::F32, &Device::Cpu)?;
+            let pal = ColourMatch::palettes(&patches)?;
+            assert_eq!(pal[0].dim(0)?, ColourMatch::palette_rows(p), "patch {p}");
+        }
+        assert_eq!(ColourMatch::palette_rows(128), 40);
         Ok(())
     }
 

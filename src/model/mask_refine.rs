@@ -15,7 +15,7 @@ use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::model::attention::{linear, linear_const};
-use crate::model::colour_rescore::ColourRescoreConfig;
+use crate::model::colour_rescore::{palette_coverage, ColourRescoreConfig};
 use crate::model::dct::{MaskCodec, MaskCodecConfig};
 use crate::model::other_instances::{self, other_instances, QueryMasks};
 use crate::model::sampling::{bilinear_sample, bilinear_sample_shared, with_f32};
@@ -30,6 +30,9 @@ const CONV_CHUNK: usize = 8;
 /// cells x ~70 channels, before and after projection); all at once they put ~90 MB on the server's
 /// peak at batch 8 (stage 12: 445 MB against 349 MB without the head).
 const ITEM_CHUNK: usize = 1;
+
+/// Photos a palette must pool before its coverage re-scores (NaN, not measured, below it).
+pub const MIN_COVERAGE_PHOTOS: usize = 2;
 
 /// Soft masks are clamped to this margin before the logit, so an empty or full DCT cell stays finite.
 const LOGIT_EPS: f64 = 1e-2;
@@ -123,6 +126,9 @@ pub struct RefineInput<'a> {
     pub coeffs: &'a Tensor,
     /// `[B, K]` detection scores in [0, 1] (read by a head with `others` on).
     pub scores: &'a Tensor,
+    /// Palette rows one patch photo gives (`ColourMatch::palette_rows`): how many photos a palette
+    /// pools, for the coverage re-scoring.
+    pub palette_rows_per_photo: usize,
     /// `[B, T]` u32: which queries to refine.
     pub query: &'a Tensor,
 }
@@ -141,6 +147,16 @@ pub struct RefinedMasks {
     /// `[B, T, G*G]` each cell's chromaticity distance to the SKU palette (heads with `palette`):
     /// what `colour_rescore` reads.
     pub palette_chroma: Option<Tensor>,
+    /// `[B, T]` share of the SKU palette's colours found in each refined mask (when the re-scoring
+    /// uses it, `colour_rescore.coverage_power`); NaN for SKUs with fewer than
+    /// [`MIN_COVERAGE_PHOTOS`] photos.
+    pub palette_coverage: Option<Tensor>,
+}
+
+/// Per item, the grid cells' colours (`T * G*G * 3`, 0..1 RGB, query-major) and its palette.
+struct ColourCells {
+    rgb: Vec<Vec<f32>>,
+    palettes: Vec<Vec<f32>>,
 }
 
 /// The refined queries' rows of the flattened `[B*K, ..]` tensors and what was picked with them.
@@ -423,7 +439,7 @@ impl MaskRefiner {
         points: &Tensor,
         n: usize,
         g: usize,
-    ) -> Result<Tensor> {
+    ) -> Result<(Tensor, ColourCells)> {
         let b = x.scene_of.len();
         if x.palettes.len() != b {
             candle_core::bail!(
@@ -442,12 +458,32 @@ impl MaskRefiner {
         )? / 255.0)?;
         let per_item = rgb.dim(1)?;
         let mut feats = Vec::with_capacity(b * per_item * PALETTE_FEATURES);
+        let mut cells = ColourCells {
+            rgb: Vec::with_capacity(b),
+            palettes: Vec::with_capacity(b),
+        };
         for (i, pal) in x.palettes.iter().enumerate() {
             let pal = pal.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
             let px = rgb.get(i)?.flatten_all()?.to_vec1::<f32>()?;
             feats.extend(palette_features(&px, &pal));
+            cells.rgb.push(px);
+            cells.palettes.push(pal);
         }
-        Tensor::from_vec(feats, (n, g * g, PALETTE_FEATURES), x.raw.device())
+        let feats = Tensor::from_vec(feats, (n, g * g, PALETTE_FEATURES), x.raw.device())?;
+        Ok((feats, cells))
+    }
+
+    /// Re-score with the palette's coverage too ([`colour_rescore::palette_coverage`]).
+    fn coverage_radius(&self) -> Option<f32> {
+        self.cfg
+            .colour_rescore
+            .filter(|c| c.coverage_power > 0.0)
+            .map(|c| c.chroma_radius)
+    }
+
+    /// Change the re-scoring settings (the coverage it computes follows them).
+    pub fn set_colour_rescore(&mut self, rescore: Option<ColourRescoreConfig>) {
+        self.cfg.colour_rescore = rescore;
     }
 
     /// `[n, G*G, other_instances::FEATURES]` where the item's other refined queries put their DCT
@@ -531,6 +567,7 @@ impl MaskRefiner {
                 boxes: &rows(x.boxes)?,
                 coeffs: &rows(x.coeffs)?,
                 scores: &rows(x.scores)?,
+                palette_rows_per_photo: x.palette_rows_per_photo,
                 query: &rows(x.query)?,
             };
             parts.push(self.forward_items(&part)?);
@@ -538,23 +575,17 @@ impl MaskRefiner {
         let cat = |f: fn(&RefinedMasks) -> &Tensor| -> Result<Tensor> {
             Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0)
         };
-        let palette_chroma = if parts.iter().all(|p| p.palette_chroma.is_some()) {
-            Some(Tensor::cat(
-                &parts
-                    .iter()
-                    .filter_map(|p| p.palette_chroma.as_ref())
-                    .collect::<Vec<_>>(),
-                0,
-            )?)
-        } else {
-            None
+        let cat_optional = |f: fn(&RefinedMasks) -> Option<&Tensor>| -> Result<Option<Tensor>> {
+            let all: Option<Vec<&Tensor>> = parts.iter().map(f).collect();
+            all.map(|v| Tensor::cat(&v, 0)).transpose()
         };
         Ok(RefinedMasks {
             query: cat(|p| &p.query)?,
             boxes: cat(|p| &p.boxes)?,
             regions: cat(|p| &p.regions)?,
             logits: cat(|p| &p.logits)?,
-            palette_chroma,
+            palette_chroma: cat_optional(|p| p.palette_chroma.as_ref())?,
+            palette_coverage: cat_optional(|p| p.palette_coverage.as_ref())?,
         })
     }
 
@@ -580,6 +611,7 @@ impl MaskRefiner {
                 regions: Tensor::zeros((b, t, 4), DType::F32, dev)?,
                 logits: Tensor::zeros((b, t, g, g), DType::F32, dev)?,
                 palette_chroma: None,
+                palette_coverage: None,
             });
         }
         // Rows of the flattened [B*K, ..] tensors.
@@ -643,9 +675,12 @@ impl MaskRefiner {
         let coarse = (coarse.log()? - coarse.affine(-1.0, 1.0)?.log()?)?; // [n, G*G, 1]
 
         let stacked = Tensor::cat(&[&fine, &trunk, &rgb, &coarse], 2)?;
-        let palette = match &self.palette_proj {
-            Some(_) => Some(self.palette_input(x, &points, n, g)?),
-            None => None,
+        let (palette, colour_cells) = match &self.palette_proj {
+            Some(_) => {
+                let (feats, cells) = self.palette_input(x, &points, n, g)?;
+                (Some(feats), Some(cells))
+            }
+            None => (None, None),
         };
         let others = match &self.others_proj {
             Some(_) => Some(self.others_input(x, &picked, &points)?),
@@ -676,12 +711,34 @@ impl MaskRefiner {
             Some(p) => Some(p.narrow(2, 1, 1)?.reshape((b, t, g * g))?),
             None => None,
         };
+        let palette_coverage = match (self.coverage_radius(), &colour_cells) {
+            (Some(radius), Some(cells)) => {
+                let l = logits.detach().flatten_from(2)?.to_vec3::<f32>()?;
+                let mut cov = Vec::with_capacity(b * t);
+                for (i, item) in l.iter().enumerate() {
+                    let photos = cells.palettes[i].len() / 3 / x.palette_rows_per_photo.max(1);
+                    for (ti, q) in item.iter().enumerate() {
+                        // One photo shows one side: whether its colours are in the mask depends on
+                        // the pose more than on the SKU (data/val, 1 patch: easy 0.931 -> 0.905).
+                        if photos < MIN_COVERAGE_PHOTOS {
+                            cov.push(f32::NAN);
+                            continue;
+                        }
+                        let rgb = &cells.rgb[i][ti * g * g * 3..(ti + 1) * g * g * 3];
+                        cov.push(palette_coverage(rgb, q, &cells.palettes[i], radius));
+                    }
+                }
+                Some(Tensor::from_vec(cov, (b, t), dev)?)
+            }
+            _ => None,
+        };
         Ok(RefinedMasks {
             query: x.query.to_dtype(DType::U32)?,
             boxes,
             regions,
             logits,
             palette_chroma,
+            palette_coverage,
         })
     }
 }
@@ -742,6 +799,7 @@ mod tests {
             boxes: &Tensor::zeros((1, 0, 4), DType::F32, &dev)?,
             coeffs: &Tensor::zeros((1, 0, 256), DType::F32, &dev)?,
             scores: &none,
+            palette_rows_per_photo: 40,
             query: &q,
         })?;
         assert_eq!(out.logits.dims(), &[1, 0, 32, 32]);
@@ -798,6 +856,7 @@ mod tests {
             boxes: &boxes,
             coeffs: &coeffs,
             scores: &Tensor::from_slice(&[0.9f32, 0.6], (1, 2), &dev)?,
+            palette_rows_per_photo: 40,
             query: &Tensor::from_slice(&[1u32, 0], (1, 2), &dev)?,
         })?;
         assert_eq!(out.logits.dims(), &[1, 2, 20, 20]);

@@ -321,6 +321,9 @@ impl SkuPatchNet {
         if let Some(cfg) = &mut self.cfg.mask_refine {
             cfg.colour_rescore = rescore;
         }
+        if let Some(head) = &mut self.mask_refine {
+            head.set_colour_rescore(rescore);
+        }
     }
 
     /// `[B, K]` detection scores in [0, 1] per the config's [`ScoreRule`], re-scored by the refined
@@ -748,6 +751,7 @@ impl SkuPatchNet {
                     boxes: &last.boxes,
                     coeffs: &last.masks,
                     scores: &scores,
+                    palette_rows_per_photo: ColourMatch::palette_rows(self.cfg.patch_size as usize),
                     query: &query,
                 })?;
                 clock.mark("mask refinement");

@@ -179,6 +179,7 @@ mod tests {
                 regions: boxes.clone(),
                 logits: Tensor::from_vec(logits, (1, 2, 4, 4), &dev)?,
                 palette_chroma: None,
+                palette_coverage: None,
             })
         };
         let good = refine_loss(
