@@ -714,20 +714,23 @@ impl MaskRefiner {
         let palette_coverage = match (self.coverage_radius(), &colour_cells) {
             (Some(radius), Some(cells)) => {
                 let l = logits.detach().flatten_from(2)?.to_vec3::<f32>()?;
-                let mut cov = Vec::with_capacity(b * t);
-                for (i, item) in l.iter().enumerate() {
-                    let photos = cells.palettes[i].len() / 3 / x.palette_rows_per_photo.max(1);
-                    for (ti, q) in item.iter().enumerate() {
+                use rayon::prelude::*;
+                // Queries in parallel: a palette colour absent from the mask is compared with
+                // every covered cell (up to 200 x 1,024 per query).
+                let cov: Vec<f32> = (0..b * t)
+                    .into_par_iter()
+                    .map(|row| {
+                        let (i, ti) = (row / t, row % t);
+                        let photos = cells.palettes[i].len() / 3 / x.palette_rows_per_photo.max(1);
                         // One photo shows one side: whether its colours are in the mask depends on
                         // the pose more than on the SKU (data/val, 1 patch: easy 0.931 -> 0.905).
                         if photos < MIN_COVERAGE_PHOTOS {
-                            cov.push(f32::NAN);
-                            continue;
+                            return f32::NAN;
                         }
                         let rgb = &cells.rgb[i][ti * g * g * 3..(ti + 1) * g * g * 3];
-                        cov.push(palette_coverage(rgb, q, &cells.palettes[i], radius));
-                    }
-                }
+                        palette_coverage(rgb, &l[i][ti], &cells.palettes[i], radius)
+                    })
+                    .collect();
                 Some(Tensor::from_vec(cov, (b, t), dev)?)
             }
             _ => None,
