@@ -47,6 +47,13 @@ fn chroma(c: &Tensor) -> Result<Tensor> {
     c.broadcast_div(&s)
 }
 
+/// One 0..1 RGB colour -> its chromaticity, as [`chroma`] (the scalar loops of the refinement head's
+/// palette inputs and the colour re-scoring).
+pub(crate) fn chroma_rgb(c: &[f32]) -> [f32; 3] {
+    let s = c[0] + c[1] + c[2] + CHROMA_EPS as f32;
+    [c[0] / s, c[1] / s, c[2] / s]
+}
+
 /// Squared distances `[T, P]` between rows of `a` `[T, 3]` and `b` `[P, 3]`.
 fn sq_dist(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let aa = a.sqr()?.sum_keepdim(1)?;

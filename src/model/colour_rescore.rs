@@ -83,11 +83,7 @@ pub fn colour_share(logits: &[f32], chroma: &[f32], radius: f32) -> f32 {
 /// Share of the palette's colours (rows of 0..1 RGB) whose chromaticity lies within `radius` of a
 /// covered cell's (logit >= 0; `cells_rgb` row-major RGB per cell); 0 for an empty mask or palette.
 pub fn palette_coverage(cells_rgb: &[f32], logits: &[f32], palette: &[f32], radius: f32) -> f32 {
-    let eps = crate::model::colour_match::CHROMA_EPS as f32;
-    let chroma = |c: &[f32]| {
-        let s = c[0] + c[1] + c[2] + eps;
-        [c[0] / s, c[1] / s, c[2] / s]
-    };
+    let chroma = crate::model::colour_match::chroma_rgb;
     let covered: Vec<[f32; 3]> = cells_rgb
         .chunks_exact(3)
         .zip(logits)

@@ -255,11 +255,7 @@ pub fn palette_features(rgb: &[f32], palette: &[f32]) -> Vec<f32> {
     /// Palette colours per step: the inner loop runs over 8 at once (it vectorises), a pixel's cost
     /// was ~200 scalar distance pairs and the largest part of the head at serving time.
     const LANES: usize = 8;
-    let eps = crate::model::colour_match::CHROMA_EPS as f32;
-    let chroma = |c: &[f32]| {
-        let s = c[0] + c[1] + c[2] + eps;
-        [c[0] / s, c[1] / s, c[2] / s]
-    };
+    let chroma = crate::model::colour_match::chroma_rgb;
     let n = rgb.len() / 3;
     if palette.len() < 3 {
         // No palette: as far as colours get.

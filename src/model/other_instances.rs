@@ -7,6 +7,8 @@
 
 use rayon::prelude::*;
 
+use crate::model::proposals::cxcywh_iou;
+
 /// Features per grid cell from [`other_instances`].
 pub const FEATURES: usize = 2;
 
@@ -24,27 +26,6 @@ pub struct QueryMasks<'a> {
     pub resolution: usize,
     /// Detection score per query, in [0, 1].
     pub scores: &'a [f32],
-}
-
-fn corners(b: &[f32]) -> [f32; 4] {
-    [
-        b[0] - b[2] / 2.0,
-        b[1] - b[3] / 2.0,
-        b[0] + b[2] / 2.0,
-        b[1] + b[3] / 2.0,
-    ]
-}
-
-fn box_iou(a: &[f32; 4], b: &[f32; 4]) -> f32 {
-    let iw = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
-    let ih = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
-    let inter = iw * ih;
-    let union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter;
-    if union > 0.0 {
-        inter / union
-    } else {
-        0.0
-    }
 }
 
 /// Bilinear sample of an `r x r` map at box-relative `(u, v)` in [0, 1] (pixel centres at
@@ -74,26 +55,26 @@ pub fn other_instances(q: &QueryMasks, points: &[f32], points_per_query: usize) 
     let n = q.scores.len();
     let rr = q.resolution * q.resolution;
     let t = q.per_item.max(1);
-    let boxes: Vec<[f32; 4]> = q.boxes.chunks_exact(4).map(corners).collect();
+    let boxes: Vec<&[f32]> = q.boxes.chunks_exact(4).collect();
     let mut out = vec![0f32; n * points_per_query * FEATURES];
     out.par_chunks_mut(points_per_query * FEATURES)
         .enumerate()
         .for_each(|(i, dst)| {
             let item = i / t;
             let others: Vec<usize> = (item * t..((item + 1) * t).min(n))
-                .filter(|&j| j != i && box_iou(&boxes[i], &boxes[j]) < DUPLICATE_IOU)
+                .filter(|&j| j != i && cxcywh_iou(boxes[i], boxes[j]) < DUPLICATE_IOU)
                 .collect();
             let pts = &points[i * points_per_query * 2..(i + 1) * points_per_query * 2];
             for &j in &others {
-                let b = &boxes[j];
-                let (w, h) = (b[2] - b[0], b[3] - b[1]);
+                let [cx, cy, w, h] = [boxes[j][0], boxes[j][1], boxes[j][2], boxes[j][3]];
                 if w <= 0.0 || h <= 0.0 {
                     continue;
                 }
+                let (x0, y0) = (cx - w / 2.0, cy - h / 2.0);
                 let map = &q.masks[j * rr..(j + 1) * rr];
                 let (s, surer) = (q.scores[j], q.scores[j] > q.scores[i]);
                 for (o, p) in dst.chunks_exact_mut(FEATURES).zip(pts.chunks_exact(2)) {
-                    let m = sample(map, q.resolution, (p[0] - b[0]) / w, (p[1] - b[1]) / h);
+                    let m = sample(map, q.resolution, (p[0] - x0) / w, (p[1] - y0) / h);
                     o[0] = o[0].max(s * m);
                     if surer {
                         o[1] = o[1].max(m);

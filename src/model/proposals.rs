@@ -183,7 +183,7 @@ fn greedy_distinct(order: &[usize], boxes: &[Vec<f32>], k: usize, iou: f32) -> V
 }
 
 /// IoU of two `(cx, cy, w, h)` boxes.
-fn cxcywh_iou(a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn cxcywh_iou(a: &[f32], b: &[f32]) -> f32 {
     let (ax0, ax1, ay0, ay1) = (
         a[0] - a[2] / 2.0,
         a[0] + a[2] / 2.0,
