@@ -858,6 +858,13 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
         coverage[1].iter().all(|v| (0.0..=1.0).contains(v)),
         "{coverage:?}"
     );
+    let share = again.refined.as_ref().unwrap().colour_share.as_ref();
+    let share = share.expect("the head computes the share it re-scores with");
+    let share = share.to_vec2::<f32>().unwrap();
+    assert!(
+        share.iter().flatten().all(|v| (0.0..=1.0).contains(v)),
+        "{share:?}"
+    );
     let rescored = net.scores(&again).unwrap().to_vec2::<f32>().unwrap();
     for ((raw, new), q) in scores.iter().zip(&rescored).zip(&query) {
         let unrefined: Vec<usize> = (0..raw.len())

@@ -115,7 +115,7 @@ pub fn join(halves: &[Half; 2], parts: [Predictions; 2], device: &Device) -> Res
             boxes: cat(&x.boxes, &y.boxes)?,
             regions: cat(&x.regions, &y.regions)?,
             logits: cat(&x.logits, &y.logits)?,
-            palette_chroma: match (&x.palette_chroma, &y.palette_chroma) {
+            colour_share: match (&x.colour_share, &y.colour_share) {
                 (Some(p), Some(q)) => Some(cat(p, q)?),
                 _ => None,
             },

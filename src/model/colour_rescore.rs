@@ -117,32 +117,24 @@ pub fn rescore(
     refined: &RefinedMasks,
     cfg: &ColourRescoreConfig,
 ) -> Result<()> {
-    let Some(chroma) = &refined.palette_chroma else {
+    let Some(share) = &refined.colour_share else {
         return Ok(());
     };
     let query = refined.query.to_vec2::<u32>()?;
-    let logits = refined.logits.flatten_from(2)?.to_vec3::<f32>()?;
-    let chroma = chroma.to_vec3::<f32>()?;
+    let share = share.to_vec2::<f32>()?;
     let coverage = match (&refined.palette_coverage, cfg.coverage_power > 0.0) {
         (Some(c), true) => Some(c.to_vec2::<f32>()?),
         _ => None,
     };
-    for (i, (((row, q), l), c)) in scores
-        .iter_mut()
-        .zip(&query)
-        .zip(&logits)
-        .zip(&chroma)
-        .enumerate()
-    {
+    for (i, ((row, q), sh)) in scores.iter_mut().zip(&query).zip(&share).enumerate() {
         if q.is_empty() {
             continue;
         }
-        let factors: Vec<f32> = l
+        let factors: Vec<f32> = sh
             .iter()
-            .zip(c)
             .enumerate()
-            .map(|(t, (l, c))| {
-                let share = (colour_share(l, c, cfg.chroma_radius) + FLOOR).powf(cfg.power);
+            .map(|(t, &v)| {
+                let share = (v + FLOOR).powf(cfg.power);
                 let covered = coverage
                     .as_ref()
                     .and_then(|v| v.get(i)?.get(t).copied())
@@ -201,12 +193,8 @@ mod tests {
             boxes: Tensor::zeros((1, 2, 4), DType::F32, &dev)?,
             regions: Tensor::zeros((1, 2, 4), DType::F32, &dev)?,
             logits: Tensor::from_slice(&[1f32, 1.0, 1.0, -1.0], (1, 2, 1, 2), &dev)?,
-            // Query 2: both cells covered, one matching (share 0.5); query 0: one covered, matching.
-            palette_chroma: Some(Tensor::from_slice(
-                &[0.0f32, 0.3, 0.0, 0.3],
-                (1, 2, 2),
-                &dev,
-            )?),
+            // Query 2: half its mask on SKU colours, query 0 all of it.
+            colour_share: Some(Tensor::from_slice(&[0.5f32, 1.0], (1, 2), &dev)?),
             // Palette coverage: query 2 a quarter, query 0 all of it.
             palette_coverage: Some(Tensor::from_slice(&[0.25f32, 1.0], (1, 2), &dev)?),
         };

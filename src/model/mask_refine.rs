@@ -15,7 +15,7 @@ use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::model::attention::{linear, linear_const};
-use crate::model::colour_rescore::{palette_coverage, ColourRescoreConfig};
+use crate::model::colour_rescore::{colour_share, palette_coverage, ColourRescoreConfig};
 use crate::model::dct::{MaskCodec, MaskCodecConfig};
 use crate::model::other_instances::{self, other_instances, QueryMasks};
 use crate::model::sampling::{bilinear_sample, bilinear_sample_shared, with_f32};
@@ -144,9 +144,9 @@ pub struct RefinedMasks {
     pub regions: Tensor,
     /// `[B, T, G, G]` mask logits over the region, row-major.
     pub logits: Tensor,
-    /// `[B, T, G*G]` each cell's chromaticity distance to the SKU palette (heads with `palette`):
-    /// what `colour_rescore` reads.
-    pub palette_chroma: Option<Tensor>,
+    /// `[B, T]` share of each refined mask on the SKU's colours (`colour_rescore::colour_share`;
+    /// heads with `palette` and a `colour_rescore`).
+    pub colour_share: Option<Tensor>,
     /// `[B, T]` share of the SKU palette's colours found in each refined mask (when the re-scoring
     /// uses it, `colour_rescore.coverage_power`); NaN for SKUs with fewer than
     /// [`MIN_COVERAGE_PHOTOS`] photos.
@@ -469,12 +469,51 @@ impl MaskRefiner {
         Ok((feats, cells))
     }
 
-    /// Re-score with the palette's coverage too ([`colour_rescore::palette_coverage`]).
-    fn coverage_radius(&self) -> Option<f32> {
-        self.cfg
-            .colour_rescore
-            .filter(|c| c.coverage_power > 0.0)
-            .map(|c| c.chroma_radius)
+    /// Per refined query, what colour re-scoring reads (when configured): the share of its mask
+    /// on SKU colours and (SKUs with [`MIN_COVERAGE_PHOTOS`] photos or more, when its power is set;
+    /// NaN otherwise) the share of the palette found in its mask, both `[B, T]`. Computed here,
+    /// once, from the logits and the palette distances the head already holds.
+    fn colour_scores(
+        &self,
+        x: &RefineInput,
+        logits: &Tensor,
+        palette: &Tensor,
+        cells: &ColourCells,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let Some(rc) = self.cfg.colour_rescore else {
+            return Ok((None, None));
+        };
+        use rayon::prelude::*;
+        let (b, t, g, _) = logits.dims4()?;
+        let cells_per_query = g * g;
+        let l = logits.detach().flatten_all()?.to_vec1::<f32>()?;
+        let chroma = palette.narrow(2, 1, 1)?.flatten_all()?.to_vec1::<f32>()?;
+        let query = |row: usize| row * cells_per_query..(row + 1) * cells_per_query;
+        let share: Vec<f32> = (0..b * t)
+            .map(|row| colour_share(&l[query(row)], &chroma[query(row)], rc.chroma_radius))
+            .collect();
+        let dev = logits.device();
+        let share = Tensor::from_vec(share, (b, t), dev)?;
+        if rc.coverage_power <= 0.0 {
+            return Ok((Some(share), None));
+        }
+        // Queries in parallel: a palette colour absent from the mask is compared with every
+        // covered cell (up to 200 x 1,024 per query).
+        let cov: Vec<f32> = (0..b * t)
+            .into_par_iter()
+            .map(|row| {
+                let (i, ti) = (row / t, row % t);
+                let photos = cells.palettes[i].len() / 3 / x.palette_rows_per_photo.max(1);
+                // One photo shows one side: whether its colours are in the mask depends on the
+                // pose more than on the SKU (data/val, 1 patch: easy 0.931 -> 0.905).
+                if photos < MIN_COVERAGE_PHOTOS {
+                    return f32::NAN;
+                }
+                let rgb = &cells.rgb[i][ti * cells_per_query * 3..(ti + 1) * cells_per_query * 3];
+                palette_coverage(rgb, &l[query(row)], &cells.palettes[i], rc.chroma_radius)
+            })
+            .collect();
+        Ok((Some(share), Some(Tensor::from_vec(cov, (b, t), dev)?)))
     }
 
     /// Change the re-scoring settings (the coverage it computes follows them).
@@ -580,7 +619,7 @@ impl MaskRefiner {
             boxes: cat(|p| &p.boxes)?,
             regions: cat(|p| &p.regions)?,
             logits: cat(|p| &p.logits)?,
-            palette_chroma: cat_optional(|p| p.palette_chroma.as_ref())?,
+            colour_share: cat_optional(|p| p.colour_share.as_ref())?,
             palette_coverage: cat_optional(|p| p.palette_coverage.as_ref())?,
         })
     }
@@ -606,7 +645,7 @@ impl MaskRefiner {
                 boxes: Tensor::zeros((b, t, 4), DType::F32, dev)?,
                 regions: Tensor::zeros((b, t, 4), DType::F32, dev)?,
                 logits: Tensor::zeros((b, t, g, g), DType::F32, dev)?,
-                palette_chroma: None,
+                colour_share: None,
                 palette_coverage: None,
             });
         }
@@ -703,40 +742,16 @@ impl MaskRefiner {
         }
         let delta = Tensor::cat(&deltas, 0)?;
         let logits = (delta.reshape((n, g * g, 1))? + coarse)?.reshape((b, t, g, g))?;
-        let palette_chroma = match &palette {
-            Some(p) => Some(p.narrow(2, 1, 1)?.reshape((b, t, g * g))?),
-            None => None,
-        };
-        let palette_coverage = match (self.coverage_radius(), &colour_cells) {
-            (Some(radius), Some(cells)) => {
-                let l = logits.detach().flatten_from(2)?.to_vec3::<f32>()?;
-                use rayon::prelude::*;
-                // Queries in parallel: a palette colour absent from the mask is compared with
-                // every covered cell (up to 200 x 1,024 per query).
-                let cov: Vec<f32> = (0..b * t)
-                    .into_par_iter()
-                    .map(|row| {
-                        let (i, ti) = (row / t, row % t);
-                        let photos = cells.palettes[i].len() / 3 / x.palette_rows_per_photo.max(1);
-                        // One photo shows one side: whether its colours are in the mask depends on
-                        // the pose more than on the SKU (data/val, 1 patch: easy 0.931 -> 0.905).
-                        if photos < MIN_COVERAGE_PHOTOS {
-                            return f32::NAN;
-                        }
-                        let rgb = &cells.rgb[i][ti * g * g * 3..(ti + 1) * g * g * 3];
-                        palette_coverage(rgb, &l[i][ti], &cells.palettes[i], radius)
-                    })
-                    .collect();
-                Some(Tensor::from_vec(cov, (b, t), dev)?)
-            }
-            _ => None,
+        let (colour_share, palette_coverage) = match (&palette, &colour_cells) {
+            (Some(p), Some(cells)) => self.colour_scores(x, &logits, p, cells)?,
+            _ => (None, None),
         };
         Ok(RefinedMasks {
             query: x.query.to_dtype(DType::U32)?,
             boxes,
             regions,
             logits,
-            palette_chroma,
+            colour_share,
             palette_coverage,
         })
     }

@@ -332,7 +332,7 @@ impl SkuPatchNet {
         let raw = self.score_of(&pred.logits, pred.query_proposal_logits.as_ref())?;
         let rescore = self.cfg.mask_refine.as_ref().and_then(|r| r.colour_rescore);
         match (rescore, &pred.refined) {
-            (Some(cfg), Some(refined)) if refined.palette_chroma.is_some() => {
+            (Some(cfg), Some(refined)) if refined.colour_share.is_some() => {
                 let (b, k) = raw.dims2()?;
                 let mut s = raw.to_dtype(DType::F32)?.to_vec2::<f32>()?;
                 colour_rescore::rescore(&mut s, refined, &cfg)?;

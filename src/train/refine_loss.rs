@@ -178,7 +178,7 @@ mod tests {
                 boxes: boxes.clone(),
                 regions: boxes.clone(),
                 logits: Tensor::from_vec(logits, (1, 2, 4, 4), &dev)?,
-                palette_chroma: None,
+                colour_share: None,
                 palette_coverage: None,
             })
         };
