@@ -166,7 +166,7 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
             image: scene.clone(),
             sku_ids: vec![skus[0].clone()],
             score_threshold: 0.3,
-            max_instances: 0,
+            ..Default::default()
         };
         seg.segment(req).await.unwrap();
     }
@@ -187,7 +187,7 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
                     image: scene.clone(),
                     sku_ids: ids.clone(),
                     score_threshold: 0.3,
-                    max_instances: 0,
+                    ..Default::default()
                 };
                 let resp = seg.segment(req).await.expect("segment").into_inner();
                 let total = t.elapsed().as_secs_f64() * 1e3;

@@ -5,6 +5,7 @@
 //! checkpoint).
 
 pub mod api;
+pub mod arbitration;
 pub mod batcher;
 pub mod config;
 pub mod cpu_tuning;

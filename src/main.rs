@@ -195,6 +195,12 @@ struct EvalArgs {
     /// Colour re-scoring's exponent on the palette coverage instead of the checkpoint's (0: unused).
     #[arg(long)]
     coverage_power: Option<f32>,
+    /// Cross-SKU arbitration: mask IoU above which two SKUs' instances are one item.
+    #[arg(long, default_value_t = skupatch::arbitration::CrossSkuConfig::default().iou)]
+    cross_sku_iou: f32,
+    /// Cross-SKU arbitration: score factor of the weaker claim (1: off, each SKU on its own).
+    #[arg(long, default_value_t = skupatch::arbitration::CrossSkuConfig::default().factor)]
+    cross_sku_factor: f32,
     /// Folder to write each run's detections to (COCO results JSON, `detections_<N>patches.json`).
     #[arg(long)]
     detections: Option<PathBuf>,
@@ -435,6 +441,12 @@ fn eval(a: EvalArgs) -> Result<()> {
         c.validate().map_err(anyhow::Error::msg)?;
         pipeline.set_colour_rescore((c.power > 0.0 || c.coverage_power > 0.0).then_some(c));
     }
+    let cross_sku = skupatch::arbitration::CrossSkuConfig {
+        iou: a.cross_sku_iou,
+        factor: a.cross_sku_factor,
+    };
+    cross_sku.validate().map_err(anyhow::Error::msg)?;
+    let cross_sku = (cross_sku.factor < 1.0).then_some(cross_sku);
     let report = skupatch::eval::predict::evaluate_model(
         &pipeline,
         &skupatch::eval::predict::PredictConfig {
@@ -443,6 +455,7 @@ fn eval(a: EvalArgs) -> Result<()> {
             limit: a.limit,
             nms_iou: (a.nms_iou < 1.0).then_some(a.nms_iou),
             mask_threshold: a.mask_threshold,
+            cross_sku,
             detections_dir: a.detections,
         },
     )?;

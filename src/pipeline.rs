@@ -168,6 +168,24 @@ impl Pipeline {
         postprocess::instances(raw, letterbox, &self.codec, cfg)
     }
 
+    /// The raw detections of one scene's SKUs (one per SKU) -> instances per SKU, in the same order, with
+    /// cross-SKU arbitration ([`crate::arbitration`]) when `cfg.cross_sku` is set.
+    pub fn postprocess_scene(
+        &self,
+        raws: &[RawDetections],
+        letterbox: &Letterbox,
+        cfg: &PostprocessConfig,
+    ) -> Vec<Vec<Instance>> {
+        let mut per_sku: Vec<Vec<Instance>> = raws
+            .iter()
+            .map(|r| self.postprocess(r, letterbox, cfg))
+            .collect();
+        if let Some(c) = &cfg.cross_sku {
+            crate::arbitration::arbitrate(&mut per_sku, c, cfg.score_threshold);
+        }
+        per_sku
+    }
+
     /// Scene + several SKUs, whole pipeline, instances per SKU in the order given.
     pub fn segment(
         &self,
@@ -178,10 +196,7 @@ impl Pipeline {
         let scene = self.prepare_scene(image)?;
         let items: Vec<_> = embeddings.iter().map(|e| (&scene, *e)).collect();
         let raws = self.infer(&items)?;
-        Ok(raws
-            .iter()
-            .map(|r| self.postprocess(r, &scene.letterbox, cfg))
-            .collect())
+        Ok(self.postprocess_scene(&raws, &scene.letterbox, cfg))
     }
 }
 

@@ -2,6 +2,7 @@
 //! relative DCT masks pasted into their boxes (cost ~ box area), COCO RLE, optional mask NMS, and a minimum-
 //! area rotated box per mask for grasping.
 
+use crate::arbitration::CrossSkuConfig;
 use crate::model::dct::MaskCodec;
 use crate::rle::{self, Rle, RleBuilder};
 
@@ -119,6 +120,9 @@ pub struct PostprocessConfig {
     pub mask_threshold: f32,
     /// Drop an instance whose mask IoU with a higher-scored kept one exceeds this.
     pub nms_iou: Option<f32>,
+    /// Between the SKUs of one scene ([`crate::arbitration`]); `None`: each SKU on its own. Applied by
+    /// [`crate::pipeline::Pipeline::postprocess_scene`], not by [`instances`] (one SKU).
+    pub cross_sku: Option<CrossSkuConfig>,
 }
 
 impl Default for PostprocessConfig {
@@ -128,6 +132,7 @@ impl Default for PostprocessConfig {
             max_instances: 100,
             mask_threshold: DEFAULT_MASK_THRESHOLD,
             nms_iou: Some(DEFAULT_NMS_IOU),
+            cross_sku: Some(CrossSkuConfig::default()),
         }
     }
 }
@@ -670,6 +675,7 @@ mod tests {
             max_instances: 0,
             mask_threshold: 0.5,
             nms_iou: None,
+            cross_sku: None,
         };
         let got: Vec<f32> = instances(&raw, &lb, &codec, &cfg)
             .iter()
@@ -755,6 +761,7 @@ mod tests {
             max_instances: 10,
             mask_threshold: 0.5,
             nms_iou: Some(0.5),
+            cross_sku: None,
         };
         let kept: Vec<f32> = instances(&raw, &lb, &codec, &cfg)
             .iter()
@@ -849,6 +856,7 @@ mod tests {
             max_instances: 100,
             mask_threshold: 0.5,
             nms_iou: Some(0.7),
+            cross_sku: None,
         };
         let _ = instances(&raw, &lb, &codec, &cfg);
         // Best of several runs: the machine is shared, the minimum is the figure that reproduces.

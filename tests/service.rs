@@ -105,6 +105,7 @@ fn segment_req(image: Vec<u8>, skus: &[&str]) -> SegmentRequest {
         sku_ids: skus.iter().map(|s| s.to_string()).collect(),
         score_threshold: 0.01,
         max_instances: 0,
+        independent_skus: false,
     }
 }
 
@@ -385,6 +386,122 @@ async fn segment_finds_unseen_skus_in_synthetic_bins() {
         top_hits + 1 >= SCENES,
         "the top-scored answer hit a visible instance in only {top_hits} of {SCENES} bins"
     );
+    server.shutdown().await.unwrap();
+}
+
+/// Cross-SKU arbitration through the service: one synthetic product registered twice from different
+/// photos ("twin-a" from photos 0-2, "twin-b" from 2-4), so both ids find the same items with different
+/// scores. With `independent_skus` the answer is each SKU's own (as asked alone); by default the weaker
+/// claim on an item (mask IoU > 0.3 with a higher-scored instance of the other id) is scaled by 0.6 and
+/// nothing else changes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn skus_of_one_request_compete_for_an_item_unless_independent() {
+    use skupatch::arbitration::CrossSkuConfig;
+    use skupatch::dataset::DatasetDir;
+    use skupatch::synth::{generate, Split, SynthConfig};
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("bin");
+    generate(&SynthConfig {
+        out_dir: data.clone(),
+        scenes: 1,
+        skus: 3,
+        patches_per_sku: 5,
+        seed: 11,
+        split: Split::Test,
+        hard_fraction: 0.0,
+        ..SynthConfig::default()
+    })
+    .unwrap();
+    let ds = DatasetDir::open(&data).unwrap();
+    let image = &ds.coco.images[0];
+    let target = ds
+        .coco
+        .annotations
+        .iter()
+        .filter(|a| a.image_id == image.id && a.iscrowd == 0)
+        .max_by(|a, b| a.area.total_cmp(&b.area))
+        .unwrap();
+    let name = &ds
+        .coco
+        .categories
+        .iter()
+        .find(|c| c.id == target.category_id)
+        .unwrap()
+        .name;
+    let photos: Vec<Vec<u8>> = ds
+        .patch_paths(name)
+        .unwrap()
+        .iter()
+        .map(|p| std::fs::read(p).unwrap())
+        .collect();
+    let server = start(config(&dir.path().join("t.db"))).await;
+    let (mut reg, seg) = clients(&server).await;
+    for (id, range) in [("twin-a", 0..3), ("twin-b", 2..5)] {
+        reg.register_sku(RegisterSkuRequest {
+            sku_id: id.into(),
+            patches: photos[range].to_vec(),
+            display_name: String::new(),
+        })
+        .await
+        .unwrap();
+    }
+    let bytes = std::fs::read(ds.image_path(image)).unwrap();
+    let ask = |skus: &'static [&'static str], independent: bool| {
+        let mut req = segment_req(bytes.clone(), skus);
+        req.independent_skus = independent;
+        let mut seg = seg.clone();
+        async move { seg.segment(req).await.unwrap().into_inner().instances }
+    };
+    let alone_a = ask(&["twin-a"], false).await;
+    let alone_b = ask(&["twin-b"], false).await;
+    let independent = ask(&["twin-a", "twin-b"], true).await;
+    let arbitrated = ask(&["twin-a", "twin-b"], false).await;
+    let key = |i: &Instance| (i.sku_id.clone(), i.mask.as_ref().unwrap().counts.clone());
+    // Independent: exactly the two single-SKU answers (same masks; scores to float noise, batched).
+    assert_eq!(independent.len(), alone_a.len() + alone_b.len());
+    for inst in &independent {
+        let own = alone_a
+            .iter()
+            .chain(&alone_b)
+            .find(|o| key(o) == key(inst))
+            .expect("an independent instance is its SKU's answer alone");
+        assert!(
+            (own.score - inst.score).abs() < 1e-4,
+            "{} vs {}",
+            own.score,
+            inst.score
+        );
+    }
+    let rle = |i: &Instance| {
+        let m = i.mask.as_ref().unwrap();
+        Rle::from_compressed(&m.counts, m.height, m.width).unwrap()
+    };
+    let cfg = CrossSkuConfig::default();
+    let mut scaled = 0;
+    for inst in &independent {
+        let beaten = independent.iter().any(|o| {
+            o.sku_id != inst.sku_id
+                && o.score > inst.score
+                && skupatch::rle::iou(&rle(inst), &rle(o), false) > cfg.iou as f64
+        });
+        let want = if beaten {
+            inst.score * cfg.factor
+        } else {
+            inst.score
+        };
+        match arbitrated.iter().find(|o| key(o) == key(inst)) {
+            Some(o) => assert!((o.score - want).abs() < 1e-5, "{} vs {want}", o.score),
+            // Only a scaled instance may fall under the request's cut.
+            None => assert!(beaten && want < 0.01, "{inst:?} disappeared"),
+        }
+        scaled += usize::from(beaten);
+    }
+    assert!(arbitrated.len() <= independent.len());
+    assert!(
+        scaled > 0,
+        "two ids of one product never claimed the same item: {independent:?}"
+    );
+    assert!(arbitrated.windows(2).all(|w| w[0].score >= w[1].score));
     server.shutdown().await.unwrap();
 }
 

@@ -103,20 +103,21 @@ impl SegmenterService {
             batch_size = batch_size.max(r.batch_size as u32);
             raws.push(r.output?);
         }
+        let defaults = PostprocessConfig::default();
         let pp = PostprocessConfig {
             score_threshold,
             max_instances: max_instances as usize,
-            ..PostprocessConfig::default()
+            cross_sku: defaults.cross_sku.filter(|_| !req.independent_skus),
+            ..defaults
         };
         let pipeline = engine.pipeline.clone();
         let sku_ids = req.sku_ids;
         let letterbox = scene.letterbox;
         let mut instances = tokio::task::spawn_blocking(move || {
+            let per_sku = pipeline.postprocess_scene(&raws, &letterbox, &pp);
             let mut out = Vec::new();
-            for (raw, id) in raws.iter().zip(&sku_ids) {
-                for inst in pipeline.postprocess(raw, &letterbox, &pp) {
-                    out.push(convert::instance(id, &inst));
-                }
+            for (instances, id) in per_sku.iter().zip(&sku_ids) {
+                out.extend(instances.iter().map(|inst| convert::instance(id, inst)));
             }
             out
         })

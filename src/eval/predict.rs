@@ -25,6 +25,8 @@ pub struct PredictConfig {
     pub nms_iou: Option<f32>,
     /// Soft-mask level at which a pixel is object (the service uses 0.5).
     pub mask_threshold: f32,
+    /// Cross-SKU arbitration between the SKUs of an image (the service's default; `None`: off).
+    pub cross_sku: Option<crate::arbitration::CrossSkuConfig>,
     /// Also write each run's detections in COCO results format (pycocotools' `loadRes`) to
     /// `<dir>/detections_<N>patches.json`, for error analysis.
     pub detections_dir: Option<PathBuf>,
@@ -86,6 +88,7 @@ pub fn predict(
         max_instances: MAX_DETS,
         mask_threshold: cfg.mask_threshold,
         nms_iou: cfg.nms_iou,
+        cross_sku: cfg.cross_sku,
     };
     let mut out = Vec::new();
     for image in &ds.coco.images {
@@ -128,23 +131,25 @@ pub fn predict(
         let embs: Vec<&PatchEmbedding> = cat_list.iter().map(|c| &embeddings[c]).collect();
         // The scene is fitted onto the canvas once; SKUs go through the model 8 at a time.
         let scene = pipeline.prepare_scene(&rgb)?;
-        for (chunk_cats, chunk_embs) in cat_list.chunks(8).zip(embs.chunks(8)) {
-            let items: Vec<_> = chunk_embs.iter().map(|e| (&scene, *e)).collect();
-            let raws = pipeline.infer(&items)?;
-            for (&c, raw) in chunk_cats.iter().zip(&raws) {
-                let instances = pipeline.postprocess(raw, &scene.letterbox, &pp);
-                for inst in instances {
-                    out.push(CocoDetection {
-                        image_id: image.id,
-                        category_id: c,
-                        segmentation: CocoRle {
-                            size: [inst.mask.height, inst.mask.width],
-                            counts: inst.mask.to_compressed(),
-                        },
-                        bbox: inst.bbox,
-                        score: inst.score,
-                    });
-                }
+        let mut raws = Vec::with_capacity(embs.len());
+        for chunk in embs.chunks(8) {
+            let items: Vec<_> = chunk.iter().map(|e| (&scene, *e)).collect();
+            raws.extend(pipeline.infer(&items)?);
+        }
+        // All of the image's SKUs in one request, as a WMS that knows the bin's contents asks.
+        let per_sku = pipeline.postprocess_scene(&raws, &scene.letterbox, &pp);
+        for (&c, instances) in cat_list.iter().zip(per_sku) {
+            for inst in instances {
+                out.push(CocoDetection {
+                    image_id: image.id,
+                    category_id: c,
+                    segmentation: CocoRle {
+                        size: [inst.mask.height, inst.mask.width],
+                        counts: inst.mask.to_compressed(),
+                    },
+                    bbox: inst.bbox,
+                    score: inst.score,
+                });
             }
         }
     }
