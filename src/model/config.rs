@@ -267,6 +267,14 @@ impl ModelConfig {
                 return Err(format!("score_threshold {t} must be in (0, 1]"));
             }
         }
+        if self.train_backbone && self.backbone == BackboneKind::EfficientNetLite0 {
+            // Its fused CPU kernels are forward-only (`model::depthwise`): training it would silently
+            // leave it as loaded.
+            return Err(
+                "train_backbone: the EfficientNet-Lite0 trunk is frozen (forward-only kernels); set it false"
+                    .into(),
+            );
+        }
         if self.canvas[0] == 0 || self.canvas[1] == 0 || self.patch_size == 0 {
             return Err("canvas and patch_size must be positive".into());
         }
@@ -322,6 +330,14 @@ mod tests {
             ..ModelConfig::cpu()
         };
         assert!(bad_cut.validate().unwrap_err().contains("score_threshold"));
+        let frozen_trunk = ModelConfig {
+            train_backbone: true,
+            ..ModelConfig::cpu()
+        };
+        assert!(frozen_trunk
+            .validate()
+            .unwrap_err()
+            .contains("train_backbone"));
         assert_eq!(
             ModelConfig::cpu().default_score_threshold(),
             FALLBACK_SCORE_THRESHOLD
