@@ -169,9 +169,10 @@ struct EvalArgs {
     /// Evaluate only the first N images.
     #[arg(long)]
     limit: Option<usize>,
-    /// Soft-mask level at which a pixel is object.
-    #[arg(long, default_value_t = skupatch::postprocess::DEFAULT_MASK_THRESHOLD)]
-    mask_threshold: f32,
+    /// Soft-mask level at which a pixel is object instead of the checkpoint's (`--write-threshold`
+    /// stores the level used).
+    #[arg(long)]
+    mask_threshold: Option<f32>,
     /// Mask NMS IoU threshold (1 keeps every detection).
     #[arg(long, default_value_t = skupatch::postprocess::DEFAULT_NMS_IOU)]
     nms_iou: f32,
@@ -205,7 +206,8 @@ struct EvalArgs {
     #[arg(long)]
     detections: Option<PathBuf>,
     /// Store the measured operating threshold (best F1 at mask IoU 0.5, all images, the largest
-    /// patch count) as `score_threshold` in the model's config.json: the service's default cut.
+    /// patch count) as `score_threshold` in the model's config.json: the service's default cut; and
+    /// the mask threshold the run used as `mask_threshold`.
     #[arg(long)]
     write_threshold: bool,
 }
@@ -296,12 +298,11 @@ fn segment(a: SegmentArgs) -> Result<()> {
         .to_rgb8();
     let t = std::time::Instant::now();
     let emb = pipeline.embed_patches(&patches)?;
+    let defaults = pipeline.postprocess_defaults();
     let pp = skupatch::postprocess::PostprocessConfig {
-        score_threshold: a
-            .score_threshold
-            .unwrap_or_else(|| pipeline.config().default_score_threshold()),
+        score_threshold: a.score_threshold.unwrap_or(defaults.score_threshold),
         max_instances: a.max_instances,
-        ..skupatch::postprocess::PostprocessConfig::default()
+        ..defaults
     };
     let instances = pipeline.segment(&scene, &[&emb], &pp)?.remove(0);
     let ms = t.elapsed().as_secs_f64() * 1e3;
@@ -387,6 +388,7 @@ fn train(a: TrainArgs) -> Result<()> {
 fn write_operating_threshold(
     model_dir: &std::path::Path,
     report: &skupatch::eval::EvalReport,
+    mask_threshold: f32,
 ) -> Result<()> {
     let (patches, op) = report
         .by_patches
@@ -405,10 +407,11 @@ fn write_operating_threshold(
     )
     .with_context(|| format!("parsing {}", path.display()))?;
     cfg.score_threshold = Some(op.score_threshold as f32);
+    cfg.mask_threshold = Some(mask_threshold);
     std::fs::write(&path, serde_json::to_vec_pretty(&cfg)?)
         .with_context(|| format!("writing {}", path.display()))?;
     eprintln!(
-        "{}: score_threshold {:.4} ({patches} patches: precision {:.3}, recall {:.3}, F1 {:.3} at mask IoU 0.5)",
+        "{}: score_threshold {:.4}, mask_threshold {mask_threshold} ({patches} patches: precision {:.3}, recall {:.3}, F1 {:.3} at mask IoU 0.5)",
         path.display(),
         op.score_threshold,
         op.precision,
@@ -441,6 +444,13 @@ fn eval(a: EvalArgs) -> Result<()> {
         c.validate().map_err(anyhow::Error::msg)?;
         pipeline.set_colour_rescore((c.power > 0.0 || c.coverage_power > 0.0).then_some(c));
     }
+    let mask_threshold = a
+        .mask_threshold
+        .unwrap_or_else(|| pipeline.config().default_mask_threshold());
+    anyhow::ensure!(
+        mask_threshold > 0.0 && mask_threshold < 1.0,
+        "--mask-threshold {mask_threshold} is not in (0, 1)"
+    );
     let cross_sku = skupatch::arbitration::CrossSkuConfig {
         iou: a.cross_sku_iou,
         factor: a.cross_sku_factor,
@@ -454,14 +464,14 @@ fn eval(a: EvalArgs) -> Result<()> {
             patch_counts: a.patches,
             limit: a.limit,
             nms_iou: (a.nms_iou < 1.0).then_some(a.nms_iou),
-            mask_threshold: a.mask_threshold,
+            mask_threshold,
             cross_sku,
             detections_dir: a.detections,
         },
     )?;
     report.save_json(&a.out)?;
     if a.write_threshold {
-        write_operating_threshold(&a.model, &report)?;
+        write_operating_threshold(&a.model, &report, mask_threshold)?;
     }
     println!("{}", report.to_json_pretty()?);
     Ok(())

@@ -168,6 +168,16 @@ impl Pipeline {
         postprocess::instances(raw, letterbox, &self.codec, cfg)
     }
 
+    /// Post-processing at this checkpoint's operating point: its score and mask thresholds, the
+    /// default NMS and cross-SKU arbitration.
+    pub fn postprocess_defaults(&self) -> PostprocessConfig {
+        PostprocessConfig {
+            score_threshold: self.config().default_score_threshold(),
+            mask_threshold: self.config().default_mask_threshold(),
+            ..PostprocessConfig::default()
+        }
+    }
+
     /// The raw detections of one scene's SKUs (one per SKU) -> instances per SKU, in the same order, with
     /// cross-SKU arbitration ([`crate::arbitration`]) when `cfg.cross_sku` is set.
     pub fn postprocess_scene(

@@ -3,6 +3,7 @@
 //! area rotated box per mask for grasping.
 
 use crate::arbitration::CrossSkuConfig;
+use crate::model::config::FALLBACK_MASK_THRESHOLD;
 use crate::model::dct::MaskCodec;
 use crate::rle::{self, Rle, RleBuilder};
 
@@ -103,13 +104,6 @@ pub struct SoftMask {
 /// rarely share half their pixels; two queries on one item often do.
 pub const DEFAULT_NMS_IOU: f32 = 0.5;
 
-/// Soft-mask level at which a pixel is object (service, `segment` and `eval` alike). 0.45 rather than
-/// 0.5 since the refinement head (trained with BCE + Dice, a little shy at edges): chosen on `data/val`
-/// (stage 12, 5 patches: mask mAP50 easy / hard 0.941 / 0.671 -> 0.941 / 0.677, mAP75 0.855 / 0.398 ->
-/// 0.862 / 0.401; 0.4 and 0.55 were worse on hard), then `data/heldout` moved 0.989 / 0.770 -> 0.989 /
-/// 0.771, mAP75 0.981 / 0.465 -> 0.985 / 0.476.
-pub const DEFAULT_MASK_THRESHOLD: f32 = 0.45;
-
 #[derive(Debug, Clone, Copy)]
 pub struct PostprocessConfig {
     /// Keep detections with score >= this.
@@ -130,7 +124,8 @@ impl Default for PostprocessConfig {
         PostprocessConfig {
             score_threshold: 0.5,
             max_instances: 100,
-            mask_threshold: DEFAULT_MASK_THRESHOLD,
+            // A checkpoint carries its own: `Pipeline::postprocess_defaults`.
+            mask_threshold: FALLBACK_MASK_THRESHOLD,
             nms_iou: Some(DEFAULT_NMS_IOU),
             cross_sku: Some(CrossSkuConfig::default()),
         }

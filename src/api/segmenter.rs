@@ -103,7 +103,7 @@ impl SegmenterService {
             batch_size = batch_size.max(r.batch_size as u32);
             raws.push(r.output?);
         }
-        let defaults = PostprocessConfig::default();
+        let defaults = engine.pipeline.postprocess_defaults();
         let pp = PostprocessConfig {
             score_threshold,
             max_instances: max_instances as usize,

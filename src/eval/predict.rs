@@ -23,7 +23,7 @@ pub struct PredictConfig {
     pub limit: Option<usize>,
     /// Mask NMS IoU (the service uses [`crate::postprocess::DEFAULT_NMS_IOU`]; `None` turns NMS off).
     pub nms_iou: Option<f32>,
-    /// Soft-mask level at which a pixel is object (the service uses 0.5).
+    /// Soft-mask level at which a pixel is object (the service uses the checkpoint's).
     pub mask_threshold: f32,
     /// Cross-SKU arbitration between the SKUs of an image (the service's default; `None`: off).
     pub cross_sku: Option<crate::arbitration::CrossSkuConfig>,

@@ -84,6 +84,11 @@ pub struct ModelConfig {
     /// `--default-score-threshold` is set.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub score_threshold: Option<f32>,
+    /// Soft-mask level at which a pixel is object, chosen for this checkpoint (stage 12: 0.45, its
+    /// refinement head being a little shy at edges); `eval --write-threshold` stores the level it ran
+    /// at. Absent: 0.5, what checkpoints before it were measured at.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mask_threshold: Option<f32>,
     /// Colour tokens (`model::colour`): pooled RGB statistics added to every level's tokens. Absent in
     /// older checkpoints: off.
     #[serde(default)]
@@ -107,6 +112,9 @@ pub fn in_unit_interval(t: f32) -> bool {
 /// Default score threshold for a checkpoint that carries none.
 pub const FALLBACK_SCORE_THRESHOLD: f32 = 0.3;
 
+/// Mask threshold of a checkpoint that carries none.
+pub const FALLBACK_MASK_THRESHOLD: f32 = 0.5;
+
 fn no_selection_nms() -> f32 {
     1.0
 }
@@ -115,6 +123,11 @@ impl ModelConfig {
     /// The threshold a request that leaves it 0 gets, unless the server overrides it.
     pub fn default_score_threshold(&self) -> f32 {
         self.score_threshold.unwrap_or(FALLBACK_SCORE_THRESHOLD)
+    }
+
+    /// The soft-mask level post-processing thresholds at (service, `segment`, `eval`).
+    pub fn default_mask_threshold(&self) -> f32 {
+        self.mask_threshold.unwrap_or(FALLBACK_MASK_THRESHOLD)
     }
 
     /// The CPU default we train and ship: frozen EfficientNet-Lite0 at 384x384, d = 128, K = 50.
@@ -145,6 +158,7 @@ impl ModelConfig {
             similarity_prior: true,
             selection_nms: 0.5,
             score_threshold: None,
+            mask_threshold: None,
             colour_tokens: true,
             colour_match: true,
             mask_refine: None,
@@ -176,6 +190,7 @@ impl ModelConfig {
             similarity_prior: true,
             selection_nms: 1.0,
             score_threshold: None,
+            mask_threshold: None,
             colour_tokens: true,
             colour_match: true,
             mask_refine: None,
@@ -267,6 +282,11 @@ impl ModelConfig {
                 return Err(format!("score_threshold {t} must be in (0, 1]"));
             }
         }
+        if let Some(t) = self.mask_threshold {
+            if !(t > 0.0 && t < 1.0) {
+                return Err(format!("mask_threshold {t} must be in (0, 1)"));
+            }
+        }
         if self.train_backbone && self.backbone == BackboneKind::EfficientNetLite0 {
             // Its fused CPU kernels are forward-only (`model::depthwise`): training it would silently
             // leave it as loaded.
@@ -338,6 +358,15 @@ mod tests {
             .validate()
             .unwrap_err()
             .contains("train_backbone"));
+        let bad_mask = ModelConfig {
+            mask_threshold: Some(1.0),
+            ..ModelConfig::cpu()
+        };
+        assert!(bad_mask.validate().unwrap_err().contains("mask_threshold"));
+        assert_eq!(
+            ModelConfig::cpu().default_mask_threshold(),
+            FALLBACK_MASK_THRESHOLD
+        );
         assert_eq!(
             ModelConfig::cpu().default_score_threshold(),
             FALLBACK_SCORE_THRESHOLD
