@@ -185,18 +185,18 @@ mod tests {
 
     #[test]
     fn scaled_below_the_cut_is_dropped_and_lists_resorted() {
-        let mut per_sku = vec![
-            vec![inst(0.9, 0, 10)],
-            vec![inst(0.6, 0, 10), inst(0.5, 12, 18)],
-        ];
+        let make = || {
+            vec![
+                vec![inst(0.9, 0, 10)],
+                vec![inst(0.6, 0, 10), inst(0.5, 12, 18)],
+            ]
+        };
+        let mut per_sku = make();
         // 0.6 * 0.6 = 0.36 < 0.4: dropped; 0.5 stays.
         arbitrate(&mut per_sku, &CrossSkuConfig::default(), 0.4);
         assert_eq!(scores(&per_sku), vec![vec![0.9], vec![0.5]]);
         // With a low cut it stays, now after the other item.
-        let mut per_sku = vec![
-            vec![inst(0.9, 0, 10)],
-            vec![inst(0.6, 0, 10), inst(0.5, 12, 18)],
-        ];
+        let mut per_sku = make();
         arbitrate(&mut per_sku, &CrossSkuConfig::default(), 0.1);
         assert_eq!(scores(&per_sku), vec![vec![0.9], vec![0.5, 0.6 * 0.6]]);
     }

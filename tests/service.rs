@@ -109,6 +109,37 @@ fn segment_req(image: Vec<u8>, skus: &[&str]) -> SegmentRequest {
     }
 }
 
+/// Easy synthetic bins of unseen (test-split) SKUs, 5 photos each, from a fixed seed, under `dir/bin`.
+fn synth_bins(dir: &Path, scenes: usize, skus: usize) -> skupatch::dataset::DatasetDir {
+    use skupatch::synth::{generate, Split, SynthConfig};
+    let data = dir.join("bin");
+    generate(&SynthConfig {
+        out_dir: data.clone(),
+        scenes,
+        skus,
+        patches_per_sku: 5,
+        seed: 11,
+        split: Split::Test,
+        hard_fraction: 0.0,
+        ..SynthConfig::default()
+    })
+    .unwrap();
+    skupatch::dataset::DatasetDir::open(&data).unwrap()
+}
+
+/// The image's largest visible (non-crowd) instance.
+fn largest_visible(
+    ds: &skupatch::dataset::DatasetDir,
+    image_id: u64,
+) -> &skupatch::dataset::CocoAnnotation {
+    ds.coco
+        .annotations
+        .iter()
+        .filter(|a| a.image_id == image_id && a.iscrowd == 0)
+        .max_by(|a, b| a.area.total_cmp(&b.area))
+        .unwrap()
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn registry_lifecycle_with_pagination() {
     let dir = tempfile::tempdir().unwrap();
@@ -264,23 +295,9 @@ async fn segment_returns_decodable_instances() {
 /// checks above would pass. Deterministic: the scenes come from a fixed synth seed.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn segment_finds_unseen_skus_in_synthetic_bins() {
-    use skupatch::dataset::DatasetDir;
-    use skupatch::synth::{generate, Split, SynthConfig};
     const SCENES: usize = 3;
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("bin");
-    generate(&SynthConfig {
-        out_dir: data.clone(),
-        scenes: SCENES,
-        skus: 4,
-        patches_per_sku: 5,
-        seed: 11,
-        split: Split::Test,
-        hard_fraction: 0.0,
-        ..SynthConfig::default()
-    })
-    .unwrap();
-    let ds = DatasetDir::open(&data).unwrap();
+    let ds = synth_bins(dir.path(), SCENES, 4);
     let server = start(config(&dir.path().join("t.db"))).await;
     let (mut reg, mut seg) = clients(&server).await;
     let sku_name = |id: u64| {
@@ -316,13 +333,7 @@ async fn segment_finds_unseen_skus_in_synthetic_bins() {
     let mut top_hits = 0;
     for image in &ds.coco.images {
         // Per bin, the SKU with the largest visible instance, and all of its visible instances.
-        let target = ds
-            .coco
-            .annotations
-            .iter()
-            .filter(|a| a.image_id == image.id && a.iscrowd == 0)
-            .max_by(|a, b| a.area.total_cmp(&b.area))
-            .unwrap();
+        let target = largest_visible(&ds, image.id);
         let sku = sku_name(target.category_id);
         let gts: Vec<Rle> = ds
             .coco
@@ -397,30 +408,10 @@ async fn segment_finds_unseen_skus_in_synthetic_bins() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn skus_of_one_request_compete_for_an_item_unless_independent() {
     use skupatch::arbitration::CrossSkuConfig;
-    use skupatch::dataset::DatasetDir;
-    use skupatch::synth::{generate, Split, SynthConfig};
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("bin");
-    generate(&SynthConfig {
-        out_dir: data.clone(),
-        scenes: 1,
-        skus: 3,
-        patches_per_sku: 5,
-        seed: 11,
-        split: Split::Test,
-        hard_fraction: 0.0,
-        ..SynthConfig::default()
-    })
-    .unwrap();
-    let ds = DatasetDir::open(&data).unwrap();
+    let ds = synth_bins(dir.path(), 1, 3);
     let image = &ds.coco.images[0];
-    let target = ds
-        .coco
-        .annotations
-        .iter()
-        .filter(|a| a.image_id == image.id && a.iscrowd == 0)
-        .max_by(|a, b| a.area.total_cmp(&b.area))
-        .unwrap();
+    let target = largest_visible(&ds, image.id);
     let name = &ds
         .coco
         .categories
