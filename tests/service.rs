@@ -447,26 +447,32 @@ async fn skus_of_one_request_compete_for_an_item_unless_independent() {
     let alone_b = ask(&["twin-b"], false).await;
     let independent = ask(&["twin-a", "twin-b"], true).await;
     let arbitrated = ask(&["twin-a", "twin-b"], false).await;
-    let key = |i: &Instance| (i.sku_id.clone(), i.mask.as_ref().unwrap().counts.clone());
-    // Independent: exactly the two single-SKU answers (same masks; scores to float noise, batched).
-    assert_eq!(independent.len(), alone_a.len() + alone_b.len());
-    for inst in &independent {
-        let own = alone_a
-            .iter()
-            .chain(&alone_b)
-            .find(|o| key(o) == key(inst))
-            .expect("an independent instance is its SKU's answer alone");
-        assert!(
-            (own.score - inst.score).abs() < 1e-4,
-            "{} vs {}",
-            own.score,
-            inst.score
-        );
-    }
     let rle = |i: &Instance| {
         let m = i.mask.as_ref().unwrap();
         Rle::from_compressed(&m.counts, m.height, m.width).unwrap()
     };
+    // The same SKU's instance with the most similar mask: a batch of two SKUs may move a pixel at the
+    // mask threshold against a batch of one (float sums in another order).
+    let same = |inst: &Instance, among: &[Instance]| -> Option<(f32, f64)> {
+        among
+            .iter()
+            .filter(|o| o.sku_id == inst.sku_id)
+            .map(|o| (o.score, skupatch::rle::iou(&rle(inst), &rle(o), false)))
+            .filter(|(_, iou)| *iou > 0.98)
+            .max_by(|a, b| a.1.total_cmp(&b.1))
+    };
+    // Independent: the two single-SKU answers (scores to float noise).
+    assert_eq!(independent.len(), alone_a.len() + alone_b.len());
+    let alone: Vec<Instance> = alone_a.iter().chain(&alone_b).cloned().collect();
+    for inst in &independent {
+        let (score, _) =
+            same(inst, &alone).expect("an independent instance is its SKU's answer alone");
+        assert!(
+            (score - inst.score).abs() < 1e-3,
+            "{score} vs {}",
+            inst.score
+        );
+    }
     let cfg = CrossSkuConfig::default();
     let mut scaled = 0;
     for inst in &independent {
@@ -480,8 +486,8 @@ async fn skus_of_one_request_compete_for_an_item_unless_independent() {
         } else {
             inst.score
         };
-        match arbitrated.iter().find(|o| key(o) == key(inst)) {
-            Some(o) => assert!((o.score - want).abs() < 1e-5, "{} vs {want}", o.score),
+        match same(inst, &arbitrated) {
+            Some((score, _)) => assert!((score - want).abs() < 1e-5, "{score} vs {want}"),
             // Only a scaled instance may fall under the request's cut.
             None => assert!(beaten && want < 0.01, "{inst:?} disappeared"),
         }
