@@ -27,13 +27,16 @@ model, pairs = sys.argv[1], sys.argv[2:]
 print(f"{model}: mask mAP50 / mAP75")
 print("| set | 1 patch easy | 1 patch hard | 5 patches easy | 5 patches hard |")
 print("| --- | --- | --- | --- | --- |")
+rows = []
 for pair in pairs:
     name, path = pair.split("=", 1)
     by = json.load(open(path))["by_patches"]
-    cells = []
-    for p in ("1", "5"):
-        for sub in ("easy", "hard"):
-            m = by[p][sub]["segm"]
-            cells.append(f"{m['map50']:.3f} / {m['map75']:.3f}")
-    print(f"| {name} | " + " | ".join(cells) + " |")
+    vals = [(by[p][sub]["segm"]["map50"], by[p][sub]["segm"]["map75"])
+            for p in ("1", "5") for sub in ("easy", "hard")]
+    rows.append(vals)
+    print(f"| {name} | " + " | ".join(f"{a:.3f} / {b:.3f}" for a, b in vals) + " |")
+# One draw of 30 SKUs swings hard figures by ~0.02 between stages: the mean is steadier.
+if len(rows) > 1:
+    mean = [tuple(sum(r[i][k] for r in rows) / len(rows) for k in (0, 1)) for i in range(4)]
+    print(f"| mean of {len(rows)} | " + " | ".join(f"{a:.3f} / {b:.3f}" for a, b in mean) + " |")
 PY
