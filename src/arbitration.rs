@@ -16,7 +16,7 @@ use crate::postprocess::Instance;
 use crate::rle;
 
 /// Settings, chosen on `data/val` (shipped checkpoint, 5 patches, mask mAP50 easy / hard 0.955 / 0.692
-/// without): IoU 0.2-0.4 x factor 0.3-0.7 all gave hard 0.707-0.719; 0.3 / 0.6 the best (0.966 / 0.719).
+/// without): IoU 0.2-0.4 x factor 0.3-0.7 all gave hard 0.706-0.719; 0.3 / 0.6 the best (0.966 / 0.719).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CrossSkuConfig {
     /// Mask IoU above which two instances are taken to be one item.
@@ -53,33 +53,28 @@ pub fn arbitrate(per_sku: &mut [Vec<Instance>], cfg: &CrossSkuConfig, score_thre
     if per_sku.len() < 2 || cfg.factor >= 1.0 {
         return;
     }
-    // Tight mask boxes: two masks whose boxes do not meet cannot overlap, which skips most pairs.
-    let boxes: Vec<Vec<[f32; 4]>> = per_sku
-        .iter()
-        .map(|list| list.iter().map(|i| i.mask.bbox()).collect())
-        .collect();
-    let weaker: Vec<Vec<bool>> = per_sku
+    // All instances in one list, with tight mask boxes: two masks whose boxes do not meet cannot
+    // overlap, which skips most pairs.
+    let all: Vec<(usize, &Instance, [f32; 4])> = per_sku
         .iter()
         .enumerate()
-        .map(|(a, list)| {
-            list.iter()
-                .enumerate()
-                .map(|(i, inst)| {
-                    per_sku.iter().enumerate().any(|(b, other)| {
-                        b != a
-                            && other.iter().enumerate().any(|(j, o)| {
-                                o.score > inst.score
-                                    && boxes_meet(&boxes[a][i], &boxes[b][j])
-                                    && rle::iou(&inst.mask, &o.mask, false) > cfg.iou as f64
-                            })
-                    })
-                })
-                .collect()
+        .flat_map(|(k, list)| list.iter().map(move |i| (k, i, i.mask.bbox())))
+        .collect();
+    let weaker: Vec<bool> = all
+        .iter()
+        .map(|(k, inst, bx)| {
+            all.iter().any(|(k2, o, bx2)| {
+                k2 != k
+                    && o.score > inst.score
+                    && boxes_meet(bx, bx2)
+                    && rle::iou(&inst.mask, &o.mask, false) > cfg.iou as f64
+            })
         })
         .collect();
-    for (list, weak) in per_sku.iter_mut().zip(weaker) {
-        for (inst, w) in list.iter_mut().zip(weak) {
-            if w {
+    let mut weaker = weaker.into_iter();
+    for list in per_sku.iter_mut() {
+        for inst in list.iter_mut() {
+            if weaker.next() == Some(true) {
                 inst.score *= cfg.factor;
             }
         }
