@@ -447,16 +447,12 @@ fn eval(a: EvalArgs) -> Result<()> {
     let mask_threshold = a
         .mask_threshold
         .unwrap_or_else(|| pipeline.config().default_mask_threshold());
-    anyhow::ensure!(
-        mask_threshold > 0.0 && mask_threshold < 1.0,
-        "--mask-threshold {mask_threshold} is not in (0, 1)"
-    );
+    skupatch::model::config::check_mask_threshold(mask_threshold).map_err(anyhow::Error::msg)?;
     let cross_sku = skupatch::arbitration::CrossSkuConfig {
         iou: a.cross_sku_iou,
         factor: a.cross_sku_factor,
     };
     cross_sku.validate().map_err(anyhow::Error::msg)?;
-    let cross_sku = (cross_sku.factor < 1.0).then_some(cross_sku);
     let report = skupatch::eval::predict::evaluate_model(
         &pipeline,
         &skupatch::eval::predict::PredictConfig {
@@ -465,7 +461,8 @@ fn eval(a: EvalArgs) -> Result<()> {
             limit: a.limit,
             nms_iou: (a.nms_iou < 1.0).then_some(a.nms_iou),
             mask_threshold,
-            cross_sku,
+            // Factor 1 changes nothing (`arbitrate` returns at once).
+            cross_sku: Some(cross_sku),
             detections_dir: a.detections,
         },
     )?;

@@ -115,6 +115,15 @@ pub const FALLBACK_SCORE_THRESHOLD: f32 = 0.3;
 /// Mask threshold of a checkpoint that carries none.
 pub const FALLBACK_MASK_THRESHOLD: f32 = 0.5;
 
+/// A soft-mask level keeps some pixels and drops others only inside (0, 1).
+pub fn check_mask_threshold(t: f32) -> Result<(), String> {
+    if t > 0.0 && t < 1.0 {
+        Ok(())
+    } else {
+        Err(format!("mask_threshold {t} must be in (0, 1)"))
+    }
+}
+
 fn no_selection_nms() -> f32 {
     1.0
 }
@@ -283,9 +292,7 @@ impl ModelConfig {
             }
         }
         if let Some(t) = self.mask_threshold {
-            if !(t > 0.0 && t < 1.0) {
-                return Err(format!("mask_threshold {t} must be in (0, 1)"));
-            }
+            check_mask_threshold(t)?;
         }
         if self.train_backbone && self.backbone == BackboneKind::EfficientNetLite0 {
             // Its fused CPU kernels are forward-only (`model::depthwise`): training it would silently
