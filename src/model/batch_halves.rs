@@ -83,6 +83,13 @@ pub fn join(halves: &[Half; 2], parts: [Predictions; 2], device: &Device) -> Res
             None => Ok(t),
         }
     };
+    // Optional tensors: joined when both halves have them.
+    let cat_opt = |x: &Option<Tensor>, y: &Option<Tensor>| -> Result<Option<Tensor>> {
+        match (x, y) {
+            (Some(x), Some(y)) => cat(x, y).map(Some),
+            _ => Ok(None),
+        }
+    };
     let [a, b] = parts;
     let aux = a
         .aux
@@ -105,24 +112,15 @@ pub fn join(halves: &[Half; 2], parts: [Predictions; 2], device: &Device) -> Res
         }),
         _ => None,
     };
-    let query_proposal_logits = match (&a.query_proposal_logits, &b.query_proposal_logits) {
-        (Some(x), Some(y)) => Some(cat(x, y)?),
-        _ => None,
-    };
+    let query_proposal_logits = cat_opt(&a.query_proposal_logits, &b.query_proposal_logits)?;
     let refined = match (&a.refined, &b.refined) {
         (Some(x), Some(y)) => Some(RefinedMasks {
             query: cat(&x.query, &y.query)?,
             boxes: cat(&x.boxes, &y.boxes)?,
             regions: cat(&x.regions, &y.regions)?,
             logits: cat(&x.logits, &y.logits)?,
-            colour_share: match (&x.colour_share, &y.colour_share) {
-                (Some(p), Some(q)) => Some(cat(p, q)?),
-                _ => None,
-            },
-            palette_coverage: match (&x.palette_coverage, &y.palette_coverage) {
-                (Some(p), Some(q)) => Some(cat(p, q)?),
-                _ => None,
-            },
+            colour_share: cat_opt(&x.colour_share, &y.colour_share)?,
+            palette_coverage: cat_opt(&x.palette_coverage, &y.palette_coverage)?,
         }),
         _ => None,
     };

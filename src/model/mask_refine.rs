@@ -497,16 +497,20 @@ impl MaskRefiner {
         if rc.coverage_power <= 0.0 {
             return Ok((Some(share), None));
         }
+        // One photo shows one side: whether its colours are in the mask depends on the pose more
+        // than on the SKU (data/val, 1 patch: easy 0.931 -> 0.905).
+        let measured: Vec<bool> = cells
+            .palettes
+            .iter()
+            .map(|p| p.len() / 3 / x.palette_rows_per_photo.max(1) >= MIN_COVERAGE_PHOTOS)
+            .collect();
         // Queries in parallel: a palette colour absent from the mask is compared with every
         // covered cell (up to 200 x 1,024 per query).
         let cov: Vec<f32> = (0..b * t)
             .into_par_iter()
             .map(|row| {
                 let (i, ti) = (row / t, row % t);
-                let photos = cells.palettes[i].len() / 3 / x.palette_rows_per_photo.max(1);
-                // One photo shows one side: whether its colours are in the mask depends on the
-                // pose more than on the SKU (data/val, 1 patch: easy 0.931 -> 0.905).
-                if photos < MIN_COVERAGE_PHOTOS {
+                if !measured[i] {
                     return f32::NAN;
                 }
                 let rgb = &cells.rgb[i][ti * cells_per_query * 3..(ti + 1) * cells_per_query * 3];
