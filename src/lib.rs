@@ -19,6 +19,7 @@ pub mod rle;
 pub mod store;
 pub mod synth;
 pub mod train;
+pub mod tta;
 
 /// Generated gRPC contract, package `skupatch.v1`.
 pub mod proto {

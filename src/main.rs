@@ -210,6 +210,10 @@ struct EvalArgs {
     /// the mask threshold the run used as `mask_threshold`.
     #[arg(long)]
     write_threshold: bool,
+    /// Also run every scene mirrored left-right and merge the two views (test-time mirroring, twice
+    /// the network's work; the service's `SegmentRequest.mirror`)
+    #[arg(long)]
+    mirror: bool,
 }
 
 fn init_logging(format: LogFormat) {
@@ -464,6 +468,7 @@ fn eval(a: EvalArgs) -> Result<()> {
             // Factor 1 changes nothing (`arbitrate` returns at once).
             cross_sku: Some(cross_sku),
             detections_dir: a.detections,
+            mirror: a.mirror,
         },
     )?;
     report.save_json(&a.out)?;

@@ -113,6 +113,25 @@ impl Pipeline {
         Ok(Scene { tensor, letterbox })
     }
 
+    /// The scene mirrored left-right, for test-time mirroring ([`crate::tta`]): run it like the
+    /// scene itself and merge each SKU's two results with [`Pipeline::merge_mirrored`].
+    pub fn prepare_mirrored_scene(&self, image: &RgbImage) -> Result<Scene> {
+        self.prepare_scene(&image::imageops::flip_horizontal(image))
+    }
+
+    /// One SKU's detections on a scene and on its mirror ([`Pipeline::prepare_mirrored_scene`]) ->
+    /// one list on the scene ([`crate::tta`]).
+    pub fn merge_mirrored(
+        &self,
+        raw: RawDetections,
+        mut mirrored: RawDetections,
+        letterbox: &Letterbox,
+    ) -> RawDetections {
+        let extent = letterbox.resized_size().0 as f32 / letterbox.canvas_width.max(1) as f32;
+        crate::tta::unmirror(&mut mirrored, extent, &self.codec);
+        crate::tta::join(raw, mirrored)
+    }
+
     /// One batched forward pass over (scene, SKU embedding) items; one result per item.
     pub fn infer(&self, items: &[(&Scene, &PatchEmbedding)]) -> Result<Vec<RawDetections>> {
         if items.is_empty() {

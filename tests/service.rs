@@ -106,6 +106,7 @@ fn segment_req(image: Vec<u8>, skus: &[&str]) -> SegmentRequest {
         score_threshold: 0.01,
         max_instances: 0,
         independent_skus: false,
+        mirror: false,
     }
 }
 
@@ -499,6 +500,82 @@ async fn skus_of_one_request_compete_for_an_item_unless_independent() {
         "two ids of one product never claimed the same item: {independent:?}"
     );
     assert!(arbitrated.windows(2).all(|w| w[0].score >= w[1].score));
+    server.shutdown().await.unwrap();
+}
+
+/// Test-time mirroring merges a scene's two views, so asking for the mirrored image must give the
+/// mirror image of the answer: the same scores and left-right mirrored masks. That pins the mapping of
+/// the mirrored view back onto the image (boxes, refined grids, DCT mask vectors). The mirrored
+/// request also still finds the bin's largest item.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_mirrored_request_answers_the_mirrored_image_with_the_mirrored_answer() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = synth_bins(dir.path(), 1, 3);
+    let image = &ds.coco.images[0];
+    let target = largest_visible(&ds, image.id);
+    let name = ds
+        .coco
+        .categories
+        .iter()
+        .find(|c| c.id == target.category_id)
+        .unwrap()
+        .name
+        .clone();
+    let server = start(config(&dir.path().join("t.db"))).await;
+    let (mut reg, seg) = clients(&server).await;
+    let photos = ds.patch_paths(&name).unwrap();
+    reg.register_sku(RegisterSkuRequest {
+        sku_id: name.clone(),
+        patches: photos.iter().map(|p| std::fs::read(p).unwrap()).collect(),
+        display_name: String::new(),
+    })
+    .await
+    .unwrap();
+    let rgb = image::open(ds.image_path(image)).unwrap().to_rgb8();
+    let ask = |img: &RgbImage, mirror: bool| {
+        let mut req = segment_req(png(img), &[name.as_str()]);
+        req.score_threshold = 0.2;
+        req.mirror = mirror;
+        let mut seg = seg.clone();
+        async move { seg.segment(req).await.unwrap().into_inner().instances }
+    };
+    let rle = |i: &Instance| {
+        let m = i.mask.as_ref().unwrap();
+        Rle::from_compressed(&m.counts, m.height, m.width).unwrap()
+    };
+    let flip = |r: &Rle| {
+        let mut m = r.to_mask();
+        m.chunks_mut(r.width as usize).for_each(|row| row.reverse());
+        Rle::from_mask(&m, r.height, r.width)
+    };
+    let plain = ask(&rgb, false).await;
+    let both = ask(&rgb, true).await;
+    let mirrored = ask(&image::imageops::flip_horizontal(&rgb), true).await;
+    assert!(!both.is_empty());
+    assert_eq!(both.len(), mirrored.len(), "{both:?} vs {mirrored:?}");
+    for (a, b) in both.iter().zip(&mirrored) {
+        assert!(
+            (a.score - b.score).abs() < 1e-3,
+            "{} vs {}",
+            a.score,
+            b.score
+        );
+        let iou = skupatch::rle::iou(&rle(a), &flip(&rle(b)), false);
+        assert!(iou > 0.95, "mirrored masks IoU {iou}");
+    }
+    let [h, w] = target.segmentation.size;
+    let gt = Rle::from_compressed(&target.segmentation.counts, h, w).unwrap();
+    let best = |v: &[Instance]| {
+        v.iter()
+            .map(|i| skupatch::rle::iou(&rle(i), &gt, false))
+            .fold(0.0, f64::max)
+    };
+    assert!(
+        best(&plain) >= 0.5 && best(&both) >= 0.5,
+        "{} / {}",
+        best(&plain),
+        best(&both)
+    );
     server.shutdown().await.unwrap();
 }
 

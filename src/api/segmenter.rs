@@ -61,21 +61,35 @@ impl SegmenterService {
         };
         let pipeline = engine.pipeline.clone();
         let image = req.image;
-        let scene = tokio::task::spawn_blocking(move || {
+        let mirror = req.mirror;
+        let (scene, mirrored) = tokio::task::spawn_blocking(move || {
             let rgb = imageio::decode_rgb(&image, &limits)
                 .map_err(|e| ApiError::invalid(format!("image {e}")))?;
-            pipeline.prepare_scene(&rgb).map_err(ApiError::internal)
+            let scene = pipeline.prepare_scene(&rgb).map_err(ApiError::internal)?;
+            let mirrored = match mirror {
+                true => Some(
+                    pipeline
+                        .prepare_mirrored_scene(&rgb)
+                        .map_err(ApiError::internal)?,
+                ),
+                false => None,
+            };
+            Ok::<_, ApiError>((scene, mirrored))
         })
         .await
         .map_err(ApiError::internal)??;
         let scene = Arc::new(scene);
         let preprocess_ms = ms(started.elapsed());
 
-        let items = embeddings
-            .iter()
-            .map(|e| SegmentItem {
-                scene: scene.clone(),
-                embedding: e.clone(),
+        // One item per SKU, then (mirroring) one per SKU on the mirrored view: each is one network
+        // item, so the batcher's sizes and queue bound count the real work.
+        let views = std::iter::once(scene.clone()).chain(mirrored.map(Arc::new));
+        let items = views
+            .flat_map(|v| {
+                embeddings.iter().map(move |e| SegmentItem {
+                    scene: v.clone(),
+                    embedding: e.clone(),
+                })
             })
             .collect();
         let ticket = engine.batcher.submit(items, deadline)?;
@@ -113,7 +127,16 @@ impl SegmenterService {
         let pipeline = engine.pipeline.clone();
         let sku_ids = req.sku_ids;
         let letterbox = scene.letterbox;
+        let n_skus = sku_ids.len();
         let mut instances = tokio::task::spawn_blocking(move || {
+            if raws.len() > n_skus {
+                let views = raws.split_off(n_skus);
+                raws = raws
+                    .into_iter()
+                    .zip(views)
+                    .map(|(a, b)| pipeline.merge_mirrored(a, b, &letterbox))
+                    .collect();
+            }
             let per_sku = pipeline.postprocess_scene(&raws, &letterbox, &pp);
             let mut out = Vec::new();
             for (instances, id) in per_sku.iter().zip(&sku_ids) {

@@ -30,6 +30,8 @@ pub struct PredictConfig {
     /// Also write each run's detections in COCO results format (pycocotools' `loadRes`) to
     /// `<dir>/detections_<N>patches.json`, for error analysis.
     pub detections_dir: Option<PathBuf>,
+    /// Test-time mirroring ([`crate::tta`]).
+    pub mirror: bool,
 }
 
 /// Detections kept per image and category, as COCOeval's maxDets.
@@ -129,12 +131,29 @@ pub fn predict(
             .to_rgb8();
         let cat_list: Vec<u64> = cats.into_iter().collect();
         let embs: Vec<&PatchEmbedding> = cat_list.iter().map(|c| &embeddings[c]).collect();
-        // The scene is fitted onto the canvas once; SKUs go through the model 8 at a time.
+        // The scene is fitted onto the canvas once; SKUs go through the model 8 at a time (with their
+        // mirrored views when mirroring: 16 items).
         let scene = pipeline.prepare_scene(&rgb)?;
+        let mirrored = match cfg.mirror {
+            true => Some(pipeline.prepare_mirrored_scene(&rgb)?),
+            false => None,
+        };
         let mut raws = Vec::with_capacity(embs.len());
         for chunk in embs.chunks(8) {
-            let items: Vec<_> = chunk.iter().map(|e| (&scene, *e)).collect();
-            raws.extend(pipeline.infer(&items)?);
+            let mut items: Vec<_> = chunk.iter().map(|e| (&scene, *e)).collect();
+            if let Some(m) = &mirrored {
+                items.extend(chunk.iter().map(|e| (m, *e)));
+            }
+            let mut out = pipeline.infer(&items)?;
+            if mirrored.is_some() {
+                let views = out.split_off(chunk.len());
+                out = out
+                    .into_iter()
+                    .zip(views)
+                    .map(|(a, b)| pipeline.merge_mirrored(a, b, &scene.letterbox))
+                    .collect();
+            }
+            raws.extend(out);
         }
         // All of the image's SKUs in one request, as a WMS that knows the bin's contents asks.
         let per_sku = pipeline.postprocess_scene(&raws, &scene.letterbox, &pp);

@@ -94,6 +94,16 @@ impl MaskCodec {
         self.cfg
     }
 
+    /// The coefficients of the mask mirrored left-right in its box: reversing the columns of S flips
+    /// the sign of every odd column frequency of `A S Aᵀ` (DCT-II symmetry).
+    pub fn mirror_x(&self, coeffs: &mut [f32]) {
+        for (c, &(_, j)) in coeffs.iter_mut().zip(&self.zigzag) {
+            if j % 2 == 1 {
+                *c = -*c;
+            }
+        }
+    }
+
     /// R*R row-major mask (values in [0, 1]) -> the first M zig-zag coefficients of `A S Aᵀ`.
     /// Only the `band` low-frequency rows of A are used: O(band·R²) instead of O(R³).
     /// A short buffer is zero-padded.
@@ -253,6 +263,27 @@ mod tests {
     use super::*;
     use rand::rngs::SmallRng;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn mirror_x_equals_encoding_the_mirrored_mask() {
+        let codec = MaskCodec::new(MaskCodecConfig {
+            resolution: 16,
+            coefficients: 60,
+        });
+        let mut rng = SmallRng::seed_from_u64(9);
+        let mask: Vec<f32> = (0..256).map(|_| rng.random::<f32>()).collect();
+        let mirrored: Vec<f32> = mask
+            .chunks(16)
+            .flat_map(|row| row.iter().rev().copied())
+            .collect();
+        let mut coeffs = codec.encode(&mask);
+        codec.mirror_x(&mut coeffs);
+        let want = codec.encode(&mirrored);
+        assert!(coeffs.iter().any(|&c| c < 0.0), "an odd frequency to flip");
+        for (a, b) in coeffs.iter().zip(&want) {
+            assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+        }
+    }
 
     #[test]
     fn basis_matrix_equals_decode() {
