@@ -1,14 +1,24 @@
 #!/usr/bin/env bash
 # A checkpoint on several sets of unseen SKUs at once, one table: 30 SKUs a set is a small sample
 # (the shipped checkpoint's hard mask mAP50 spans 0.66-0.77 over four draws), so compare stages on all.
-# Usage: scripts/eval_sets.sh [model=models/cpu] [set ...]   (default sets: data/heldout data/val
-#        data/test4001 data/test5001, made by README's synth commands). Extra eval flags via EVAL_FLAGS.
+# Usage: scripts/eval_sets.sh [model=models/cpu] [set ...]   (sets made by README's synth commands;
+#        `val`: the three validation draws stages and settings are chosen on; `report`: the five draws
+#        nothing is chosen on; default: both). Extra eval flags via EVAL_FLAGS.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 model=${1:-models/cpu}
 shift || true
-sets=("$@")
-[ ${#sets[@]} -gt 0 ] || sets=(data/heldout data/val data/test4001 data/test5001)
+val=(data/val data/val3002 data/val3003)
+report=(data/heldout data/test4001 data/test5001 data/test6001 data/test6002)
+sets=()
+for a in "$@"; do
+  case $a in
+    val) sets+=("${val[@]}") ;;
+    report) sets+=("${report[@]}") ;;
+    *) sets+=("$a") ;;
+  esac
+done
+[ ${#sets[@]} -gt 0 ] || sets=("${val[@]}" "${report[@]}")
 bin=${CARGO_TARGET_DIR:-target}/release/skupatch
 [ -x "$bin" ] || cargo build --release --bin skupatch
 tmp=$(mktemp -d)
