@@ -61,6 +61,9 @@ struct SegmentArgs {
     score_threshold: Option<f32>,
     #[arg(long, default_value_t = 100)]
     max_instances: usize,
+    /// Also look at the image mirrored left-right and merge both views (`SegmentRequest.mirror`)
+    #[arg(long)]
+    mirror: bool,
 }
 
 #[derive(clap::Args)]
@@ -308,7 +311,7 @@ fn segment(a: SegmentArgs) -> Result<()> {
         max_instances: a.max_instances,
         ..defaults
     };
-    let instances = pipeline.segment(&scene, &[&emb], &pp)?.remove(0);
+    let instances = pipeline.segment(&scene, &[&emb], &pp, a.mirror)?.remove(0);
     let ms = t.elapsed().as_secs_f64() * 1e3;
     let json =
         skupatch::pipeline::response_json(&a.sku_id, &instances, &scene, pipeline.model_id());

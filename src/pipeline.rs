@@ -119,17 +119,26 @@ impl Pipeline {
         self.prepare_scene(&image::imageops::flip_horizontal(image))
     }
 
-    /// One SKU's detections on a scene and on its mirror ([`Pipeline::prepare_mirrored_scene`]) ->
-    /// one list on the scene ([`crate::tta`]).
+    /// Detections of `n` SKUs on a scene, followed (when mirroring) by the same SKUs' on its mirror
+    /// ([`Pipeline::prepare_mirrored_scene`]) -> one list per SKU on the scene ([`crate::tta`]).
     pub fn merge_mirrored(
         &self,
-        raw: RawDetections,
-        mut mirrored: RawDetections,
+        mut raws: Vec<RawDetections>,
+        n: usize,
         letterbox: &Letterbox,
-    ) -> RawDetections {
+    ) -> Vec<RawDetections> {
+        if raws.len() <= n {
+            return raws;
+        }
         let extent = letterbox.resized_size().0 as f32 / letterbox.canvas_width.max(1) as f32;
-        crate::tta::unmirror(&mut mirrored, extent, &self.codec);
-        crate::tta::join(raw, mirrored)
+        let views = raws.split_off(n);
+        raws.into_iter()
+            .zip(views)
+            .map(|(a, mut b)| {
+                crate::tta::unmirror(&mut b, extent, &self.codec);
+                crate::tta::join(a, b)
+            })
+            .collect()
     }
 
     /// One batched forward pass over (scene, SKU embedding) items; one result per item.
@@ -215,16 +224,37 @@ impl Pipeline {
         per_sku
     }
 
-    /// Scene + several SKUs, whole pipeline, instances per SKU in the order given.
+    /// Raw detections of several SKUs on one scene in one pass; with `mirrored` (the scene's
+    /// [`Pipeline::prepare_mirrored_scene`]) each SKU also on the mirror, merged back per SKU.
+    pub fn infer_scene(
+        &self,
+        scene: &Scene,
+        mirrored: Option<&Scene>,
+        embeddings: &[&PatchEmbedding],
+    ) -> Result<Vec<RawDetections>> {
+        let mut items: Vec<_> = embeddings.iter().map(|e| (scene, *e)).collect();
+        if let Some(m) = mirrored {
+            items.extend(embeddings.iter().map(|e| (m, *e)));
+        }
+        let raws = self.infer(&items)?;
+        Ok(self.merge_mirrored(raws, embeddings.len(), &scene.letterbox))
+    }
+
+    /// Scene + several SKUs, whole pipeline, instances per SKU in the order given; `mirror`: also on
+    /// the mirrored scene ([`crate::tta`]).
     pub fn segment(
         &self,
         image: &RgbImage,
         embeddings: &[&PatchEmbedding],
         cfg: &PostprocessConfig,
+        mirror: bool,
     ) -> Result<Vec<Vec<Instance>>> {
         let scene = self.prepare_scene(image)?;
-        let items: Vec<_> = embeddings.iter().map(|e| (&scene, *e)).collect();
-        let raws = self.infer(&items)?;
+        let mirrored = match mirror {
+            true => Some(self.prepare_mirrored_scene(image)?),
+            false => None,
+        };
+        let raws = self.infer_scene(&scene, mirrored.as_ref(), embeddings)?;
         Ok(self.postprocess_scene(&raws, &scene.letterbox, cfg))
     }
 }

@@ -129,14 +129,7 @@ impl SegmenterService {
         let letterbox = scene.letterbox;
         let n_skus = sku_ids.len();
         let mut instances = tokio::task::spawn_blocking(move || {
-            if raws.len() > n_skus {
-                let views = raws.split_off(n_skus);
-                raws = raws
-                    .into_iter()
-                    .zip(views)
-                    .map(|(a, b)| pipeline.merge_mirrored(a, b, &letterbox))
-                    .collect();
-            }
+            let raws = pipeline.merge_mirrored(raws, n_skus, &letterbox);
             let per_sku = pipeline.postprocess_scene(&raws, &letterbox, &pp);
             let mut out = Vec::new();
             for (instances, id) in per_sku.iter().zip(&sku_ids) {

@@ -140,20 +140,7 @@ pub fn predict(
         };
         let mut raws = Vec::with_capacity(embs.len());
         for chunk in embs.chunks(8) {
-            let mut items: Vec<_> = chunk.iter().map(|e| (&scene, *e)).collect();
-            if let Some(m) = &mirrored {
-                items.extend(chunk.iter().map(|e| (m, *e)));
-            }
-            let mut out = pipeline.infer(&items)?;
-            if mirrored.is_some() {
-                let views = out.split_off(chunk.len());
-                out = out
-                    .into_iter()
-                    .zip(views)
-                    .map(|(a, b)| pipeline.merge_mirrored(a, b, &scene.letterbox))
-                    .collect();
-            }
-            raws.extend(out);
+            raws.extend(pipeline.infer_scene(&scene, mirrored.as_ref(), chunk)?);
         }
         // All of the image's SKUs in one request, as a WMS that knows the bin's contents asks.
         let per_sku = pipeline.postprocess_scene(&raws, &scene.letterbox, &pp);
