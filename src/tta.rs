@@ -4,11 +4,12 @@
 //! they segment it differently.
 //!
 //! Why a plain union: on `data/val` (stage 13, 5 patches, hard bins) it raised mask mAP50 0.746 ->
-//! 0.770 (+0.009 in the mean of three validation draws; stage 15: +0.004 to +0.019 on eight), while pairing the views' queries one-to-one (box IoU >= 0.5) and keeping one entry a pair,
+//! 0.770, while pairing the views' queries one-to-one (box IoU >= 0.5) and keeping one entry a pair,
 //! scored by the pair's max or mean, with or without averaged masks, gave 0.738-0.742: the gain is the
-//! second view's other mask for the same box (one view separates two touching items the other
-//! merged; recall at the operating threshold 0.70 -> 0.74), not agreement between views. The cost:
-//! both views' false positives, easy bins 0.982 -> 0.968, and twice the network's work.
+//! second view's other mask for the same box (one view separates two touching items the other merged;
+//! recall at the operating threshold 0.70 -> 0.74), not agreement between views. Over more draws the
+//! gain is smaller and steady: stage 15, hard +0.004 to +0.019 on all eight sets of unseen SKUs, easy
+//! -0.004 to +0.011 (README). The cost: twice the network's work, and both views' false positives.
 //!
 //! Everything here works on [`RawDetections`] in the canvas's normalised coordinates; the scene sits at
 //! the canvas's left edge ([`crate::postprocess::Letterbox`]), so mirroring the image maps
