@@ -113,14 +113,20 @@ impl Pipeline {
         Ok(Scene { tensor, letterbox })
     }
 
-    /// The scene mirrored left-right, for test-time mirroring ([`crate::tta`]): run it like the
-    /// scene itself and merge each SKU's two results with [`Pipeline::merge_mirrored`].
-    pub fn prepare_mirrored_scene(&self, image: &RgbImage) -> Result<Scene> {
-        self.prepare_scene(&image::imageops::flip_horizontal(image))
+    /// The scene and, for test-time mirroring ([`crate::tta`]), the scene mirrored left-right: run
+    /// the mirror like the scene itself and merge each SKU's two results with
+    /// [`Pipeline::merge_mirrored`].
+    pub fn prepare_views(&self, image: &RgbImage, mirror: bool) -> Result<(Scene, Option<Scene>)> {
+        let scene = self.prepare_scene(image)?;
+        let mirrored = match mirror {
+            true => Some(self.prepare_scene(&image::imageops::flip_horizontal(image))?),
+            false => None,
+        };
+        Ok((scene, mirrored))
     }
 
     /// Detections of `n` SKUs on a scene, followed (when mirroring) by the same SKUs' on its mirror
-    /// ([`Pipeline::prepare_mirrored_scene`]) -> one list per SKU on the scene ([`crate::tta`]).
+    /// ([`Pipeline::prepare_views`]) -> one list per SKU on the scene ([`crate::tta`]).
     pub fn merge_mirrored(
         &self,
         mut raws: Vec<RawDetections>,
@@ -225,7 +231,7 @@ impl Pipeline {
     }
 
     /// Raw detections of several SKUs on one scene in one pass; with `mirrored` (the scene's
-    /// [`Pipeline::prepare_mirrored_scene`]) each SKU also on the mirror, merged back per SKU.
+    /// mirror, [`Pipeline::prepare_views`]) each SKU also on the mirror, merged back per SKU.
     pub fn infer_scene(
         &self,
         scene: &Scene,
@@ -249,11 +255,7 @@ impl Pipeline {
         cfg: &PostprocessConfig,
         mirror: bool,
     ) -> Result<Vec<Vec<Instance>>> {
-        let scene = self.prepare_scene(image)?;
-        let mirrored = match mirror {
-            true => Some(self.prepare_mirrored_scene(image)?),
-            false => None,
-        };
+        let (scene, mirrored) = self.prepare_views(image, mirror)?;
         let raws = self.infer_scene(&scene, mirrored.as_ref(), embeddings)?;
         Ok(self.postprocess_scene(&raws, &scene.letterbox, cfg))
     }

@@ -65,16 +65,9 @@ impl SegmenterService {
         let (scene, mirrored) = tokio::task::spawn_blocking(move || {
             let rgb = imageio::decode_rgb(&image, &limits)
                 .map_err(|e| ApiError::invalid(format!("image {e}")))?;
-            let scene = pipeline.prepare_scene(&rgb).map_err(ApiError::internal)?;
-            let mirrored = match mirror {
-                true => Some(
-                    pipeline
-                        .prepare_mirrored_scene(&rgb)
-                        .map_err(ApiError::internal)?,
-                ),
-                false => None,
-            };
-            Ok::<_, ApiError>((scene, mirrored))
+            pipeline
+                .prepare_views(&rgb, mirror)
+                .map_err(ApiError::internal)
         })
         .await
         .map_err(ApiError::internal)??;

@@ -133,11 +133,7 @@ pub fn predict(
         let embs: Vec<&PatchEmbedding> = cat_list.iter().map(|c| &embeddings[c]).collect();
         // The scene is fitted onto the canvas once; SKUs go through the model 8 at a time (with their
         // mirrored views when mirroring: 16 items).
-        let scene = pipeline.prepare_scene(&rgb)?;
-        let mirrored = match cfg.mirror {
-            true => Some(pipeline.prepare_mirrored_scene(&rgb)?),
-            false => None,
-        };
+        let (scene, mirrored) = pipeline.prepare_views(&rgb, cfg.mirror)?;
         let mut raws = Vec::with_capacity(embs.len());
         for chunk in embs.chunks(8) {
             raws.extend(pipeline.infer_scene(&scene, mirrored.as_ref(), chunk)?);
