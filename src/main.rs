@@ -87,6 +87,10 @@ struct SynthArgs {
     height: u32,
     #[arg(long, default_value_t = 0.5)]
     hard_fraction: f32,
+    /// Share of scenes whose tote is the colour of one of their SKUs' packaging (edges, not colour,
+    /// separate such items from the floor); 0 leaves scenes exactly as before the option.
+    #[arg(long, default_value_t = 0.0)]
+    camouflage_fraction: f32,
     /// Real photos to use as packaging artwork (scripts/fetch_pretrained.sh puts some in pretrained/photos).
     #[arg(long)]
     photos: Option<PathBuf>,
@@ -340,6 +344,7 @@ fn synth(a: SynthArgs) -> Result<()> {
         width: a.width,
         height: a.height,
         hard_fraction: a.hard_fraction,
+        camouflage_fraction: a.camouflage_fraction,
         photos_dir: a.photos,
         ..Default::default()
     };

@@ -172,6 +172,103 @@ fn train_and_test_skus_are_disjoint() {
     assert_ne!(p_train, p_test);
 }
 
+/// Per image: how far (RGB, 0..255) the floor's mean colour is from the closest item's mean colour
+/// (means include print and shading, so a camouflaged item is closer, not equal: 36 against 48 here).
+fn floor_to_nearest_item(dir: &Path) -> Vec<f32> {
+    let ds = DatasetDir::open(dir).unwrap();
+    let by_image = ds.coco.annotations_by_image();
+    let mean = |img: &image::RgbImage, mask: &[u8], want: u8| {
+        let (mut s, mut n) = ([0f64; 3], 0f64);
+        for (p, &m) in img.pixels().zip(mask) {
+            if m == want {
+                for k in 0..3 {
+                    s[k] += p[k] as f64;
+                }
+                n += 1.0;
+            }
+        }
+        s.map(|v| v / n.max(1.0))
+    };
+    ds.coco
+        .images
+        .iter()
+        .map(|im| {
+            let img = image::open(ds.image_path(im)).unwrap().to_rgb8();
+            let (w, h) = img.dimensions();
+            let masks: Vec<Vec<u8>> = by_image[&im.id]
+                .iter()
+                .map(|a| {
+                    Rle::from_compressed(&a.segmentation.counts, h, w)
+                        .unwrap()
+                        .to_mask()
+                })
+                .collect();
+            let mut any = vec![0u8; (w * h) as usize];
+            for m in &masks {
+                for (a, &v) in any.iter_mut().zip(m) {
+                    *a |= v;
+                }
+            }
+            let floor = mean(&img, &any, 0);
+            masks
+                .iter()
+                .map(|m| {
+                    let c = mean(&img, m, 1);
+                    (0..3)
+                        .map(|k| (c[k] - floor[k]).powi(2))
+                        .sum::<f64>()
+                        .sqrt() as f32
+                })
+                .fold(f32::INFINITY, f32::min)
+        })
+        .collect()
+}
+
+#[test]
+fn camouflage_totes_take_an_items_colour_and_leave_other_scenes_alone() {
+    let (a, b, c) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    let plain = small(a.path(), Split::Test, 5);
+    generate(&plain).unwrap();
+    generate(&SynthConfig {
+        out_dir: b.path().to_path_buf(),
+        camouflage_fraction: 0.5,
+        ..plain.clone()
+    })
+    .unwrap();
+    generate(&SynthConfig {
+        out_dir: c.path().to_path_buf(),
+        camouflage_fraction: 1.0,
+        ..plain.clone()
+    })
+    .unwrap();
+    let read =
+        |p: &Path, i: usize| std::fs::read(p.join(format!("images/test_{i:06}.png"))).unwrap();
+    let same = (0..plain.scenes)
+        .filter(|&i| read(a.path(), i) == read(b.path(), i))
+        .count();
+    assert!(
+        (4..=8).contains(&same),
+        "{same} of 12 scenes unchanged at camouflage 0.5"
+    );
+    let (before, after) = (
+        floor_to_nearest_item(a.path()),
+        floor_to_nearest_item(c.path()),
+    );
+    let median = |mut v: Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        v[v.len() / 2]
+    };
+    let (before, after) = (median(before), median(after));
+    assert!(
+        after < 0.8 * before,
+        "floor to nearest item colour: {after:.1} with camouflage, {before:.1} without"
+    );
+}
+
 #[test]
 fn bad_config_is_an_error_not_a_panic() {
     let tmp = tempfile::tempdir().unwrap();
@@ -186,6 +283,10 @@ fn bad_config_is_an_error_not_a_panic() {
         },
         SynthConfig {
             hard_fraction: 1.5,
+            ..small(tmp.path(), Split::Train, 0)
+        },
+        SynthConfig {
+            camouflage_fraction: -0.1,
             ..small(tmp.path(), Split::Train, 0)
         },
         SynthConfig {

@@ -53,10 +53,17 @@ fn tote_colour<R: Rng>(rng: &mut R) -> Rgb {
 }
 
 /// Paints a tote over the whole canvas; `light` is the direction light comes from (unit, image plane).
-pub fn draw<R: Rng>(canvas: &mut Canvas, rng: &mut R, light: [f32; 2]) -> Floor {
+/// `camouflage`: a tote colour to use instead of a random one, with a floor of the same plastic (items
+/// the colour of their bin).
+pub fn draw<R: Rng>(
+    canvas: &mut Canvas,
+    rng: &mut R,
+    light: [f32; 2],
+    camouflage: Option<Rgb>,
+) -> Floor {
     let (w, h) = (canvas.w as f32, canvas.h as f32);
     let s = w / 640.0;
-    let tote = tote_colour(rng);
+    let tote = camouflage.unwrap_or_else(|| tote_colour(rng));
     // Either the whole tote with some of the grid around it, or a closer view that crops the rim.
     let margin = |rng: &mut R| {
         if rng.random_bool(0.45) {
@@ -92,7 +99,7 @@ pub fn draw<R: Rng>(canvas: &mut Canvas, rng: &mut R, light: [f32; 2]) -> Floor 
         inner[3] - walls[3],
     ];
 
-    let mat = FloorMaterial::random(rng, tote, s);
+    let mat = FloorMaterial::random(rng, tote, s, camouflage.is_some());
     let outside = {
         let v = rng.random_range(0.1..0.35);
         [v, v, v * 1.04]
@@ -184,9 +191,11 @@ pub struct FloorMaterial {
 }
 
 impl FloorMaterial {
-    /// `tote` is the tote colour (a plastic floor is the same plastic); `s` is pixels per reference pixel.
-    pub fn random<R: Rng>(rng: &mut R, tote: Rgb, s: f32) -> Self {
+    /// `tote` is the tote colour (a plastic floor is the same plastic; `plastic` forces one); `s` is
+    /// pixels per reference pixel.
+    pub fn random<R: Rng>(rng: &mut R, tote: Rgb, s: f32, plastic: bool) -> Self {
         let kind = match rng.random_range(0..20) {
+            _ if plastic => FloorKind::Plastic,
             0..12 => FloorKind::Plastic,
             12..15 => FloorKind::Cardboard,
             15..17 => FloorKind::Wood,
@@ -267,7 +276,7 @@ impl FloorMaterial {
 /// Fills the canvas with a floor only (patch photos on a tote-like background).
 pub fn fill_floor<R: Rng>(canvas: &mut Canvas, rng: &mut R) {
     let tote = tote_colour(rng);
-    let mat = FloorMaterial::random(rng, tote, canvas.w as f32 / 640.0);
+    let mat = FloorMaterial::random(rng, tote, canvas.w as f32 / 640.0, false);
     for y in 0..canvas.h {
         for x in 0..canvas.w {
             let (px, py) = (x as f32 + 0.5, y as f32 + 0.5);

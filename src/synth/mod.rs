@@ -82,6 +82,9 @@ pub struct SynthConfig {
     pub photos_dir: Option<PathBuf>,
     /// Share of SKUs that are recoloured look-alikes of another SKU (hard negatives).
     pub lookalike_fraction: f32,
+    /// Share of scenes whose tote is the colour of their lead SKU's packaging (0 leaves every other
+    /// scene exactly as without the option).
+    pub camouflage_fraction: f32,
     /// Instances hidden more than this share are marked `iscrowd` (ignored by evaluation).
     pub crowd_hidden_fraction: f32,
     /// Patch long side range, pixels.
@@ -103,6 +106,7 @@ impl Default for SynthConfig {
             hard_fraction: 0.5,
             photos_dir: None,
             lookalike_fraction: 0.25,
+            camouflage_fraction: 0.0,
             crowd_hidden_fraction: 0.7,
             patch_min_size: 96,
             patch_max_size: 160,
@@ -143,6 +147,10 @@ impl SynthConfig {
             "lookalike_fraction must be within [0, 1]"
         );
         ensure!(
+            (0.0..=1.0).contains(&self.camouflage_fraction),
+            "camouflage_fraction must be within [0, 1]"
+        );
+        ensure!(
             self.crowd_hidden_fraction > 0.0 && self.crowd_hidden_fraction <= 1.0,
             "crowd_hidden_fraction must be within (0, 1]"
         );
@@ -177,6 +185,13 @@ const PURPOSE_SCENE: u64 = 3;
 fn is_hard(i: usize, hard_fraction: f32) -> bool {
     let phi = 0.618_034f64;
     ((i as f64 + 1.0) * phi).fract() < hard_fraction as f64
+}
+
+/// Whether scene `i` has a camouflage tote: spread evenly like [`is_hard`], on another sequence so the
+/// two are independent.
+fn is_camouflage(i: usize, fraction: f32) -> bool {
+    let s = std::f64::consts::SQRT_2 - 1.0;
+    ((i as f64 + 1.0) * s).fract() < fraction as f64
 }
 
 fn write_png(img: &RgbImage, path: &Path) -> Result<()> {
@@ -267,6 +282,7 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthSummary> {
                 height: h,
                 difficulty,
                 lead_sku,
+                camouflage: is_camouflage(i, cfg.camouflage_fraction),
             };
             let sc = scene::render(&spec, &mut rng)?;
             let file_name = format!("{}_{:06}.png", cfg.split.prefix(), i);

@@ -35,6 +35,9 @@ pub struct SceneSpec<'a> {
     pub difficulty: Difficulty,
     /// The first target SKU (so that a run covers every SKU).
     pub lead_sku: usize,
+    /// A tote of the lead SKU's packaging colour (the hardest case for masks: its edges are all that
+    /// separates it from the floor).
+    pub camouflage: bool,
 }
 
 /// One instance in the finished image.
@@ -246,7 +249,12 @@ pub fn render<R: Rng>(spec: &SceneSpec, rng: &mut R) -> Result<Scene> {
     };
     let mut canvas = Canvas::new(w, h, [0.0; 3]);
     // Light comes from the side opposite to where shadows fall.
-    let floor = bin::draw(&mut canvas, rng, [-light.dir[0], -light.dir[1]]);
+    let camouflage = spec.camouflage.then(|| {
+        let c = spec.skus[spec.lead_sku].face.dominant();
+        let v = rng.random_range(0.85..1.1f32);
+        c.map(|x| (x * v * rng.random_range(0.95..1.05f32)).clamp(0.0, 1.0))
+    });
+    let floor = bin::draw(&mut canvas, rng, [-light.dir[0], -light.dir[1]], camouflage);
     let mut items = pick_items(spec, rng);
     items.shuffle(rng);
     let placed = place(spec, &items, &floor, rng);

@@ -76,6 +76,40 @@ impl Texture {
         [(s[0] / n) as f32, (s[1] / n) as f32, (s[2] / n) as f32]
     }
 
+    /// The most common colour (a 6-level-per-channel histogram's fullest bin, averaged): a printed
+    /// face's background, which the mean would mix with the print.
+    pub fn dominant(&self) -> Rgb {
+        const L: usize = 6;
+        let bin = |c: &Rgb| {
+            c.iter().fold(0, |b, &v| {
+                b * L + ((v.clamp(0.0, 1.0) * L as f32) as usize).min(L - 1)
+            })
+        };
+        let mut count = vec![0usize; L * L * L];
+        let mut sum = vec![[0.0f64; 3]; L * L * L];
+        for c in &self.data {
+            let b = bin(c);
+            count[b] += 1;
+            for k in 0..3 {
+                sum[b][k] += c[k] as f64;
+            }
+        }
+        let (b, &n) = count
+            .iter()
+            .enumerate()
+            .max_by_key(|&(_, n)| *n)
+            .unwrap_or((0, &0));
+        if n == 0 {
+            return [0.0; 3];
+        }
+        let n = n as f64;
+        [
+            (sum[b][0] / n) as f32,
+            (sum[b][1] / n) as f32,
+            (sum[b][2] / n) as f32,
+        ]
+    }
+
     /// Half-size copies (2x2 box filter) down to ~16 texels: sampling a level near one texel per pixel
     /// keeps fine print from aliasing into sparkle when an item is drawn small.
     pub fn mip_chain(&self) -> Vec<Texture> {
@@ -529,6 +563,15 @@ mod tests {
             .sum::<f32>()
             / a.data.len() as f32;
         assert!(var > 1e-3, "artwork has no contrast: {var}");
+    }
+
+    #[test]
+    fn dominant_is_the_background_not_the_mean() {
+        let mut t = Texture::filled(10, 10, [0.1, 0.1, 0.1]);
+        t.fill_rect(0.0, 0.0, 10.0, 3.0, [0.9, 0.2, 0.2], 1.0);
+        let d = t.dominant();
+        assert!(d.iter().all(|&v| (v - 0.1).abs() < 1e-6), "{d:?}");
+        assert!(t.mean()[0] > 0.3);
     }
 
     #[test]
