@@ -7,7 +7,10 @@ Each detection with score >= --min-score is put in one bucket, by its best mask 
   distractor  IoU >= 0.5 with an instance of another SKU (identity error)
   crowd       mostly on a crowd (hidden) region of the asked SKU
   background  none of these
-Also prints the recall at IoU 0.5 of the asked SKU's visible instances.
+Also prints the recall at IoU 0.5 of the asked SKU's visible instances, and for the visible instances no
+detection of their SKU hits at IoU 0.5, how close the best one came (mask IoU) and how big they are: a
+miss at IoU 0.3-0.5 is a mask problem (merged neighbours, an occluder kept), one under 0.1 a detection
+problem.
 
 usage: scripts/error_analysis.py DATA_DIR DETECTIONS_JSON [--min-score 0.2]
 """
@@ -62,6 +65,36 @@ def main():
         shares = ", ".join(f"{k} {v / n:.0%}" for k, v in buckets[lvl].most_common())
         print(f"{lvl}: {n} detections >= {a.min_score}: {shares}; "
               f"recall@0.5 {len(found[lvl]) / max(len(vis), 1):.2f} of {len(vis)} visible")
+    misses(anns, dets, diff, a.min_score)
+
+
+def misses(anns, dets, diff, min_score):
+    by_key = collections.defaultdict(list)
+    for d in dets:
+        if d["score"] >= min_score:
+            by_key[(d["image_id"], d["category_id"])].append(d["segmentation"])
+    best = collections.defaultdict(list)  # level -> [(best IoU, area)]
+    for image_id in {d["image_id"] for d in dets}:
+        for g in anns[image_id]:
+            if g["iscrowd"]:
+                continue
+            segs = by_key.get((image_id, g["category_id"]), [])
+            iou = max(mu.iou(segs, [g["segmentation"]], [0])[:, 0], default=0.0) if segs else 0.0
+            best[diff[image_id]].append((float(iou), g["area"]))
+    for lvl in sorted(best):
+        rows = best[lvl]
+        missed = [r for r in rows if r[0] < 0.5]
+        bands = collections.Counter(
+            "0.3-0.5" if r[0] >= 0.3 else "0.1-0.3" if r[0] >= 0.1 else "<0.1" for r in missed)
+        by_area = []
+        for lo, hi in ((0, 4000), (4000, 8000), (8000, float("inf"))):
+            sub = [r for r in rows if lo <= r[1] < hi]
+            if sub:
+                m = sum(r[0] < 0.5 for r in sub)
+                by_area.append(f"area {lo}-{hi if hi != float('inf') else ''} px {m}/{len(sub)}")
+        print(f"{lvl}: {len(missed)} of {len(rows)} visible never hit at IoU 0.5; best IoU "
+              + ", ".join(f"{k} {bands[k]}" for k in ("0.3-0.5", "0.1-0.3", "<0.1"))
+              + "; " + ", ".join(by_area))
 
 
 if __name__ == "__main__":
