@@ -35,8 +35,8 @@ pub struct SceneSpec<'a> {
     pub difficulty: Difficulty,
     /// The first target SKU (so that a run covers every SKU).
     pub lead_sku: usize,
-    /// A tote of the lead SKU's packaging colour (the hardest case for masks: its edges are all that
-    /// separates it from the floor).
+    /// A tote of the lead SKU's packaging colour: only its edges separate it from the floor (meant as
+    /// a hard case for masks; stage 15 turned out no worse on it, README).
     pub camouflage: bool,
 }
 
