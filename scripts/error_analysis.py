@@ -65,21 +65,21 @@ def main():
         shares = ", ".join(f"{k} {v / n:.0%}" for k, v in buckets[lvl].most_common())
         print(f"{lvl}: {n} detections >= {a.min_score}: {shares}; "
               f"recall@0.5 {len(found[lvl]) / max(len(vis), 1):.2f} of {len(vis)} visible")
-    misses(anns, dets, diff, a.min_score)
+    misses(anns, dets, diff, a.min_score, imgs_seen)
 
 
-def misses(anns, dets, diff, min_score):
+def misses(anns, dets, diff, min_score, imgs_seen):
     by_key = collections.defaultdict(list)
     for d in dets:
         if d["score"] >= min_score:
             by_key[(d["image_id"], d["category_id"])].append(d["segmentation"])
     best = collections.defaultdict(list)  # level -> [(best IoU, area)]
-    for image_id in {d["image_id"] for d in dets}:
+    for image_id in imgs_seen:
         for g in anns[image_id]:
             if g["iscrowd"]:
                 continue
             segs = by_key.get((image_id, g["category_id"]), [])
-            iou = max(mu.iou(segs, [g["segmentation"]], [0])[:, 0], default=0.0) if segs else 0.0
+            iou = max(mu.iou(segs, [g["segmentation"]], [0])[:, 0]) if segs else 0.0
             best[diff[image_id]].append((float(iou), g["area"]))
     for lvl in sorted(best):
         rows = best[lvl]

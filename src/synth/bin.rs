@@ -194,7 +194,9 @@ impl FloorMaterial {
     /// `tote` is the tote colour (a plastic floor is the same plastic; `plastic` forces one); `s` is
     /// pixels per reference pixel.
     pub fn random<R: Rng>(rng: &mut R, tote: Rgb, s: f32, plastic: bool) -> Self {
-        let kind = match rng.random_range(0..20) {
+        // Drawn even when forced: the scene sets made with camouflage (stage 17's) stay reproducible.
+        let roll = rng.random_range(0..20);
+        let kind = match roll {
             _ if plastic => FloorKind::Plastic,
             0..12 => FloorKind::Plastic,
             12..15 => FloorKind::Cardboard,

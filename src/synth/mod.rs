@@ -180,19 +180,17 @@ const PURPOSE_CATALOG: u64 = 1;
 const PURPOSE_PATCH: u64 = 2;
 const PURPOSE_SCENE: u64 = 3;
 
-/// Whether scene `i` is hard: spread evenly (low-discrepancy), so any prefix of scenes has about the
-/// configured share of each.
-fn is_hard(i: usize, hard_fraction: f32) -> bool {
-    let phi = 0.618_034f64;
-    ((i as f64 + 1.0) * phi).fract() < hard_fraction as f64
+/// Whether scene `i` is in a share `fraction` of the scenes, spread evenly (low-discrepancy: any prefix
+/// of scenes has about that share). Each property takes its own irrational `step`, so hard scenes and
+/// camouflage totes are independent.
+fn in_share(i: usize, step: f64, fraction: f32) -> bool {
+    ((i as f64 + 1.0) * step).fract() < fraction as f64
 }
 
-/// Whether scene `i` has a camouflage tote: spread evenly like [`is_hard`], on another sequence so the
-/// two are independent.
-fn is_camouflage(i: usize, fraction: f32) -> bool {
-    let s = std::f64::consts::SQRT_2 - 1.0;
-    ((i as f64 + 1.0) * s).fract() < fraction as f64
-}
+/// The step of hard scenes (the golden ratio's fraction; what data sets have always used).
+const HARD_STEP: f64 = 0.618_034;
+/// The step of camouflage totes.
+const CAMOUFLAGE_STEP: f64 = std::f64::consts::SQRT_2 - 1.0;
 
 fn write_png(img: &RgbImage, path: &Path) -> Result<()> {
     use image::codecs::png::{CompressionType, FilterType, PngEncoder};
@@ -270,7 +268,7 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthSummary> {
         .into_par_iter()
         .map(|i| -> Result<(CocoImage, Vec<EncodedInstance>)> {
             let mut rng = stream(cfg.seed, cfg.split, PURPOSE_SCENE, i as u64);
-            let difficulty = if is_hard(i, cfg.hard_fraction) {
+            let difficulty = if in_share(i, HARD_STEP, cfg.hard_fraction) {
                 scene::Difficulty::Hard
             } else {
                 scene::Difficulty::Easy
@@ -282,7 +280,7 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthSummary> {
                 height: h,
                 difficulty,
                 lead_sku,
-                camouflage: is_camouflage(i, cfg.camouflage_fraction),
+                camouflage: in_share(i, CAMOUFLAGE_STEP, cfg.camouflage_fraction),
             };
             let sc = scene::render(&spec, &mut rng)?;
             let file_name = format!("{}_{:06}.png", cfg.split.prefix(), i);
