@@ -3,7 +3,8 @@
 # (the shipped checkpoint's hard mask mAP50 spans 0.66-0.77 over four draws), so compare stages on all.
 # Usage: scripts/eval_sets.sh [model=models/cpu] [set ...]   (sets made by README's synth commands;
 #        `val`: the three validation draws stages and settings are chosen on; `report`: the five draws
-#        nothing is chosen on; default: both). Extra eval flags via EVAL_FLAGS.
+#        nothing is chosen on; default: both). Extra eval flags via EVAL_FLAGS; REPORT_DIR=dir keeps
+#        each set's JSON report there as eval_<set>.json (else they go with a temporary folder).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 model=${1:-models/cpu}
@@ -30,6 +31,7 @@ for s in "${sets[@]}"; do
   # shellcheck disable=SC2086
   "$bin" eval --model "$model" --data "$s" --patches 1,5 --out "$out" ${EVAL_FLAGS:-} >/dev/null 2>&1
   reports+=("$s=$out")
+  [ -z "${REPORT_DIR:-}" ] || { mkdir -p "$REPORT_DIR" && cp "$out" "$REPORT_DIR/eval_$(basename "$s").json"; }
 done
 python3 - "$model" "${reports[@]}" <<'PY'
 import json, sys
