@@ -4,7 +4,7 @@
 # Usage: scripts/eval_sets.sh [model=models/cpu] [set ...]   (sets made by README's synth commands;
 #        `val`: the three validation draws stages and settings are chosen on; `report`: the five draws
 #        nothing is chosen on; default: both). Extra eval flags via EVAL_FLAGS; REPORT_DIR=dir keeps
-#        each set's JSON report there as eval_<set>.json (else they go with a temporary folder).
+#        each set's JSON report there as eval_<set>.json (else in a temporary folder, removed at exit).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 model=${1:-models/cpu}
@@ -22,16 +22,20 @@ done
 [ ${#sets[@]} -gt 0 ] || sets=("${val[@]}" "${report[@]}")
 bin=${CARGO_TARGET_DIR:-target}/release/skupatch
 [ -x "$bin" ] || cargo build --release --bin skupatch
-tmp=$(mktemp -d)
-trap 'rm -rf "$tmp"' EXIT
+if [ -n "${REPORT_DIR:-}" ]; then
+  mkdir -p "$REPORT_DIR"
+  dir=$REPORT_DIR
+else
+  dir=$(mktemp -d)
+  trap 'rm -rf "$dir"' EXIT
+fi
 reports=()
 for s in "${sets[@]}"; do
   [ -f "$s/annotations.json" ] || { echo "skipping $s: no annotations.json (see README's synth commands)" >&2; continue; }
-  out="$tmp/$(basename "$s").json"
+  out="$dir/eval_$(basename "$s").json"
   # shellcheck disable=SC2086
   "$bin" eval --model "$model" --data "$s" --patches 1,5 --out "$out" ${EVAL_FLAGS:-} >/dev/null 2>&1
   reports+=("$s=$out")
-  [ -z "${REPORT_DIR:-}" ] || { mkdir -p "$REPORT_DIR" && cp "$out" "$REPORT_DIR/eval_$(basename "$s").json"; }
 done
 python3 - "$model" "${reports[@]}" <<'PY'
 import json, sys
