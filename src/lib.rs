@@ -1,8 +1,8 @@
 //! skupatch: the SKU-Patch network (patch-guided instance segmentation of unseen SKUs) served over gRPC.
 //!
-//! Layout follows `DESIGN.md`: `api` (tonic services), `store` (SQLite), `batcher` (dynamic batching),
-//! `model` (the network), `postprocess` + `rle` (instances out), `train`/`eval`/`synth` (reproducible
-//! checkpoint).
+//! Layout (the data flow and a map of every module: `docs/ARCHITECTURE.md`): `api` (tonic services),
+//! `store` (SQLite), `batcher` (dynamic batching), `model` (the network), `postprocess` + `rle`
+//! (instances out), `train`/`eval`/`synth` (reproducible checkpoint).
 
 pub mod api;
 pub mod arbitration;
