@@ -94,6 +94,20 @@ struct SynthArgs {
     /// Real photos to use as packaging artwork (scripts/fetch_pretrained.sh puts some in pretrained/photos).
     #[arg(long)]
     photos: Option<PathBuf>,
+    /// Artwork library of photos, icons and fonts split by source (scripts/fetch_art.sh writes
+    /// pretrained/art): packaging composed like real retail packs.
+    #[arg(long)]
+    art_dir: Option<PathBuf>,
+    /// Share of SKU faces composed from --art-dir (the rest procedural).
+    #[arg(long, default_value_t = 0.8)]
+    art_share: f32,
+    /// Share of scenes and patch sets drawn with the realistic camera and scene model (tilt, glare,
+    /// item scale 0.55x-1.45x, wider exposure, white balance, noise, JPEG); 0 leaves data sets as before.
+    #[arg(long, default_value_t = 0.0)]
+    realism: f32,
+    /// Share of realistic scenes from a monochrome camera (half that share of SKUs get monochrome patches).
+    #[arg(long, default_value_t = 0.0)]
+    grayscale_fraction: f32,
 }
 
 #[derive(clap::Args)]
@@ -346,6 +360,10 @@ fn synth(a: SynthArgs) -> Result<()> {
         hard_fraction: a.hard_fraction,
         camouflage_fraction: a.camouflage_fraction,
         photos_dir: a.photos,
+        art_dir: a.art_dir,
+        art_share: a.art_share,
+        realism: a.realism,
+        grayscale_fraction: a.grayscale_fraction,
         ..Default::default()
     };
     let t = std::time::Instant::now();

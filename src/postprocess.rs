@@ -146,7 +146,8 @@ pub struct RotatedBox {
 #[derive(Debug, Clone)]
 pub struct Instance {
     pub score: f32,
-    /// xywh px, original image (the predicted box, clipped to the image).
+    /// xywh px, original image: the box of `mask`, so that a gripper planner reading the box and one
+    /// reading the mask see the same item (the network's own box is looser and only places the mask).
     pub bbox: [f32; 4],
     pub mask: Rle,
     pub rotated_box: RotatedBox,
@@ -209,14 +210,10 @@ pub fn instances(
                 continue;
             }
         }
-        let x0 = xyxy[0].clamp(0.0, w as f32);
-        let y0 = xyxy[1].clamp(0.0, h as f32);
-        let x1 = xyxy[2].clamp(0.0, w as f32);
-        let y1 = xyxy[3].clamp(0.0, h as f32);
-        let bbox = [x0, y0, x1 - x0, y1 - y0];
+        let bbox = mask.bbox();
         let rotated_box = min_area_rect(&mask).unwrap_or(RotatedBox {
-            center_x: x0 + 0.5 * bbox[2],
-            center_y: y0 + 0.5 * bbox[3],
+            center_x: bbox[0] + 0.5 * bbox[2],
+            center_y: bbox[1] + 0.5 * bbox[3],
             width: bbox[2],
             height: bbox[3],
             angle_deg: 0.0,
@@ -729,8 +726,9 @@ mod tests {
         let at = |x: usize, y: usize| m[y * 200 + x];
         assert_eq!(out[0].mask.area(), 80 * 80);
         assert!(at(10, 60) == 1 && at(79, 60) == 1 && at(81, 60) == 0 && at(10, 30) == 0);
-        // The box stays the predicted one.
-        assert!((out[0].bbox[0] - 40.0).abs() < 1e-3);
+        // The box is the returned mask's (0..80 x 40..120), not the network's looser one (40..120).
+        assert_eq!(out[0].bbox, [0.0, 40.0, 80.0, 80.0]);
+        assert_eq!(out[0].bbox, out[0].mask.bbox());
         // Not refined: the DCT mask fills its box.
         let full_area = out[1].mask.area() as f64;
         assert!((full_area - 1600.0).abs() < 100.0, "{full_area}");

@@ -1,5 +1,5 @@
 //! What the camera adds: uneven lighting and vignetting, a colour cast, defocus blur, sensor noise and
-//! sometimes JPEG compression, then 8-bit output.
+//! sometimes JPEG compression, then 8-bit output; a monochrome sensor where asked.
 
 use std::io::Cursor;
 
@@ -22,6 +22,8 @@ pub struct Look {
     pub noise: f32,
     pub noise_seed: u32,
     pub jpeg_quality: Option<u8>,
+    /// A monochrome sensor: every channel is the luma.
+    pub grayscale: bool,
 }
 
 impl Look {
@@ -46,6 +48,35 @@ impl Look {
             } else {
                 None
             },
+            grayscale: false,
+        }
+    }
+
+    /// A wider range of cameras than [`Look::random`], as installed in real picking cells: exposure
+    /// and white balance further off, stronger defocus and sensor noise, heavier JPEG.
+    pub fn realistic<R: Rng>(rng: &mut R, grayscale: bool) -> Self {
+        let a: f32 = rng.random_range(0.0..std::f32::consts::TAU);
+        let g = rng.random_range(0.0..0.5f32);
+        let warm = rng.random_range(-0.15..0.15f32);
+        Self {
+            gradient: [a.cos() * g, a.sin() * g],
+            vignette: rng.random_range(0.0..0.5),
+            exposure: rng.random_range(0.6f32.ln()..1.45f32.ln()).exp(),
+            cast: [1.0 + warm, 1.0 + rng.random_range(-0.05..0.05), 1.0 - warm],
+            blur: match rng.random_range(0..10) {
+                0..4 => 0,
+                4..7 => 1,
+                7..9 => 2,
+                _ => 3,
+            },
+            noise: rng.random_range(0.005..0.06),
+            noise_seed: rng.random(),
+            jpeg_quality: if rng.random_bool(0.5) {
+                Some(rng.random_range(30..92))
+            } else {
+                None
+            },
+            grayscale,
         }
     }
 
@@ -82,6 +113,10 @@ pub fn develop(canvas: &Canvas, look: &Look) -> Result<RgbImage> {
                     + hash2(y as i32, x as i32, look.noise_seed ^ 0x5555)
                     - 1.0;
                 out[k] = color::to_u8(c[k] * light * look.cast[k] + n * look.noise * 1.7);
+            }
+            if look.grayscale {
+                let l = color::to_u8(color::luma(out.map(|v| v as f32 / 255.0)));
+                out = [l; 3];
             }
             img.put_pixel(x as u32, y as u32, image::Rgb(out));
         }

@@ -5,17 +5,24 @@
 //! Concepts, one per file: `noise`/`color` (primitives), `texture` (packaging artwork), `photos` (real
 //! photos as artwork, split by file), `product` (the SKU catalogue), `bin` (the tote), `render` (drawing
 //! one item with its mask), `camera` (lighting, blur, noise, JPEG), `scene` (layout and occlusion),
-//! `patches` (patch photos).
+//! `patches` (patch photos); `art` (the artwork library of photos, icons and fonts), `text` (printed
+//! words), `layout` (packaging composed from the library), `perspective` (camera tilt) and `glare`
+//! (specular spots) for `--art-dir` and `--realism`.
 
+pub mod art;
 pub mod bin;
 pub mod camera;
 pub mod color;
+pub mod glare;
+pub mod layout;
 pub mod noise;
 pub mod patches;
+pub mod perspective;
 pub mod photos;
 pub mod product;
 pub mod render;
 pub mod scene;
+pub mod text;
 pub mod texture;
 
 use std::path::{Path, PathBuf};
@@ -90,6 +97,17 @@ pub struct SynthConfig {
     /// Patch long side range, pixels.
     pub patch_min_size: u32,
     pub patch_max_size: u32,
+    /// Artwork library (`scripts/fetch_art.sh`): packaging composed from photos, icons and fonts of
+    /// this split's sources.
+    pub art_dir: Option<PathBuf>,
+    /// Share of new SKUs whose face is composed from the library (the rest: procedural artwork).
+    pub art_share: f32,
+    /// Share of scenes (and of SKUs' patch sets) drawn with the realistic camera and scene model
+    /// (0 leaves every data set exactly as without the option).
+    pub realism: f32,
+    /// Share of realistic scenes seen by a monochrome camera; half that share of SKUs get monochrome
+    /// patch photos.
+    pub grayscale_fraction: f32,
 }
 
 impl Default for SynthConfig {
@@ -110,6 +128,10 @@ impl Default for SynthConfig {
             crowd_hidden_fraction: 0.7,
             patch_min_size: 96,
             patch_max_size: 160,
+            art_dir: None,
+            art_share: 0.8,
+            realism: 0.0,
+            grayscale_fraction: 0.0,
         }
     }
 }
@@ -150,6 +172,13 @@ impl SynthConfig {
             (0.0..=1.0).contains(&self.camouflage_fraction),
             "camouflage_fraction must be within [0, 1]"
         );
+        for (name, v) in [
+            ("art_share", self.art_share),
+            ("realism", self.realism),
+            ("grayscale_fraction", self.grayscale_fraction),
+        ] {
+            ensure!((0.0..=1.0).contains(&v), "{name} must be within [0, 1]");
+        }
         ensure!(
             self.crowd_hidden_fraction > 0.0 && self.crowd_hidden_fraction <= 1.0,
             "crowd_hidden_fraction must be within (0, 1]"
@@ -191,6 +220,9 @@ fn in_share(i: usize, step: f64, fraction: f32) -> bool {
 const HARD_STEP: f64 = 0.618_034;
 /// The step of camouflage totes.
 const CAMOUFLAGE_STEP: f64 = std::f64::consts::SQRT_2 - 1.0;
+/// The steps of realistic scenes (and SKUs) and of monochrome cameras among them.
+const REALISM_STEP: f64 = 0.754_877_666; // 1 / plastic number
+const GRAYSCALE_STEP: f64 = 0.569_840_291;
 
 fn write_png(img: &RgbImage, path: &Path) -> Result<()> {
     use image::codecs::png::{CompressionType, FilterType, PngEncoder};
@@ -224,7 +256,18 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthSummary> {
         Some(dir) => photos::load(dir, cfg.split)?,
         None => Vec::new(),
     };
-    let art = texture::ArtSources { photos: &photos };
+    let library = match &cfg.art_dir {
+        Some(dir) => Some(art::ArtLibrary::load(dir, cfg.split)?),
+        None => None,
+    };
+    if let Some(lib) = &library {
+        tracing::info!(?lib, split = %cfg.split, "artwork library");
+    }
+    let art = texture::ArtSources {
+        photos: &photos,
+        library: library.as_ref(),
+        library_share: cfg.art_share,
+    };
     let spec = product::CatalogSpec {
         prefix: cfg.split.prefix(),
         count: cfg.skus,
@@ -243,14 +286,17 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthSummary> {
     std::fs::create_dir_all(&patches_dir)
         .with_context(|| format!("creating {}", patches_dir.display()))?;
 
-    let patch_spec = patches::PatchSpec {
-        count: cfg.patches_per_sku,
-        min_size: cfg.patch_min_size,
-        max_size: cfg.patch_max_size,
-    };
     skus.par_iter()
         .enumerate()
         .try_for_each(|(i, sku)| -> Result<()> {
+            let realistic = in_share(i, REALISM_STEP, cfg.realism);
+            let patch_spec = patches::PatchSpec {
+                count: cfg.patches_per_sku,
+                min_size: cfg.patch_min_size,
+                max_size: cfg.patch_max_size,
+                realistic,
+                grayscale: realistic && in_share(i, GRAYSCALE_STEP, cfg.grayscale_fraction * 0.5),
+            };
             let dir = patches_dir.join(&sku.name);
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
             let mut rng = stream(cfg.seed, cfg.split, PURPOSE_PATCH, i as u64);
@@ -281,6 +327,8 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthSummary> {
                 difficulty,
                 lead_sku,
                 camouflage: in_share(i, CAMOUFLAGE_STEP, cfg.camouflage_fraction),
+                realistic: in_share(i, REALISM_STEP, cfg.realism),
+                grayscale: in_share(i, GRAYSCALE_STEP, cfg.grayscale_fraction),
             };
             let sc = scene::render(&spec, &mut rng)?;
             let file_name = format!("{}_{:06}.png", cfg.split.prefix(), i);

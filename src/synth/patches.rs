@@ -10,7 +10,9 @@ use rand::Rng;
 use super::bin;
 use super::camera::{self, Look};
 use super::color;
+use super::glare;
 use super::noise::Fbm;
+use super::perspective::{self, Homography};
 use super::product::Sku;
 use super::render::{self, Canvas, Item, Lighting};
 
@@ -20,6 +22,11 @@ pub struct PatchSpec {
     /// Long side of a patch, pixels, drawn uniformly in [min_size, max_size].
     pub min_size: u32,
     pub max_size: u32,
+    /// Photographed as a WMS operator would (`synth --realism`): harder light, a steeper and tilted
+    /// view, another camera, a looser or tighter crop.
+    pub realistic: bool,
+    /// A monochrome camera (realistic patches only).
+    pub grayscale: bool,
 }
 
 fn neutral_background<R: Rng>(canvas: &mut Canvas, rng: &mut R) {
@@ -59,7 +66,7 @@ pub fn render_one<R: Rng>(sku: &Sku, spec: &PatchSpec, rng: &mut R) -> Result<Rg
         bin::fill_floor(&mut canvas, rng);
     }
     let la: f32 = rng.random_range(0.0..std::f32::consts::TAU);
-    let light = Lighting {
+    let mut light = Lighting {
         dir: [la.cos(), la.sin()],
         length: rng.random_range(0.05..0.3),
         strength: rng.random_range(0.15..0.4),
@@ -68,7 +75,7 @@ pub fn render_one<R: Rng>(sku: &Sku, spec: &PatchSpec, rng: &mut R) -> Result<Rg
     let c = side as f32 / 2.0;
     // The camera a little off the item's axis: a sliver of a side shows, from a different side each time.
     let off: f32 = rng.random_range(0.0..std::f32::consts::TAU);
-    let item = Item {
+    let mut item = Item {
         sku,
         cx: c,
         cy: c,
@@ -80,8 +87,26 @@ pub fn render_one<R: Rng>(sku: &Sku, spec: &PatchSpec, rng: &mut R) -> Result<Rg
         brightness: rng.random_range(0.85..1.15),
         seed: rng.random(),
     };
+    if spec.realistic {
+        // A hand-held phone: nearer, more off-axis, under whatever light the goods-in bay has.
+        light.strength = rng.random_range(0.1..0.6);
+        light.softness = rng.random_range(0.8..8.0);
+        let k = rng.random_range(0.8..1.6);
+        item.camera = [c - off.cos() * extent * k, c - off.sin() * extent * k];
+        item.camera_height = rng.random_range(300.0..800.0) * scale;
+    }
     render::draw_item(&mut canvas, &item, &light, 0);
-    let img = camera::develop(&canvas, &Look::mild(rng))?;
+    let img = if spec.realistic {
+        glare::add(&mut canvas, &[sku.gloss], rng);
+        if rng.random_bool(0.7) {
+            canvas = perspective::warp(&canvas, &Homography::random_tilt(rng, side, side, 0.18));
+        }
+        let mut look = Look::realistic(rng, spec.grayscale);
+        look.blur = look.blur.min(1);
+        camera::develop(&canvas, &look)?
+    } else {
+        camera::develop(&canvas, &Look::mild(rng))?
+    };
 
     // Tight box of the item, a small margin, then no more elongated than 4:3 where the canvas allows.
     let (mut x0, mut y0, mut x1, mut y1) = (side, side, 0, 0);
@@ -97,7 +122,12 @@ pub fn render_one<R: Rng>(sku: &Sku, spec: &PatchSpec, rng: &mut R) -> Result<Rg
     }
     anyhow::ensure!(x1 > x0 && y1 > y0, "patch render of {} is empty", sku.name);
     let (mut bw, mut bh) = ((x1 - x0) as f32, (y1 - y0) as f32);
-    let margin = rng.random_range(0.04..0.12) * bw.max(bh);
+    let margin = if spec.realistic {
+        // From a little inside the item (a tight phone crop) to a loose one.
+        rng.random_range(-0.06..0.25)
+    } else {
+        rng.random_range(0.04..0.12)
+    } * bw.max(bh);
     bw += 2.0 * margin;
     bh += 2.0 * margin;
     let (bw, bh) = (bw.max(bh * 0.75), bh.max(bw * 0.75));

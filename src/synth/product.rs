@@ -206,7 +206,7 @@ mod tests {
         let skus = catalog(
             &spec,
             &mut SmallRng::seed_from_u64(1),
-            &ArtSources { photos: &[] },
+            &ArtSources::photos(&[]),
         );
         assert_eq!(skus.len(), 20);
         for (i, s) in skus.iter().enumerate() {

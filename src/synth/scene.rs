@@ -9,6 +9,8 @@ use rand::Rng;
 
 use super::bin;
 use super::camera::{self, Look};
+use super::glare;
+use super::perspective::{self, Homography};
 use super::product::Sku;
 use super::render::{self, Canvas, Item, Lighting};
 
@@ -38,6 +40,11 @@ pub struct SceneSpec<'a> {
     /// A tote of the lead SKU's packaging colour: only its edges separate it from the floor (meant as
     /// a hard case for masks; stage 15 turned out no worse on it, README).
     pub camouflage: bool,
+    /// Draw the scene with the wider camera and scene model of `synth --realism`: item scale 0.55x to
+    /// 1.45x, harder and softer shadows, glare, camera tilt and [`Look::realistic`].
+    pub realistic: bool,
+    /// A monochrome camera (realistic scenes only).
+    pub grayscale: bool,
 }
 
 /// One instance in the finished image.
@@ -146,10 +153,11 @@ fn place<R: Rng>(
     spec: &SceneSpec,
     items: &[usize],
     floor: &bin::Floor,
+    zoom_factor: f32,
     rng: &mut R,
 ) -> Vec<Placed> {
     let hard = spec.difficulty == Difficulty::Hard;
-    let s = spec.width as f32 / 640.0;
+    let s = spec.width as f32 / 640.0 * zoom_factor;
     let zoom = if hard {
         rng.random_range(0.7..1.05)
     } else {
@@ -241,11 +249,20 @@ fn place<R: Rng>(
 pub fn render<R: Rng>(spec: &SceneSpec, rng: &mut R) -> Result<Scene> {
     let (w, h) = (spec.width, spec.height);
     let la: f32 = rng.random_range(0.0..std::f32::consts::TAU);
-    let light = Lighting {
+    let mut light = Lighting {
         dir: [la.cos(), la.sin()],
         length: rng.random_range(0.1..0.45),
         strength: rng.random_range(0.2..0.5),
         softness: rng.random_range(1.5..7.0),
+    };
+    // Realistic scenes draw their extra parameters after the usual ones, so that turning the option
+    // off leaves every other scene as it was.
+    let zoom_factor = if spec.realistic {
+        light.strength = rng.random_range(0.12..0.65);
+        light.softness = rng.random_range(0.4..10.0);
+        rng.random_range(0.55f32.ln()..1.45f32.ln()).exp()
+    } else {
+        1.0
     };
     let mut canvas = Canvas::new(w, h, [0.0; 3]);
     // Light comes from the side opposite to where shadows fall.
@@ -257,7 +274,7 @@ pub fn render<R: Rng>(spec: &SceneSpec, rng: &mut R) -> Result<Scene> {
     let floor = bin::draw(&mut canvas, rng, [-light.dir[0], -light.dir[1]], camouflage);
     let mut items = pick_items(spec, rng);
     items.shuffle(rng);
-    let placed = place(spec, &items, &floor, rng);
+    let placed = place(spec, &items, &floor, zoom_factor, rng);
     let camera = [
         w as f32 * rng.random_range(0.4..0.6),
         h as f32 * rng.random_range(0.4..0.6),
@@ -279,6 +296,19 @@ pub fn render<R: Rng>(spec: &SceneSpec, rng: &mut R) -> Result<Scene> {
             seed: rng.random(),
         };
         unoccluded.push(render::draw_item(&mut canvas, &item, &light, k as u16));
+    }
+    if spec.realistic {
+        let gloss: Vec<f32> = placed.iter().map(|p| spec.skus[p.sku].gloss).collect();
+        glare::add(&mut canvas, &gloss, rng);
+        if rng.random_bool(0.7) {
+            let hm = Homography::random_tilt(rng, w, h, 0.12);
+            canvas = perspective::warp(&canvas, &hm);
+            // Unoccluded areas scale with the view: by the image area over the source quad's.
+            let k = perspective::area_ratio(&hm, w, h);
+            for u in &mut unoccluded {
+                *u = (*u as f64 * k).round() as usize;
+            }
+        }
     }
     let mut visible = vec![0usize; placed.len()];
     for &o in &canvas.owner {
@@ -303,6 +333,11 @@ pub fn render<R: Rng>(spec: &SceneSpec, rng: &mut R) -> Result<Scene> {
             unoccluded: unoccluded[k],
         });
     }
-    let image = camera::develop(&canvas, &Look::random(rng))?;
+    let look = if spec.realistic {
+        Look::realistic(rng, spec.grayscale)
+    } else {
+        Look::random(rng)
+    };
+    let image = camera::develop(&canvas, &look)?;
     Ok(Scene { image, instances })
 }

@@ -48,6 +48,12 @@ impl Texture {
 
     #[inline]
     fn put(&mut self, x: usize, y: usize, c: Rgb, alpha: f32) {
+        self.blend(x, y, c, alpha);
+    }
+
+    /// Mixes `c` into texel (x, y) with opacity `alpha`.
+    #[inline]
+    pub(super) fn blend(&mut self, x: usize, y: usize, c: Rgb, alpha: f32) {
         let p = &mut self.data[y * self.w + x];
         *p = color::mix(*p, c, alpha);
     }
@@ -158,7 +164,7 @@ impl Texture {
         t
     }
 
-    fn fill_rect(&mut self, x0: f32, y0: f32, x1: f32, y1: f32, c: Rgb, alpha: f32) {
+    pub(super) fn fill_rect(&mut self, x0: f32, y0: f32, x1: f32, y1: f32, c: Rgb, alpha: f32) {
         let xa = x0.max(0.0) as usize;
         let ya = y0.max(0.0) as usize;
         let xb = (x1.min(self.w as f32).max(0.0)) as usize;
@@ -171,7 +177,7 @@ impl Texture {
     }
 
     /// Fills pixels where `inside(x, y)` (pixel centres) within a bounding box.
-    fn fill_where(&mut self, bbox: [f32; 4], c: Rgb, inside: impl Fn(f32, f32) -> bool) {
+    pub(super) fn fill_where(&mut self, bbox: [f32; 4], c: Rgb, inside: impl Fn(f32, f32) -> bool) {
         let xa = bbox[0].max(0.0) as usize;
         let ya = bbox[1].max(0.0) as usize;
         let xb = (bbox[2].min(self.w as f32).max(0.0)) as usize;
@@ -186,13 +192,32 @@ impl Texture {
     }
 }
 
-/// What the artwork may borrow from: real photos of this split (may be empty).
+/// What the artwork may borrow from: real photos of this split (may be empty), and the artwork
+/// library that composes a share `library_share` of the faces.
 pub struct ArtSources<'a> {
     pub photos: &'a [Texture],
+    pub library: Option<&'a super::art::ArtLibrary>,
+    pub library_share: f32,
+}
+
+impl<'a> ArtSources<'a> {
+    /// Procedural artwork and `photos` only.
+    pub fn photos(photos: &'a [Texture]) -> Self {
+        Self {
+            photos,
+            library: None,
+            library_share: 0.0,
+        }
+    }
 }
 
 /// Draws one packaging face of `w`x`h` texels.
 pub fn packaging<R: Rng>(rng: &mut R, w: usize, h: usize, src: &ArtSources) -> Texture {
+    if let Some(lib) = src.library {
+        if rng.random_bool(src.library_share as f64) {
+            return super::layout::compose(rng, w, h, lib);
+        }
+    }
     let (wf, hf) = (w as f32, h as f32);
     let base = color::packaging(rng);
     let use_photo = !src.photos.is_empty() && rng.random_bool(0.3);
@@ -277,7 +302,7 @@ pub fn packaging<R: Rng>(rng: &mut R, w: usize, h: usize, src: &ArtSources) -> T
     t
 }
 
-fn background<R: Rng>(rng: &mut R, w: usize, h: usize, base: Rgb) -> Texture {
+pub(super) fn background<R: Rng>(rng: &mut R, w: usize, h: usize, base: Rgb) -> Texture {
     let mut t = Texture::filled(w, h, base);
     let other = if rng.random_bool(0.5) {
         color::packaging(rng)
@@ -309,7 +334,7 @@ fn background<R: Rng>(rng: &mut R, w: usize, h: usize, base: Rgb) -> Texture {
     t
 }
 
-fn stripes<R: Rng>(rng: &mut R, t: &mut Texture) {
+pub(super) fn stripes<R: Rng>(rng: &mut R, t: &mut Texture) {
     let c = color::packaging(rng);
     let period = rng.random_range(6.0..24.0f32);
     let duty = rng.random_range(0.3..0.6f32);
@@ -329,7 +354,7 @@ fn stripes<R: Rng>(rng: &mut R, t: &mut Texture) {
     });
 }
 
-fn logo<R: Rng>(rng: &mut R, t: &mut Texture) {
+pub(super) fn logo<R: Rng>(rng: &mut R, t: &mut Texture) {
     let (wf, hf) = (t.w as f32, t.h as f32);
     let r = rng.random_range(0.08..0.25) * wf.min(hf);
     let (cx, cy) = (
@@ -388,7 +413,7 @@ fn logo<R: Rng>(rng: &mut R, t: &mut Texture) {
 }
 
 /// A dot or checker pattern over one panel.
-fn dots<R: Rng>(rng: &mut R, t: &mut Texture) {
+pub(super) fn dots<R: Rng>(rng: &mut R, t: &mut Texture) {
     let c = color::packaging(rng);
     let p = rng.random_range(8.0..20.0f32);
     let r = p * rng.random_range(0.2..0.4);
@@ -517,7 +542,7 @@ fn text_lines<R: Rng>(rng: &mut R, t: &mut Texture) {
     }
 }
 
-fn barcode<R: Rng>(rng: &mut R, t: &mut Texture) {
+pub(super) fn barcode<R: Rng>(rng: &mut R, t: &mut Texture) {
     let (wf, hf) = (t.w as f32, t.h as f32);
     let (bw, bh) = (
         rng.random_range(0.18..0.3) * wf,
@@ -550,7 +575,7 @@ mod tests {
 
     #[test]
     fn packaging_is_deterministic_and_not_flat() {
-        let src = ArtSources { photos: &[] };
+        let src = ArtSources::photos(&[]);
         let a = packaging(&mut SmallRng::seed_from_u64(5), 128, 96, &src);
         let b = packaging(&mut SmallRng::seed_from_u64(5), 128, 96, &src);
         assert_eq!(a.data, b.data);
