@@ -24,9 +24,17 @@ pub struct ServeConfig {
     /// gRPC listen address.
     #[arg(long, env = "SKUPATCH_LISTEN", default_value = "127.0.0.1:50051")]
     pub listen: SocketAddr,
-    /// sqlx SQLite URL (or a plain file path).
+    /// Registry database: a SQLite URL or plain file path (embedded, one process), or
+    /// `postgres://user:password@host:port/db` (shared by a fleet of replicas).
     #[arg(long, env = "SKUPATCH_DATABASE", default_value = DEFAULT_DATABASE)]
     pub database: String,
+    /// Database connections this process keeps at most (PostgreSQL: budget replicas x this under
+    /// the server's max_connections).
+    #[arg(long, env = "SKUPATCH_DATABASE_MAX_CONNECTIONS", default_value_t = 4)]
+    pub database_max_connections: u32,
+    /// How often health pings the database (NOT_SERVING while it does not answer).
+    #[arg(long, env = "SKUPATCH_HEALTH_CHECK_INTERVAL_MS", default_value_t = 1000)]
+    pub health_check_interval_ms: u64,
     /// Checkpoint directory (config.json + model.safetensors).
     #[arg(long, env = "SKUPATCH_MODEL", default_value = DEFAULT_MODEL_DIR)]
     pub model: PathBuf,
@@ -91,6 +99,10 @@ impl ServeConfig {
             max_wait: Duration::from_millis(self.max_wait_ms),
             max_queue: self.max_queue.max(1),
         }
+    }
+
+    pub fn health_check_interval(&self) -> Duration {
+        Duration::from_millis(self.health_check_interval_ms.max(50))
     }
 
     pub fn max_message_bytes(&self) -> usize {

@@ -1,33 +1,131 @@
-//! SKU registry storage: SQLite durability, replace/append semantics, pagination, and the
-//! version-tagged embedding cache.
+//! SKU registry storage on both backends (embedded SQLite and PostgreSQL): durability,
+//! replace/append semantics, pagination, the version-tagged embedding cache, and writers from
+//! several store instances (replicas) on one database. Every test runs once per backend
+//! (`<test>::sqlite`, `<test>::postgres`); the PostgreSQL half needs SKUPATCH_TEST_POSTGRES_URL.
+
+mod support;
 
 use std::collections::BTreeSet;
-use std::path::Path;
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use skupatch::store::{
-    AddPatches, Embedding, RegisterSku, SkuRecord, Store, StoreConfig, StoreError,
+    AddPatches, BackendKind, Claim, Embedding, RegisterSku, SkuRecord, Store, StoreConfig,
+    StoreError,
 };
 use sqlx::Connection;
 use tempfile::TempDir;
 
-fn config(url: String) -> StoreConfig {
-    StoreConfig {
-        url,
-        max_connections: 4,
-        embedding_cache_capacity: 1024,
+/// One empty database of either backend, and raw access to it that bypasses the store.
+enum TestDb {
+    Sqlite(TempDir),
+    Postgres(String),
+}
+
+impl TestDb {
+    fn sqlite() -> Self {
+        Self::Sqlite(TempDir::new().unwrap())
+    }
+
+    async fn postgres(test: &str) -> Option<Self> {
+        let admin = support::postgres_admin_url(test)?;
+        Some(Self::Postgres(support::fresh_database(&admin).await))
+    }
+
+    fn kind(&self) -> BackendKind {
+        match self {
+            Self::Sqlite(_) => BackendKind::Sqlite,
+            Self::Postgres(_) => BackendKind::Postgres,
+        }
+    }
+
+    fn sqlite_file(&self) -> Option<PathBuf> {
+        match self {
+            Self::Sqlite(dir) => Some(dir.path().join("registry.db")),
+            Self::Postgres(_) => None,
+        }
+    }
+
+    /// SQLite as a plain path (the store also accepts that).
+    fn url(&self) -> String {
+        match self {
+            Self::Sqlite(_) => self.sqlite_file().unwrap().display().to_string(),
+            Self::Postgres(url) => url.clone(),
+        }
+    }
+
+    fn config(&self, cache: usize) -> StoreConfig {
+        StoreConfig {
+            url: self.url(),
+            max_connections: 4,
+            embedding_cache_capacity: cache,
+        }
+    }
+
+    /// A new store instance on this database: its own pools and cache, like another process.
+    async fn open(&self) -> Store {
+        self.open_with_cache(1024).await
+    }
+
+    async fn open_with_cache(&self, cache: usize) -> Store {
+        let store = Store::open(&self.config(cache)).await.expect("open store");
+        assert_eq!(store.kind(), self.kind());
+        store
+    }
+
+    /// `sql` (one `$1` parameter: a sku_id) -> one scalar, on a raw connection.
+    async fn scalar<T>(&self, sql: &'static str, sku_id: &str) -> T
+    where
+        T: Send + Unpin,
+        T: for<'r> sqlx::Decode<'r, sqlx::Sqlite> + sqlx::Type<sqlx::Sqlite>,
+        T: for<'r> sqlx::Decode<'r, sqlx::Postgres> + sqlx::Type<sqlx::Postgres>,
+    {
+        match self {
+            Self::Sqlite(_) => {
+                let url = format!("sqlite://{}", self.url());
+                let mut conn = sqlx::SqliteConnection::connect(&url).await.unwrap();
+                sqlx::query_scalar(sql)
+                    .bind(sku_id)
+                    .fetch_one(&mut conn)
+                    .await
+                    .expect(sql)
+            }
+            Self::Postgres(url) => {
+                let mut conn = sqlx::PgConnection::connect(url).await.unwrap();
+                sqlx::query_scalar(sql)
+                    .bind(sku_id)
+                    .fetch_one(&mut conn)
+                    .await
+                    .expect(sql)
+            }
+        }
+    }
+
+    async fn count(&self, sql: &'static str, sku_id: &str) -> i64 {
+        self.scalar::<i64>(sql, sku_id).await
     }
 }
 
-fn db_path(dir: &TempDir) -> String {
-    dir.path().join("registry.db").display().to_string()
-}
+/// `name::sqlite` and `name::postgres`, each running `async fn name(db: &TestDb)` on an empty
+/// database of its backend.
+macro_rules! on_both_backends {
+    ($($name:ident),* $(,)?) => {$(
+        mod $name {
+            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+            async fn sqlite() {
+                super::$name(&super::TestDb::sqlite()).await;
+            }
 
-async fn open(dir: &TempDir) -> Store {
-    Store::open(&config(db_path(dir)))
-        .await
-        .expect("open store")
+            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+            async fn postgres() {
+                let test = concat!(stringify!($name), "::postgres");
+                if let Some(db) = super::TestDb::postgres(test).await {
+                    super::$name(&db).await;
+                }
+            }
+        }
+    )*};
 }
 
 fn emb(model_id: &str, data: &[u8]) -> Embedding {
@@ -71,25 +169,8 @@ fn bytes(v: Vec<Option<Arc<Vec<u8>>>>) -> Vec<Option<Vec<u8>>> {
         .collect()
 }
 
-/// A raw connection to the same file, bypassing the store (and its cache).
-async fn raw(dir: &TempDir) -> sqlx::SqliteConnection {
-    sqlx::SqliteConnection::connect(&format!("sqlite://{}", db_path(dir)))
-        .await
-        .expect("raw connection")
-}
-
-async fn raw_count(conn: &mut sqlx::SqliteConnection, sql: &'static str, sku_id: &str) -> i64 {
-    sqlx::query_scalar(sql)
-        .bind(sku_id)
-        .fetch_one(conn)
-        .await
-        .expect("count")
-}
-
-#[tokio::test]
-async fn lifecycle_register_get_list_delete() {
-    let dir = TempDir::new().unwrap();
-    let store = open(&dir).await;
+async fn lifecycle_register_get_list_delete(db: &TestDb) {
+    let store = db.open().await;
     assert_eq!(store.count_skus().await.unwrap(), 0);
     assert_eq!(store.get_sku("a").await.unwrap(), None);
 
@@ -156,10 +237,8 @@ async fn lifecycle_register_get_list_delete() {
     store.close().await;
 }
 
-#[tokio::test]
-async fn register_again_replaces_patches_keeps_created_at_and_drops_embeddings() {
-    let dir = TempDir::new().unwrap();
-    let store = open(&dir).await;
+async fn register_again_replaces_patches_keeps_created_at_and_drops_embeddings(db: &TestDb) {
+    let store = db.open().await;
     let first = register(
         &store,
         "sku",
@@ -203,10 +282,7 @@ async fn register_again_replaces_patches_keeps_created_at_and_drops_embeddings()
             "old {model} embedding must be gone"
         );
     }
-    let mut conn = raw(&dir).await;
-    let rows = raw_count(
-        &mut conn,
-        "SELECT COUNT(*) FROM embeddings WHERE sku_id = ?1",
+    let rows = db.count("SELECT COUNT(*) FROM embeddings WHERE sku_id = $1",
         "sku",
     )
     .await;
@@ -223,10 +299,8 @@ async fn register_again_replaces_patches_keeps_created_at_and_drops_embeddings()
     );
 }
 
-#[tokio::test]
-async fn add_patches_enforces_limit_version_and_existence() {
-    let dir = TempDir::new().unwrap();
-    let store = open(&dir).await;
+async fn add_patches_enforces_limit_version_and_existence(db: &TestDb) {
+    let store = db.open().await;
     let old = patches("old", 2);
     let rec = register(&store, "sku", &old, None).await;
     let v = rec.patches_version;
@@ -340,10 +414,8 @@ async fn add_patches_enforces_limit_version_and_existence() {
     assert!(matches!(stale, StoreError::Conflict(_)), "{stale:?}");
 }
 
-#[tokio::test]
-async fn failed_add_patches_leaves_data_and_cache_intact() {
-    let dir = TempDir::new().unwrap();
-    let store = open(&dir).await;
+async fn failed_add_patches_leaves_data_and_cache_intact(db: &TestDb) {
+    let store = db.open().await;
     let p = patches("p", 3);
     let before = register(&store, "sku", &p, Some(emb("m1", b"good"))).await;
     // Cache the embedding, so a wrongly applied write would have to go through the cache too.
@@ -377,26 +449,21 @@ async fn failed_add_patches_leaves_data_and_cache_intact() {
     // And on disk, seen from a store with a cold cache.
     store.close().await;
     drop(store);
-    let reopened = open(&dir).await;
+    let reopened = db.open().await;
     assert_eq!(reopened.get_sku("sku").await.unwrap(), Some(before.clone()));
     assert_eq!(
         bytes(reopened.get_embeddings(&ids(&["sku"]), "m1").await.unwrap()),
         vec![Some(b"good".to_vec())]
     );
-    let mut conn = raw(&dir).await;
-    let n = raw_count(
-        &mut conn,
-        "SELECT COUNT(*) FROM patches WHERE sku_id = ?1",
+    let n = db.count("SELECT COUNT(*) FROM patches WHERE sku_id = $1",
         "sku",
     )
     .await;
     assert_eq!(n, 3);
 }
 
-#[tokio::test]
-async fn pagination_visits_each_sku_once_in_order_while_inserting() {
-    let dir = TempDir::new().unwrap();
-    let store = open(&dir).await;
+async fn pagination_visits_each_sku_once_in_order_while_inserting(db: &TestDb) {
+    let store = db.open().await;
     let name = |i: u32| format!("s-{i:03}");
     let mut initial = BTreeSet::new();
     for i in (0..60).step_by(2) {
@@ -468,11 +535,16 @@ async fn pagination_visits_each_sku_once_in_order_while_inserting() {
     assert_eq!((all.len() as u32, more), (total, false));
 }
 
-#[tokio::test]
-async fn everything_survives_reopening_the_file() {
-    let dir = TempDir::new().unwrap();
-    let url = format!("sqlite://{}?mode=rwc", db_path(&dir));
-    let store = Store::open(&config(url)).await.unwrap();
+async fn everything_survives_reopening_the_file(db: &TestDb) {
+    // SQLite: first through a `sqlite://...?mode=rwc` URL, reopened below through a plain path.
+    let first = match db.sqlite_file() {
+        Some(file) => StoreConfig {
+            url: format!("sqlite://{}?mode=rwc", file.display()),
+            ..db.config(1024)
+        },
+        None => db.config(1024),
+    };
+    let store = Store::open(&first).await.unwrap();
     register(
         &store,
         "a",
@@ -497,10 +569,10 @@ async fn everything_survives_reopening_the_file() {
         })
         .await
         .unwrap();
-    assert!(
-        Path::new(&format!("{}-wal", db_path(&dir))).exists(),
-        "journal_mode=WAL"
-    );
+    if let Some(file) = db.sqlite_file() {
+        let wal = format!("{}-wal", file.display());
+        assert!(std::path::Path::new(&wal).exists(), "journal_mode=WAL");
+    }
 
     let (before, _) = store.list_skus(None, 100).await.unwrap();
     let mut patches_before = Vec::new();
@@ -513,7 +585,7 @@ async fn everything_survives_reopening_the_file() {
     store.close().await;
     drop(store);
 
-    let store = open(&dir).await; // plain path this time
+    let store = db.open().await; // SQLite: a plain path this time
     let (after, more) = store.list_skus(None, 100).await.unwrap();
     assert!(!more);
     assert_eq!(after, before);
@@ -524,7 +596,7 @@ async fn everything_survives_reopening_the_file() {
     assert_eq!(
         store.cache_stats().hits,
         0,
-        "served from SQLite, not memory"
+        "served from the database, not memory"
     );
     assert_eq!(m1_after, m1_before);
     assert_eq!(
@@ -539,10 +611,8 @@ async fn everything_survives_reopening_the_file() {
     assert_eq!(store.count_skus().await.unwrap(), 3);
 }
 
-#[tokio::test]
-async fn delete_cascades_to_patches_and_embeddings() {
-    let dir = TempDir::new().unwrap();
-    let store = open(&dir).await;
+async fn delete_cascades_to_patches_and_embeddings(db: &TestDb) {
+    let store = db.open().await;
     let rec = register(&store, "gone", &patches("g", 4), Some(emb("m1", b"e1"))).await;
     store
         .put_embedding("gone", rec.patches_version, emb("m2", b"e2"))
@@ -555,17 +625,14 @@ async fn delete_cascades_to_patches_and_embeddings() {
         .unwrap();
 
     assert!(store.delete_sku("gone").await.unwrap());
-    let mut conn = raw(&dir).await;
     for sql in [
-        "SELECT COUNT(*) FROM patches WHERE sku_id = ?1",
-        "SELECT COUNT(*) FROM embeddings WHERE sku_id = ?1",
+        "SELECT COUNT(*) FROM patches WHERE sku_id = $1",
+        "SELECT COUNT(*) FROM embeddings WHERE sku_id = $1",
     ] {
-        assert_eq!(raw_count(&mut conn, sql, "gone").await, 0, "{sql}");
+        assert_eq!(db.count(sql, "gone").await, 0, "{sql}");
     }
     assert_eq!(
-        raw_count(
-            &mut conn,
-            "SELECT COUNT(*) FROM patches WHERE sku_id = ?1",
+        db.count("SELECT COUNT(*) FROM patches WHERE sku_id = $1",
             "kept"
         )
         .await,
@@ -593,13 +660,11 @@ async fn delete_cascades_to_patches_and_embeddings() {
     );
 }
 
-#[tokio::test]
-async fn stale_embedding_never_served_after_patch_change() {
-    let dir = TempDir::new().unwrap();
-    let store = open(&dir).await;
+async fn stale_embedding_never_served_after_patch_change(db: &TestDb) {
+    let store = db.open().await;
     // A second store on the same file: its own cache, never invalidated by `store`'s writes, like
     // a second server process. Only the version check can keep it correct.
-    let other = open(&dir).await;
+    let other = db.open().await;
     let rec = register(&store, "sku", &patches("a", 2), Some(emb("m1", b"E1"))).await;
     let one = ids(&["sku"]);
     for s in [&store, &other] {
@@ -675,10 +740,8 @@ async fn stale_embedding_never_served_after_patch_change() {
     assert_eq!(store.skus_missing_embedding("m1", 10).await.unwrap(), one);
 }
 
-#[tokio::test]
-async fn concurrent_registrations_all_succeed() {
-    let dir = TempDir::new().unwrap();
-    let store = open(&dir).await;
+async fn concurrent_registrations_all_succeed(db: &TestDb) {
+    let store = db.open().await;
     let started = Instant::now();
     let mut tasks = Vec::new();
     for t in 0..8 {
@@ -738,10 +801,8 @@ async fn concurrent_registrations_all_succeed() {
     }
 }
 
-#[tokio::test]
-async fn cache_returns_bytes_identical_to_database() {
-    let dir = TempDir::new().unwrap();
-    let store = open(&dir).await;
+async fn cache_returns_bytes_identical_to_database(db: &TestDb) {
+    let store = db.open().await;
     let mut expected = Vec::new();
     let mut sku_ids = Vec::new();
     for i in 0..10u32 {
@@ -753,7 +814,7 @@ async fn cache_returns_bytes_identical_to_database() {
         sku_ids.push(id);
     }
     // Writes seed the cache; a fresh store on the same file reads through SQLite first.
-    let cold = open(&dir).await;
+    let cold = db.open().await;
     let t0 = Instant::now();
     let from_db = bytes(cold.get_embeddings(&sku_ids, "m1").await.unwrap());
     let miss_time = t0.elapsed();
@@ -771,24 +832,18 @@ async fn cache_returns_bytes_identical_to_database() {
     );
 
     // Byte-for-byte against the table itself.
-    let mut conn = raw(&dir).await;
     for (id, want) in sku_ids.iter().zip(&expected) {
-        let raw_bytes: Vec<u8> =
-            sqlx::query_scalar("SELECT data FROM embeddings WHERE sku_id = ?1 AND model_id = 'm1'")
-                .bind(id)
-                .fetch_one(&mut conn)
-                .await
-                .unwrap();
+        let raw_bytes: Vec<u8> = db
+            .scalar(
+                "SELECT data FROM embeddings WHERE sku_id = $1 AND model_id = 'm1'",
+                id,
+            )
+            .await;
         assert_eq!(Some(&raw_bytes), want.as_ref());
     }
 
     // Duplicates and order follow the request; a cache smaller than the request stays correct.
-    let tiny = Store::open(&StoreConfig {
-        embedding_cache_capacity: 3,
-        ..config(db_path(&dir))
-    })
-    .await
-    .unwrap();
+    let tiny = db.open_with_cache(3).await;
     let order = ids(&["sku-9", "sku-0", "sku-9", "sku-4"]);
     let want = vec![
         expected[9].clone(),
@@ -808,3 +863,155 @@ async fn cache_returns_bytes_identical_to_database() {
     }
     assert!(tiny.cache_len() <= 3);
 }
+
+async fn concurrent_appends_from_two_instances_one_wins_the_other_conflicts(db: &TestDb) {
+    // Two instances (replicas) read the same version, embed, and append at the same moment.
+    let a = db.open().await;
+    let b = db.open().await;
+    let rec = register(&a, "sku", &patches("base", 2), Some(emb("m1", b"base"))).await;
+    for round in 0..5 {
+        let (version, before) = a.get_patches("sku").await.unwrap().unwrap();
+        let (pa, pb) = (patches(&format!("a{round}"), 1), patches(&format!("b{round}"), 1));
+        let append = |store: &Store, p: &[Vec<u8>], tag: &'static str| {
+            let store = store.clone();
+            let p = p.to_vec();
+            tokio::spawn(async move {
+                store
+                    .add_patches(AddPatches {
+                        sku_id: "sku",
+                        patches: &p,
+                        expected_version: version,
+                        max_total: 32,
+                        embedding: Some(emb("m1", tag.as_bytes())),
+                    })
+                    .await
+            })
+        };
+        let (ra, rb) = (append(&a, &pa, "A"), append(&b, &pb, "B"));
+        let (ra, rb) = (ra.await.unwrap(), rb.await.unwrap());
+        let (winner, winner_tag) = match (&ra, &rb) {
+            (Ok(_), Err(StoreError::Conflict(_))) => (&pa, "A"),
+            (Err(StoreError::Conflict(_)), Ok(_)) => (&pb, "B"),
+            other => panic!("round {round}: want exactly one Ok and one Conflict, got {other:?}"),
+        };
+        // No lost update, no half-written SKU: the winner's patch on top of the old set, and
+        // the winner's embedding, seen the same through both instances.
+        let (v2, after) = b.get_patches("sku").await.unwrap().unwrap();
+        assert!(v2 > version);
+        assert_eq!(after, [before, winner.clone()].concat(), "round {round}");
+        for s in [&a, &b] {
+            assert_eq!(
+                bytes(s.get_embeddings(&ids(&["sku"]), "m1").await.unwrap()),
+                vec![Some(winner_tag.as_bytes().to_vec())]
+            );
+        }
+    }
+    let end = b.get_sku("sku").await.unwrap().unwrap();
+    assert_eq!(end.patch_count, 2 + 5);
+    assert_eq!(end.created_at_ms, rec.created_at_ms);
+}
+
+async fn instances_opening_at_once_migrate_once(db: &TestDb) {
+    // Replicas starting together on an empty database: every one opens, the schema exists once.
+    // SQLite serves one process (sqlx takes no migration lock there): its instances open in turn.
+    if db.kind() == BackendKind::Sqlite {
+        db.open().await.close().await;
+    }
+    let opened = futures_join_all((0..4).map(|_| {
+        let cfg = db.config(16);
+        tokio::spawn(async move { Store::open(&cfg).await })
+    }))
+    .await;
+    let stores: Vec<Store> = opened
+        .into_iter()
+        .map(|r| r.unwrap().expect("concurrent open"))
+        .collect();
+    register(&stores[0], "x", &patches("x", 1), None).await;
+    for s in &stores {
+        assert_eq!(s.count_skus().await.unwrap(), 1);
+    }
+    let applied = db
+        .count("SELECT COUNT(*) FROM _sqlx_migrations WHERE $1 <> ''", "-")
+        .await;
+    let expected = match db.kind() {
+        BackendKind::Sqlite => 2,
+        BackendKind::Postgres => 1,
+    };
+    assert_eq!(applied, expected, "each migration recorded once");
+}
+
+/// Awaits every handle in order (tokio has no join_all and this crate does not pull `futures`).
+async fn futures_join_all<T>(
+    handles: impl Iterator<Item = tokio::task::JoinHandle<T>>,
+) -> Vec<Result<T, tokio::task::JoinError>> {
+    let handles: Vec<_> = handles.collect();
+    let mut out = Vec::with_capacity(handles.len());
+    for h in handles {
+        out.push(h.await);
+    }
+    out
+}
+
+async fn embedding_claims_go_to_one_caller_until_they_expire(db: &TestDb) {
+    let a = db.open().await;
+    let b = db.open().await;
+    let rec = register(&a, "sku", &patches("p", 1), None).await;
+    let claim = |timeout_ms: u64, version: i64| Claim {
+        sku_id: "sku",
+        model_id: "m-new",
+        patches_version: version,
+        timeout: Duration::from_millis(timeout_ms),
+    };
+    let v = rec.patches_version;
+    assert!(a.claim_embedding(claim(60_000, v)).await.unwrap());
+    assert!(!b.claim_embedding(claim(60_000, v)).await.unwrap(), "held");
+    assert!(!a.claim_embedding(claim(60_000, v)).await.unwrap(), "held, also for its holder");
+    // Another model is another claim.
+    assert!(b
+        .claim_embedding(Claim {
+            model_id: "m-other",
+            ..claim(60_000, v)
+        })
+        .await
+        .unwrap());
+    // Expired: the next caller takes it over.
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    assert!(b.claim_embedding(claim(10, v)).await.unwrap(), "expired claim taken over");
+    assert!(!a.claim_embedding(claim(60_000, v)).await.unwrap());
+    // A new patch set makes the old claim moot.
+    let rec2 = register(&b, "sku", &patches("q", 2), None).await;
+    assert!(a
+        .claim_embedding(claim(60_000, rec2.patches_version))
+        .await
+        .unwrap());
+    // Unknown SKUs cannot be claimed; deleting a SKU drops its claims.
+    assert!(!a
+        .claim_embedding(Claim {
+            sku_id: "ghost",
+            ..claim(60_000, 1)
+        })
+        .await
+        .unwrap());
+    assert!(a.delete_sku("sku").await.unwrap());
+    assert_eq!(
+        db.count("SELECT COUNT(*) FROM embedding_claims WHERE sku_id = $1", "sku")
+            .await,
+        0
+    );
+}
+
+on_both_backends!(
+    lifecycle_register_get_list_delete,
+    register_again_replaces_patches_keeps_created_at_and_drops_embeddings,
+    add_patches_enforces_limit_version_and_existence,
+    failed_add_patches_leaves_data_and_cache_intact,
+    pagination_visits_each_sku_once_in_order_while_inserting,
+    everything_survives_reopening_the_file,
+    delete_cascades_to_patches_and_embeddings,
+    stale_embedding_never_served_after_patch_change,
+    concurrent_registrations_all_succeed,
+    cache_returns_bytes_identical_to_database,
+    concurrent_appends_from_two_instances_one_wins_the_other_conflicts,
+    instances_opening_at_once_migrate_once,
+    embedding_claims_go_to_one_caller_until_they_expire,
+);

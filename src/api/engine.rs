@@ -2,6 +2,7 @@
 //! model is found (memory LRU, SQLite) or computed from the stored patches after a checkpoint change.
 
 use std::sync::Arc;
+use std::time::Duration;
 
 use image::RgbImage;
 
@@ -11,7 +12,13 @@ use crate::imageio::{self, DecodeLimits};
 use crate::model::net::PatchEmbedding;
 use crate::pipeline::{Pipeline, SegmentItem, SegmentRunner};
 use crate::postprocess::RawDetections;
-use crate::store::{Embedding, Store};
+use crate::store::{Claim, Embedding, Store};
+
+/// How long a claim on computing an embedding holds before another caller takes it over; well
+/// above the few seconds 32 patches take to embed on 2 cores.
+pub const CLAIM_TIMEOUT: Duration = Duration::from_secs(15);
+/// How often a caller waiting for another's embedding looks for it.
+const CLAIM_POLL: Duration = Duration::from_millis(50);
 
 /// Limits for patch photos: a product photo, not a scene.
 pub const PATCH_LIMITS: DecodeLimits = DecodeLimits {
@@ -102,16 +109,91 @@ impl Engine {
     }
 
     /// Embeds a SKU's stored patches with this model and caches the result; used after a checkpoint
-    /// change (first use, or the background backfill).
+    /// change (first use, or the background backfill). If another caller, on any replica, holds
+    /// the claim on this embedding, waits for its result (up to [`CLAIM_TIMEOUT`], then computes
+    /// it here after all).
     pub async fn recompute(
         self: &Arc<Self>,
         store: &Store,
         sku_id: &str,
     ) -> Result<Vec<u8>, ApiError> {
-        let (version, patches) = store
+        let (version, patches) = self.stored_patches(store, sku_id).await?;
+        if !store.claim_embedding(self.claim(sku_id, version)).await? {
+            if let Some(bytes) = self.wait_for_embedding(store, sku_id).await? {
+                return Ok(bytes);
+            }
+        }
+        self.compute_and_store(store, sku_id, version, patches)
+            .await
+    }
+
+    /// The backfill's step: computes the embedding unless another caller holds the claim (then
+    /// that caller stores it). True if this call computed it.
+    async fn recompute_unless_claimed(
+        self: &Arc<Self>,
+        store: &Store,
+        sku_id: &str,
+    ) -> Result<bool, ApiError> {
+        let (version, patches) = self.stored_patches(store, sku_id).await?;
+        if !store.claim_embedding(self.claim(sku_id, version)).await? {
+            return Ok(false);
+        }
+        self.compute_and_store(store, sku_id, version, patches)
+            .await?;
+        Ok(true)
+    }
+
+    fn claim<'a>(&'a self, sku_id: &'a str, version: i64) -> Claim<'a> {
+        Claim {
+            sku_id,
+            model_id: self.model_id(),
+            patches_version: version,
+            timeout: CLAIM_TIMEOUT,
+        }
+    }
+
+    async fn stored_patches(
+        &self,
+        store: &Store,
+        sku_id: &str,
+    ) -> Result<(i64, Vec<Vec<u8>>), ApiError> {
+        store
             .get_patches(sku_id)
             .await?
-            .ok_or_else(|| ApiError::NotFound(format!("SKU {sku_id:?} is not registered")))?;
+            .ok_or_else(|| ApiError::NotFound(format!("SKU {sku_id:?} is not registered")))
+    }
+
+    /// Polls the store for the embedding another caller is computing; None when it did not
+    /// appear within the claim timeout.
+    async fn wait_for_embedding(
+        &self,
+        store: &Store,
+        sku_id: &str,
+    ) -> Result<Option<Vec<u8>>, ApiError> {
+        let ids = [sku_id.to_owned()];
+        let deadline = tokio::time::Instant::now() + CLAIM_TIMEOUT;
+        while tokio::time::Instant::now() < deadline {
+            tokio::time::sleep(CLAIM_POLL).await;
+            if let Some(Some(bytes)) = store
+                .get_embeddings(&ids, self.model_id())
+                .await?
+                .into_iter()
+                .next()
+            {
+                return Ok(Some(bytes.as_ref().clone()));
+            }
+        }
+        tracing::warn!(sku_id, "a claimed embedding did not appear in time; computing it here");
+        Ok(None)
+    }
+
+    async fn compute_and_store(
+        self: &Arc<Self>,
+        store: &Store,
+        sku_id: &str,
+        version: i64,
+        patches: Vec<Vec<u8>>,
+    ) -> Result<Vec<u8>, ApiError> {
         let (_, bytes) = self.embed_encoded("stored patches", patches, 0).await?;
         let emb = Embedding {
             model_id: self.model_id().to_string(),
@@ -138,8 +220,8 @@ impl Engine {
             }
             let mut progressed = false;
             for id in &ids {
-                match self.recompute(&store, id).await {
-                    Ok(_) => progressed = true,
+                match self.recompute_unless_claimed(&store, id).await {
+                    Ok(computed) => progressed |= computed,
                     Err(e) => {
                         tracing::warn!(sku_id = %id, error = %e, "could not embed stored patches")
                     }

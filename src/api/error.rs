@@ -63,6 +63,11 @@ impl From<StoreError> for ApiError {
             StoreError::NotFound(_) => Self::NotFound(e.to_string()),
             StoreError::TooManyPatches { .. } => Self::InvalidArgument(e.to_string()),
             StoreError::Conflict(_) => Self::Aborted(format!("{e}; retry the call")),
+            other if other.is_unavailable() => {
+                // The cause (refused, timed out) is for the log; the client only needs to retry.
+                tracing::warn!(error = %other, "registry database unavailable");
+                Self::Unavailable("the SKU registry database is unreachable; retry shortly".into())
+            }
             other => Self::Internal(other.to_string()),
         }
     }

@@ -1,11 +1,12 @@
 //! The gRPC server: `SkuRegistry` and `Segmenter` (package `skupatch.v1`), server reflection (v1 and
-//! v1alpha, for grpcurl 1.8), `grpc.health.v1` (NOT_SERVING until the model is loaded and warmed up),
-//! bearer auth, TLS, Prometheus metrics and graceful shutdown.
+//! v1alpha, for grpcurl 1.8), `grpc.health.v1` (NOT_SERVING until the model is loaded and warmed up,
+//! and while the registry database does not answer), bearer auth, TLS, Prometheus metrics and graceful shutdown.
 
 pub mod auth;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod readiness;
 pub mod registry;
 pub mod segmenter;
 pub mod validate;
@@ -121,7 +122,7 @@ pub async fn start(
 ) -> Result<RunningServer> {
     let store = Store::open(&StoreConfig {
         url: config.database.clone(),
-        max_connections: 4,
+        max_connections: config.database_max_connections,
         embedding_cache_capacity: 4096,
     })
     .await
@@ -151,7 +152,8 @@ pub async fn start(
         engine: OnceLock::new(),
     });
     let (health, health_service) = tonic_health::server::health_reporter();
-    set_health(&health, ServingStatus::NotServing).await;
+    let readiness = readiness::Readiness::new(health).await;
+    let db_watch = readiness.watch_database(store.clone(), config.health_check_interval());
 
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(crate::proto::FILE_DESCRIPTOR_SET)
@@ -196,7 +198,7 @@ pub async fn start(
 
     // Load and warm the model while the port already answers health checks.
     let loader_state = state.clone();
-    let loader_health = health.clone();
+    let loader_readiness = readiness.clone();
     let model_dir = config.model.clone();
     let refine_top = config.refine_top;
     let batcher_cfg = config.batcher();
@@ -222,7 +224,7 @@ pub async fn start(
             Ok(Ok(engine)) => {
                 let engine = Arc::new(engine);
                 let _ = loader_state.engine.set(engine.clone());
-                set_health(&loader_health, ServingStatus::Serving).await;
+                loader_readiness.set_model_ready().await;
                 engine.backfill(loader_state.store.clone()).await;
             }
             Ok(Err(e)) => tracing::error!(
@@ -252,6 +254,7 @@ pub async fn start(
                 .await
                 .ok();
         }
+        db_watch.abort();
         task_state.store.close().await;
         served.context("gRPC server")
     });

@@ -1,29 +1,30 @@
-//! Durable SKU registry: SQLite through sqlx (runtime queries, embedded migrations), with an
-//! in-memory LRU of embeddings in front of it.
+//! Durable SKU registry through sqlx: embedded SQLite (the default) or PostgreSQL (a fleet of
+//! replicas sharing one registry), with an in-memory LRU of embeddings in front of either.
 //!
-//! Concurrency: all writes go through a dedicated one-connection pool and `BEGIN IMMEDIATE`, so
-//! writers queue in-process instead of failing with `SQLITE_BUSY`, and a transaction never has to
-//! upgrade a read lock mid-way. Reads use their own pool; under WAL they never block on the writer,
-//! and multi-statement reads run in one read transaction so they see one snapshot.
+//! The two backends ([`sqlite`], [`postgres`]) implement one trait, [`Backend`], run the same SQL
+//! text where the dialects agree (both accept `$N` placeholders, `ON CONFLICT` upserts and
+//! `RETURNING`) and are held to the same behaviour by one test suite (`tests/store.rs` runs every
+//! test on both).
+//!
+//! Staleness across replicas: every patch-set change takes a fresh, never reused
+//! `patches_version`, and every read of embeddings first reads the SKUs' current versions from the
+//! database (one indexed lookup per id, which also finds unknown ids). A cached or stored embedding
+//! is used only when its version equals the current one. Correctness therefore depends on no
+//! invalidation message reaching this replica in time: a write on another replica is seen by the
+//! very next read here.
 
 mod cache;
+mod postgres;
+mod sqlite;
 
 use std::collections::HashMap;
-use std::str::FromStr;
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteConnection, SqliteJournalMode, SqlitePoolOptions, SqliteRow,
-    SqliteSynchronous,
-};
-use sqlx::{Row, SqlitePool};
-
 pub use cache::CacheStats;
 use cache::EmbeddingCache;
-
-/// How long a connection waits for another process's lock before failing with SQLITE_BUSY.
-const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct SkuRecord {
@@ -60,17 +61,70 @@ pub enum StoreError {
     },
     #[error("conflict: {0}")]
     Conflict(String),
+    /// The database cannot be reached (refused, closed, pool timed out): retrying later may work.
+    #[error("the registry database is unreachable: {0}")]
+    Unavailable(String),
     #[error("database error: {0}")]
     Database(#[from] sqlx::Error),
     #[error("database migration failed: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("invalid database URL: {0}")]
+    Url(String),
+}
+
+impl StoreError {
+    /// True for failures of reaching the database rather than of the statement itself.
+    pub fn is_unavailable(&self) -> bool {
+        match self {
+            Self::Unavailable(_) => true,
+            Self::Database(e) => is_connection_error(e),
+            _ => false,
+        }
+    }
+}
+
+fn is_connection_error(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Io(_)
+        | sqlx::Error::Tls(_)
+        | sqlx::Error::PoolTimedOut
+        | sqlx::Error::PoolClosed
+        | sqlx::Error::WorkerCrashed
+        | sqlx::Error::Protocol(_) => true,
+        // PostgreSQL's class 08 (connection exception) and 57P01-57P03 (admin shutdown, crash
+        // shutdown, cannot connect now: the server is stopping or starting).
+        sqlx::Error::Database(db) => db
+            .code()
+            .is_some_and(|c| c.starts_with("08") || c.starts_with("57P")),
+        _ => false,
+    }
+}
+
+/// Which database a URL selects.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BackendKind {
+    Sqlite,
+    Postgres,
+}
+
+impl BackendKind {
+    /// `postgres://` or `postgresql://`: PostgreSQL; anything else (`sqlite:`, a plain path): SQLite.
+    pub fn of_url(url: &str) -> Self {
+        if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            Self::Postgres
+        } else {
+            Self::Sqlite
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
 pub struct StoreConfig {
-    /// `sqlite://path?mode=rwc`, `sqlite:path` or a plain path; the file is created if missing.
+    /// `postgres://user:pass@host:port/db`, or SQLite: `sqlite://path?mode=rwc`, `sqlite:path` or a
+    /// plain path (the file is created if missing).
     pub url: String,
-    /// Reader connections (writes use one extra connection of their own).
+    /// Reader connections (SQLite: writes use one extra connection of their own; PostgreSQL: the
+    /// whole pool).
     pub max_connections: u32,
     /// Entries (sku_id, model_id) kept in memory; 0 disables the cache.
     pub embedding_cache_capacity: usize,
@@ -99,19 +153,119 @@ pub struct AddPatches<'a> {
     pub embedding: Option<Embedding>,
 }
 
+/// A claim on computing one embedding (see [`Store::claim_embedding`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Claim<'a> {
+    pub sku_id: &'a str,
+    pub model_id: &'a str,
+    pub patches_version: i64,
+    /// A claim older than this is taken over: its holder died or stalled.
+    pub timeout: Duration,
+}
+
+/// What a backend does; the [`Store`] adds the cache and the reachability gate on top. Writes
+/// return the record as committed; failures change nothing.
+pub(crate) trait Backend {
+    /// Create or replace (keeps created_at, fresh patches_version, drops old embeddings), storing
+    /// the embedding of the new patch set in the same transaction.
+    fn register_sku(
+        &self,
+        req: &RegisterSku<'_>,
+        now: i64,
+    ) -> impl Future<Output = Result<SkuRecord, StoreError>> + Send;
+    /// Append; NotFound, Conflict (version moved on) or TooManyPatches.
+    fn add_patches(
+        &self,
+        req: &AddPatches<'_>,
+        now: i64,
+    ) -> impl Future<Output = Result<SkuRecord, StoreError>> + Send;
+    fn get_sku(
+        &self,
+        sku_id: &str,
+    ) -> impl Future<Output = Result<Option<SkuRecord>, StoreError>> + Send;
+    /// Up to `fetch` SKUs with sku_id > `after`, ascending.
+    fn list_skus(
+        &self,
+        after: Option<&str>,
+        fetch: i64,
+    ) -> impl Future<Output = Result<Vec<SkuRecord>, StoreError>> + Send;
+    fn delete_sku(&self, sku_id: &str) -> impl Future<Output = Result<bool, StoreError>> + Send;
+    /// The version and the patches from one snapshot.
+    fn get_patches(
+        &self,
+        sku_id: &str,
+    ) -> impl Future<Output = Result<Option<(i64, Vec<Vec<u8>>)>, StoreError>> + Send;
+    /// Stores `emb` only while the SKU is still at `version`.
+    fn put_embedding(
+        &self,
+        sku_id: &str,
+        version: i64,
+        emb: &Embedding,
+        now: i64,
+    ) -> impl Future<Output = Result<bool, StoreError>> + Send;
+    /// patches_version of each id that exists.
+    fn current_versions(
+        &self,
+        sku_ids: &[&str],
+    ) -> impl Future<Output = Result<HashMap<String, i64>, StoreError>> + Send;
+    /// (sku_id, patches_version, data) of the ids' embeddings for `model_id` that match their
+    /// SKU's current version.
+    fn current_embeddings(
+        &self,
+        sku_ids: &[&str],
+        model_id: &str,
+    ) -> impl Future<Output = Result<Vec<(String, i64, Vec<u8>)>, StoreError>> + Send;
+    fn skus_missing_embedding(
+        &self,
+        model_id: &str,
+        limit: i64,
+    ) -> impl Future<Output = Result<Vec<String>, StoreError>> + Send;
+    fn count_skus(&self) -> impl Future<Output = Result<i64, StoreError>> + Send;
+    /// True if this caller now holds the claim.
+    fn claim_embedding(
+        &self,
+        claim: &Claim<'_>,
+        now: i64,
+    ) -> impl Future<Output = Result<bool, StoreError>> + Send;
+    /// One round trip to the database.
+    fn ping(&self) -> impl Future<Output = Result<(), StoreError>> + Send;
+    fn close(&self) -> impl Future<Output = ()> + Send;
+}
+
+enum Db {
+    Sqlite(sqlite::SqliteBackend),
+    Postgres(postgres::PgBackend),
+}
+
+/// `$backend.$call` on whichever backend this store has.
+macro_rules! on_backend {
+    ($self:ident, $b:ident => $call:expr) => {
+        match &$self.inner.db {
+            Db::Sqlite($b) => $call,
+            Db::Postgres($b) => $call,
+        }
+    };
+}
+
 #[derive(Clone)]
 pub struct Store {
     inner: Arc<Inner>,
 }
 
 struct Inner {
-    reader: SqlitePool,
-    /// Exactly one connection: the in-process write queue.
-    writer: SqlitePool,
+    db: Db,
     cache: EmbeddingCache,
+    /// False after a failed [`Store::ping`] until a successful one: calls then fail fast with
+    /// Unavailable instead of each waiting out the pool's connect timeout.
+    reachable: AtomicBool,
 }
 
+/// How long one call waits for a pooled connection (PostgreSQL: including connecting) before the
+/// store reports the database unavailable.
+pub const ACQUIRE_TIMEOUT: Duration = Duration::from_secs(2);
+
 /// `SELECT <SkuRecord columns> FROM skus s <tail>`, as one literal (sqlx wants `&'static str`).
+/// The same text runs on both backends.
 macro_rules! record_sql {
     ($tail:literal) => {
         concat!(
@@ -125,215 +279,161 @@ macro_rules! record_sql {
         )
     };
 }
+/// SQL both backends run verbatim.
+pub(crate) mod sql {
+    pub const RECORD_BY_ID: &str = record_sql!("WHERE s.sku_id = $1");
+    pub const LIST_AFTER: &str = record_sql!("WHERE s.sku_id > $1 ORDER BY s.sku_id LIMIT $2");
+    pub const LIST_FIRST: &str = record_sql!("ORDER BY s.sku_id LIMIT $1");
+    /// Create, or (keeping created_at) rename and move to the new version.
+    pub const UPSERT_SKU: &str =
+        "INSERT INTO skus (sku_id, display_name, patches_version, created_at_ms, updated_at_ms)
+         VALUES ($1, $2, $3, $4, $4)
+         ON CONFLICT (sku_id) DO UPDATE SET display_name = excluded.display_name,
+           patches_version = excluded.patches_version, updated_at_ms = excluded.updated_at_ms";
+    pub const SET_VERSION: &str =
+        "UPDATE skus SET patches_version = $2, updated_at_ms = $3 WHERE sku_id = $1";
+    pub const DELETE_PATCHES: &str = "DELETE FROM patches WHERE sku_id = $1";
+    pub const DELETE_EMBEDDINGS: &str = "DELETE FROM embeddings WHERE sku_id = $1";
+    pub const INSERT_PATCH: &str = "INSERT INTO patches (sku_id, seq, data) VALUES ($1, $2, $3)";
+    /// The state an append is checked against.
+    pub const APPEND_STATE: &str = "SELECT s.patches_version,
+            (SELECT COUNT(*) FROM patches p WHERE p.sku_id = s.sku_id) AS n,
+            (SELECT COALESCE(MAX(seq) + 1, 0) FROM patches p WHERE p.sku_id = s.sku_id) AS next_seq
+         FROM skus s WHERE s.sku_id = $1";
+    pub const VERSION_OF: &str = "SELECT patches_version FROM skus WHERE sku_id = $1";
+    /// Never replaces an embedding of a newer patch set with one of an older.
+    pub const UPSERT_EMBEDDING: &str =
+        "INSERT INTO embeddings (sku_id, model_id, patches_version, data, created_at_ms)
+         VALUES ($1, $2, $3, $4, $5)
+         ON CONFLICT (sku_id, model_id) DO UPDATE SET
+           patches_version = excluded.patches_version, data = excluded.data,
+           created_at_ms = excluded.created_at_ms
+         WHERE embeddings.patches_version <= excluded.patches_version";
+    /// One statement, so the version and the patches come from one snapshot.
+    pub const PATCHES_OF: &str = "SELECT s.patches_version, p.data FROM skus s
+         LEFT JOIN patches p ON p.sku_id = s.sku_id WHERE s.sku_id = $1 ORDER BY p.seq";
+    pub const DELETE_SKU: &str = "DELETE FROM skus WHERE sku_id = $1";
+    pub const MISSING_EMBEDDING: &str = "SELECT s.sku_id FROM skus s
+         WHERE NOT EXISTS (SELECT 1 FROM embeddings e
+                           WHERE e.model_id = $1 AND e.sku_id = s.sku_id
+                             AND e.patches_version = s.patches_version)
+         ORDER BY s.sku_id LIMIT $2";
+    pub const COUNT_SKUS: &str = "SELECT COUNT(*) FROM skus";
+    /// Takes the claim if free, expired ($5 is the cut-off time) or for another patch set; the row
+    /// count says whether this caller got it. The SELECT form skips SKUs that no longer exist.
+    pub const CLAIM: &str =
+        "INSERT INTO embedding_claims (sku_id, model_id, patches_version, claimed_at_ms)
+         SELECT $1, $2, $3, $4 WHERE EXISTS (SELECT 1 FROM skus WHERE sku_id = $1)
+         ON CONFLICT (sku_id, model_id) DO UPDATE SET
+           patches_version = excluded.patches_version, claimed_at_ms = excluded.claimed_at_ms
+         WHERE embedding_claims.claimed_at_ms < $5
+            OR embedding_claims.patches_version <> excluded.patches_version";
+    pub const PING: &str = "SELECT 1";
+}
 
 impl Store {
-    /// Opens (creating if missing) the database and applies pending migrations.
+    /// Connects (SQLite: creating the file if missing) and applies pending migrations; several
+    /// processes may do this at once (SQLite: the write lock; PostgreSQL: sqlx's advisory lock).
     pub async fn open(cfg: &StoreConfig) -> Result<Store, StoreError> {
-        let options = SqliteConnectOptions::from_str(&cfg.url)?
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            // Under WAL, NORMAL loses no committed transaction on a crash of the process, only
-            // possibly the last ones on a power loss; it avoids an fsync per commit.
-            .synchronous(SqliteSynchronous::Normal)
-            .foreign_keys(true)
-            .busy_timeout(BUSY_TIMEOUT);
-        // sqlx exposes no getter for this; these are the two spellings its URL parser accepts.
-        let in_memory = cfg.url.contains(":memory:") || cfg.url.contains("mode=memory");
-
-        let writer = SqlitePoolOptions::new()
-            .min_connections(1)
-            .max_connections(1)
-            .connect_with(options.clone())
-            .await?;
-        sqlx::migrate!("./migrations").run(&writer).await?;
-        // A shared-cache in-memory database has no WAL and locks per table: one connection for all.
-        let reader = if in_memory {
-            writer.clone()
-        } else {
-            SqlitePoolOptions::new()
-                .max_connections(cfg.max_connections.max(1))
-                .connect_with(options)
-                .await?
+        let db = match BackendKind::of_url(&cfg.url) {
+            BackendKind::Sqlite => Db::Sqlite(sqlite::SqliteBackend::open(cfg).await?),
+            BackendKind::Postgres => Db::Postgres(postgres::PgBackend::open(cfg).await?),
         };
         Ok(Store {
             inner: Arc::new(Inner {
-                reader,
-                writer,
+                db,
                 cache: EmbeddingCache::new(cfg.embedding_cache_capacity),
+                reachable: AtomicBool::new(true),
             }),
         })
     }
 
+    pub fn kind(&self) -> BackendKind {
+        match self.inner.db {
+            Db::Sqlite(_) => BackendKind::Sqlite,
+            Db::Postgres(_) => BackendKind::Postgres,
+        }
+    }
+
+    /// Fails fast while the last ping failed.
+    fn gate(&self) -> Result<(), StoreError> {
+        if self.inner.reachable.load(Ordering::Relaxed) {
+            Ok(())
+        } else {
+            Err(StoreError::Unavailable(
+                "the last health check could not reach it; retry shortly".into(),
+            ))
+        }
+    }
+
+    /// One round trip to the database, bounded by `timeout`; records the outcome for the fast
+    /// failure of other calls (see [`StoreError::Unavailable`]).
+    pub async fn ping(&self, timeout: Duration) -> Result<(), StoreError> {
+        let result = match tokio::time::timeout(timeout, async {
+            on_backend!(self, b => b.ping().await)
+        })
+        .await
+        {
+            Ok(r) => r,
+            Err(_) => Err(StoreError::Unavailable(format!(
+                "no answer within {} ms",
+                timeout.as_millis()
+            ))),
+        };
+        self.inner.reachable.store(result.is_ok(), Ordering::Relaxed);
+        result
+    }
+
     /// Create, or replace all patches of an existing SKU (keeps created_at, bumps patches_version,
     /// drops old embeddings), and store `embedding` (for the new patch set) in the same transaction.
+    /// Concurrent replaces of one SKU (from any replica) run one after the other; the last wins.
     pub async fn register_sku(&self, req: RegisterSku<'_>) -> Result<SkuRecord, StoreError> {
-        let now = now_ms();
-        let mut tx = self.inner.writer.begin_with("BEGIN IMMEDIATE").await?;
-        let version = next_version(&mut tx).await?;
-        let existed = sqlx::query(
-            "UPDATE skus SET display_name = ?2, patches_version = ?3, updated_at_ms = ?4
-             WHERE sku_id = ?1",
-        )
-        .bind(req.sku_id)
-        .bind(req.display_name)
-        .bind(version)
-        .bind(now)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected()
-            > 0;
-        if existed {
-            sqlx::query("DELETE FROM patches WHERE sku_id = ?1")
-                .bind(req.sku_id)
-                .execute(&mut *tx)
-                .await?;
-            sqlx::query("DELETE FROM embeddings WHERE sku_id = ?1")
-                .bind(req.sku_id)
-                .execute(&mut *tx)
-                .await?;
-        } else {
-            sqlx::query(
-                "INSERT INTO skus (sku_id, display_name, patches_version, created_at_ms,
-                                   updated_at_ms)
-                 VALUES (?1, ?2, ?3, ?4, ?4)",
-            )
-            .bind(req.sku_id)
-            .bind(req.display_name)
-            .bind(version)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
-        }
-        insert_patches(&mut tx, req.sku_id, 0, req.patches).await?;
-        self.finish_write(tx, req.sku_id, version, req.embedding, now)
-            .await
-    }
-
-    /// Append patches. Fails with NotFound, Conflict (the SKU's patches_version is not
-    /// `expected_version`: it changed since the caller read the patches it embedded), or
-    /// TooManyPatches (existing + adding > max_total). A failure changes nothing.
-    pub async fn add_patches(&self, req: AddPatches<'_>) -> Result<SkuRecord, StoreError> {
-        let now = now_ms();
-        let mut tx = self.inner.writer.begin_with("BEGIN IMMEDIATE").await?;
-        let row = sqlx::query(
-            "SELECT s.patches_version,
-                    (SELECT COUNT(*) FROM patches p WHERE p.sku_id = s.sku_id) AS n,
-                    (SELECT COALESCE(MAX(seq) + 1, 0) FROM patches p WHERE p.sku_id = s.sku_id)
-                      AS next_seq
-             FROM skus s WHERE s.sku_id = ?1",
-        )
-        .bind(req.sku_id)
-        .fetch_optional(&mut *tx)
-        .await?
-        .ok_or_else(|| StoreError::NotFound(req.sku_id.to_owned()))?;
-        let current: i64 = row.try_get("patches_version")?;
-        let existing: i64 = row.try_get("n")?;
-        let next_seq: i64 = row.try_get("next_seq")?;
-        if current != req.expected_version {
-            return Err(StoreError::Conflict(format!(
-                "SKU {} is at patches_version {current}, not the expected {}",
-                req.sku_id, req.expected_version
-            )));
-        }
-        let existing = u32::try_from(existing).unwrap_or(u32::MAX);
-        let adding = u32::try_from(req.patches.len()).unwrap_or(u32::MAX);
-        if u64::from(existing) + u64::from(adding) > u64::from(req.max_total) {
-            return Err(StoreError::TooManyPatches {
-                sku_id: req.sku_id.to_owned(),
-                existing,
-                adding,
-                max: req.max_total,
-            });
-        }
-        let version = if req.patches.is_empty() {
-            // Same patch set: the version and any current embeddings stay valid.
-            current
-        } else {
-            let version = next_version(&mut tx).await?;
-            sqlx::query(
-                "UPDATE skus SET patches_version = ?2, updated_at_ms = ?3 WHERE sku_id = ?1",
-            )
-            .bind(req.sku_id)
-            .bind(version)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
-            // Embeddings of the old patch set can never be current again.
-            sqlx::query("DELETE FROM embeddings WHERE sku_id = ?1")
-                .bind(req.sku_id)
-                .execute(&mut *tx)
-                .await?;
-            insert_patches(&mut tx, req.sku_id, next_seq, req.patches).await?;
-            version
-        };
-        self.finish_write(tx, req.sku_id, version, req.embedding, now)
-            .await
-    }
-
-    /// Stores the optional embedding for `version`, reads the record back, commits, and only then
-    /// touches the cache (so a rolled-back transaction leaves the cache as it was).
-    async fn finish_write(
-        &self,
-        mut tx: sqlx::Transaction<'static, sqlx::Sqlite>,
-        sku_id: &str,
-        version: i64,
-        embedding: Option<Embedding>,
-        now: i64,
-    ) -> Result<SkuRecord, StoreError> {
-        let embedding = match embedding {
-            Some(e) => {
-                upsert_embedding(&mut tx, sku_id, version, &e.model_id, &e.data, now).await?;
-                Some((e.model_id, Arc::new(e.data)))
-            }
-            None => None,
-        };
-        let record = fetch_record(&mut tx, sku_id)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(sku_id.to_owned()))?;
-        tx.commit().await?;
-        self.inner.cache.invalidate(sku_id);
-        if let Some((model_id, data)) = embedding {
-            self.inner.cache.insert(sku_id, &model_id, version, data);
-        }
+        self.gate()?;
+        let record = on_backend!(self, b => b.register_sku(&req, now_ms()).await)?;
+        self.after_write(&record, req.embedding);
         Ok(record)
     }
 
-    pub async fn get_sku(&self, sku_id: &str) -> Result<Option<SkuRecord>, StoreError> {
-        let mut conn = self.inner.reader.acquire().await?;
-        Ok(fetch_record(&mut conn, sku_id).await?)
+    /// Append patches. Fails with NotFound, Conflict (the SKU's patches_version is not
+    /// `expected_version`: it changed since the caller read the patches it embedded, also when
+    /// another replica appended first), or TooManyPatches (existing + adding > max_total). A
+    /// failure changes nothing.
+    pub async fn add_patches(&self, req: AddPatches<'_>) -> Result<SkuRecord, StoreError> {
+        self.gate()?;
+        let record = on_backend!(self, b => b.add_patches(&req, now_ms()).await)?;
+        self.after_write(&record, req.embedding);
+        Ok(record)
     }
 
-    /// Keyset pagination in ascending sku_id: SKUs with sku_id > `after`, at most `limit`; the
-    /// bool says more exist.
+    /// Only after the commit: a rolled-back transaction leaves the cache as it was.
+    fn after_write(&self, record: &SkuRecord, embedding: Option<Embedding>) {
+        self.inner.cache.invalidate(&record.sku_id);
+        if let Some(e) = embedding {
+            self.inner.cache.insert(
+                &record.sku_id,
+                &e.model_id,
+                record.patches_version,
+                Arc::new(e.data),
+            );
+        }
+    }
+
+    pub async fn get_sku(&self, sku_id: &str) -> Result<Option<SkuRecord>, StoreError> {
+        self.gate()?;
+        on_backend!(self, b => b.get_sku(sku_id).await)
+    }
+
+    /// Keyset pagination in ascending sku_id (byte order on both backends): SKUs with sku_id >
+    /// `after`, at most `limit`; the bool says more exist.
     pub async fn list_skus(
         &self,
         after: Option<&str>,
         limit: u32,
     ) -> Result<(Vec<SkuRecord>, bool), StoreError> {
+        self.gate()?;
         // One row more than asked tells whether another page exists.
         let fetch = i64::from(limit) + 1;
-        let rows = match after {
-            // Two statements rather than `?1 IS NULL OR ...`, so both seek the primary-key index.
-            Some(after) => {
-                sqlx::query(record_sql!(
-                    "WHERE s.sku_id > ?1 ORDER BY s.sku_id LIMIT ?2"
-                ))
-                .bind(after)
-                .bind(fetch)
-                .fetch_all(&self.inner.reader)
-                .await?
-            }
-            None => {
-                sqlx::query(record_sql!("ORDER BY s.sku_id LIMIT ?1"))
-                    .bind(fetch)
-                    .fetch_all(&self.inner.reader)
-                    .await?
-            }
-        };
-        let mut records = rows
-            .iter()
-            .map(record_from_row)
-            .collect::<Result<Vec<_>, _>>()?;
+        let mut records = on_backend!(self, b => b.list_skus(after, fetch).await)?;
         let more = records.len() > limit as usize;
         records.truncate(limit as usize);
         Ok((records, more))
@@ -341,14 +441,8 @@ impl Store {
 
     /// Deletes the SKU with its patches and embeddings; false if it did not exist.
     pub async fn delete_sku(&self, sku_id: &str) -> Result<bool, StoreError> {
-        let mut tx = self.inner.writer.begin_with("BEGIN IMMEDIATE").await?;
-        let deleted = sqlx::query("DELETE FROM skus WHERE sku_id = ?1")
-            .bind(sku_id)
-            .execute(&mut *tx)
-            .await?
-            .rows_affected()
-            > 0;
-        tx.commit().await?;
+        self.gate()?;
+        let deleted = on_backend!(self, b => b.delete_sku(sku_id).await)?;
         self.inner.cache.invalidate(sku_id);
         Ok(deleted)
     }
@@ -358,24 +452,8 @@ impl Store {
         &self,
         sku_id: &str,
     ) -> Result<Option<(i64, Vec<Vec<u8>>)>, StoreError> {
-        // One read transaction: the version and the patches come from the same snapshot.
-        let mut tx = self.inner.reader.begin().await?;
-        let Some(version) =
-            sqlx::query_scalar::<_, i64>("SELECT patches_version FROM skus WHERE sku_id = ?1")
-                .bind(sku_id)
-                .fetch_optional(&mut *tx)
-                .await?
-        else {
-            return Ok(None);
-        };
-        let patches = sqlx::query_scalar::<_, Vec<u8>>(
-            "SELECT data FROM patches WHERE sku_id = ?1 ORDER BY seq",
-        )
-        .bind(sku_id)
-        .fetch_all(&mut *tx)
-        .await?;
-        tx.commit().await?;
-        Ok(Some((version, patches)))
+        self.gate()?;
+        on_backend!(self, b => b.get_patches(sku_id).await)
     }
 
     /// Cache a (re)computed embedding, only if the SKU still has patches_version == `version`
@@ -386,27 +464,28 @@ impl Store {
         version: i64,
         emb: Embedding,
     ) -> Result<bool, StoreError> {
-        let mut tx = self.inner.writer.begin_with("BEGIN IMMEDIATE").await?;
-        let current =
-            sqlx::query_scalar::<_, i64>("SELECT patches_version FROM skus WHERE sku_id = ?1")
-                .bind(sku_id)
-                .fetch_optional(&mut *tx)
-                .await?;
-        if current != Some(version) {
-            return Ok(false);
+        self.gate()?;
+        let stored = on_backend!(self, b => b.put_embedding(sku_id, version, &emb, now_ms()).await)?;
+        if stored {
+            self.inner.cache.invalidate(sku_id);
+            self.inner
+                .cache
+                .insert(sku_id, &emb.model_id, version, Arc::new(emb.data));
         }
-        upsert_embedding(&mut tx, sku_id, version, &emb.model_id, &emb.data, now_ms()).await?;
-        tx.commit().await?;
-        self.inner.cache.invalidate(sku_id);
-        self.inner
-            .cache
-            .insert(sku_id, &emb.model_id, version, Arc::new(emb.data));
-        Ok(true)
+        Ok(stored)
     }
 
-    /// Current embedding of each id for `model_id` (memory LRU first, then SQLite; stale versions
-    /// are never returned): Some(bytes), or None if the SKU exists without a current embedding.
-    /// NotFound lists the unknown ids.
+    /// Takes the fleet-wide claim on computing (sku_id, model_id) for one patch set: true if this
+    /// caller should compute it, false if another caller (any replica) claimed it within
+    /// `claim.timeout` and is presumably computing it now (or the SKU no longer exists).
+    pub async fn claim_embedding(&self, claim: Claim<'_>) -> Result<bool, StoreError> {
+        self.gate()?;
+        on_backend!(self, b => b.claim_embedding(&claim, now_ms()).await)
+    }
+
+    /// Current embedding of each id for `model_id` (memory LRU first, then the database; stale
+    /// versions are never returned): Some(bytes), or None if the SKU exists without a current
+    /// embedding. NotFound lists the unknown ids.
     pub async fn get_embeddings(
         &self,
         sku_ids: &[String],
@@ -415,26 +494,22 @@ impl Store {
         if sku_ids.is_empty() {
             return Ok(Vec::new());
         }
-        let ids_json = serde_json::to_string(sku_ids)
-            .map_err(|e| StoreError::Database(sqlx::Error::Encode(Box::new(e))))?;
-        // The current versions are always read from SQLite (one indexed lookup per id): that is
-        // what makes a cache hit safe without trusting invalidation, and it finds unknown ids.
-        let mut tx = self.inner.reader.begin().await?;
-        let versions: HashMap<String, i64> = sqlx::query_as::<_, (String, i64)>(
-            "SELECT sku_id, patches_version FROM skus
-             WHERE sku_id IN (SELECT value FROM json_each(?1))",
-        )
-        .bind(&ids_json)
-        .fetch_all(&mut *tx)
-        .await?
-        .into_iter()
-        .collect();
-        let mut unknown: Vec<&str> = Vec::new();
+        self.gate()?;
+        let mut distinct: Vec<&str> = Vec::with_capacity(sku_ids.len());
         for id in sku_ids {
-            if !versions.contains_key(id) && !unknown.contains(&id.as_str()) {
-                unknown.push(id);
+            if !distinct.contains(&id.as_str()) {
+                distinct.push(id);
             }
         }
+        // The current versions are always read from the database: that is what makes a cache
+        // hit safe without trusting invalidation (another replica may have written), and it
+        // finds unknown ids.
+        let versions = on_backend!(self, b => b.current_versions(&distinct).await)?;
+        let unknown: Vec<&str> = distinct
+            .iter()
+            .copied()
+            .filter(|id| !versions.contains_key(*id))
+            .collect();
         if !unknown.is_empty() {
             return Err(StoreError::NotFound(unknown.join(", ")));
         }
@@ -444,31 +519,21 @@ impl Store {
             .iter()
             .map(|id| cache.get(id, model_id, versions[id]))
             .collect();
-        let misses: Vec<&String> = sku_ids
-            .iter()
-            .zip(&out)
-            .filter(|(_, hit)| hit.is_none())
-            .map(|(id, _)| id)
-            .collect();
-        cache.record((sku_ids.len() - misses.len()) as u64, misses.len() as u64);
+        let mut misses: Vec<&str> = Vec::new();
+        for (id, hit) in sku_ids.iter().zip(&out) {
+            if hit.is_none() && !misses.contains(&id.as_str()) {
+                misses.push(id);
+            }
+        }
+        let missed = out.iter().filter(|o| o.is_none()).count() as u64;
+        cache.record(sku_ids.len() as u64 - missed, missed);
         if misses.is_empty() {
-            tx.commit().await?;
             return Ok(out);
         }
 
-        let miss_json = serde_json::to_string(&misses)
-            .map_err(|e| StoreError::Database(sqlx::Error::Encode(Box::new(e))))?;
-        // Same snapshot as the versions above, and only rows of the current version.
-        let rows = sqlx::query_as::<_, (String, i64, Vec<u8>)>(
-            "SELECT e.sku_id, e.patches_version, e.data FROM embeddings e
-             JOIN skus s ON s.sku_id = e.sku_id AND s.patches_version = e.patches_version
-             WHERE e.model_id = ?2 AND e.sku_id IN (SELECT value FROM json_each(?1))",
-        )
-        .bind(&miss_json)
-        .bind(model_id)
-        .fetch_all(&mut *tx)
-        .await?;
-        tx.commit().await?;
+        // Only rows of the current version. A write between the two reads can only make these
+        // newer than `versions`, never older: each is cached under the version it carries.
+        let rows = on_backend!(self, b => b.current_embeddings(&misses, model_id).await)?;
         let fetched: HashMap<String, Arc<Vec<u8>>> = rows
             .into_iter()
             .map(|(id, version, data)| {
@@ -492,23 +557,13 @@ impl Store {
         model_id: &str,
         limit: u32,
     ) -> Result<Vec<String>, StoreError> {
-        Ok(sqlx::query_scalar::<_, String>(
-            "SELECT s.sku_id FROM skus s
-             WHERE NOT EXISTS (SELECT 1 FROM embeddings e
-                               WHERE e.model_id = ?1 AND e.sku_id = s.sku_id
-                                 AND e.patches_version = s.patches_version)
-             ORDER BY s.sku_id LIMIT ?2",
-        )
-        .bind(model_id)
-        .bind(i64::from(limit))
-        .fetch_all(&self.inner.reader)
-        .await?)
+        self.gate()?;
+        on_backend!(self, b => b.skus_missing_embedding(model_id, i64::from(limit)).await)
     }
 
     pub async fn count_skus(&self) -> Result<u64, StoreError> {
-        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM skus")
-            .fetch_one(&self.inner.reader)
-            .await?;
+        self.gate()?;
+        let n = on_backend!(self, b => b.count_skus().await)?;
         Ok(u64::try_from(n).unwrap_or(0))
     }
 
@@ -522,10 +577,10 @@ impl Store {
         self.inner.cache.len()
     }
 
-    /// Closes both pools, waiting for connections in use to be returned (checkpoints the WAL).
+    /// Closes the pools, waiting for connections in use to be returned (SQLite: checkpoints the
+    /// WAL).
     pub async fn close(&self) {
-        self.inner.reader.close().await;
-        self.inner.writer.close().await;
+        on_backend!(self, b => b.close().await)
     }
 }
 
@@ -535,77 +590,64 @@ fn now_ms() -> i64 {
         .map_or(0, |d| i64::try_from(d.as_millis()).unwrap_or(i64::MAX))
 }
 
-/// Takes the next globally unique patches_version (never reused, even after a delete).
-async fn next_version(conn: &mut SqliteConnection) -> Result<i64, sqlx::Error> {
-    sqlx::query_scalar("UPDATE version_seq SET last = last + 1 WHERE id = 0 RETURNING last")
-        .fetch_one(conn)
-        .await
+/// Milliseconds of a claim timeout, for the SQL cut-off.
+pub(crate) fn claim_cutoff(claim: &Claim<'_>, now: i64) -> i64 {
+    now.saturating_sub(i64::try_from(claim.timeout.as_millis()).unwrap_or(i64::MAX))
 }
 
-async fn insert_patches(
-    conn: &mut SqliteConnection,
-    sku_id: &str,
-    first_seq: i64,
-    patches: &[Vec<u8>],
-) -> Result<(), sqlx::Error> {
-    for (seq, data) in (first_seq..).zip(patches) {
-        sqlx::query("INSERT INTO patches (sku_id, seq, data) VALUES (?1, ?2, ?3)")
-            .bind(sku_id)
-            .bind(seq)
-            .bind(data.as_slice())
-            .execute(&mut *conn)
-            .await?;
+/// Row count to u32, saturating.
+pub(crate) fn count_u32(n: i64) -> u32 {
+    u32::try_from(n).unwrap_or(u32::MAX)
+}
+
+/// The checks an append makes before it writes, the same on both backends.
+pub(crate) fn check_append(
+    req: &AddPatches<'_>,
+    current: i64,
+    existing: i64,
+) -> Result<(), StoreError> {
+    if current != req.expected_version {
+        return Err(StoreError::Conflict(format!(
+            "SKU {} is at patches_version {current}, not the expected {} (it changed since it \
+             was read, possibly through another replica)",
+            req.sku_id, req.expected_version
+        )));
+    }
+    let existing = count_u32(existing);
+    let adding = u32::try_from(req.patches.len()).unwrap_or(u32::MAX);
+    if u64::from(existing) + u64::from(adding) > u64::from(req.max_total) {
+        return Err(StoreError::TooManyPatches {
+            sku_id: req.sku_id.to_owned(),
+            existing,
+            adding,
+            max: req.max_total,
+        });
     }
     Ok(())
 }
 
-async fn upsert_embedding(
-    conn: &mut SqliteConnection,
-    sku_id: &str,
-    version: i64,
-    model_id: &str,
-    data: &[u8],
-    now: i64,
-) -> Result<(), sqlx::Error> {
-    sqlx::query(
-        "INSERT INTO embeddings (sku_id, model_id, patches_version, data, created_at_ms)
-         VALUES (?1, ?2, ?3, ?4, ?5)
-         ON CONFLICT (sku_id, model_id) DO UPDATE SET
-           patches_version = excluded.patches_version, data = excluded.data,
-           created_at_ms = excluded.created_at_ms",
-    )
-    .bind(sku_id)
-    .bind(model_id)
-    .bind(version)
-    .bind(data)
-    .bind(now)
-    .execute(conn)
-    .await?;
-    Ok(())
-}
+#[cfg(test)]
+mod tests {
+    use super::*;
 
-async fn fetch_record(
-    conn: &mut SqliteConnection,
-    sku_id: &str,
-) -> Result<Option<SkuRecord>, sqlx::Error> {
-    sqlx::query(record_sql!("WHERE s.sku_id = ?1"))
-        .bind(sku_id)
-        .fetch_optional(conn)
-        .await?
-        .as_ref()
-        .map(record_from_row)
-        .transpose()
-}
+    #[test]
+    fn url_selects_backend() {
+        for pg in ["postgres://u@h/db", "postgresql://u:p@127.0.0.1:5432/x?sslmode=disable"] {
+            assert_eq!(BackendKind::of_url(pg), BackendKind::Postgres, "{pg}");
+        }
+        for lite in ["sqlite://x.db?mode=rwc", "sqlite::memory:", "registry.db", "/a/b.db"] {
+            assert_eq!(BackendKind::of_url(lite), BackendKind::Sqlite, "{lite}");
+        }
+    }
 
-fn record_from_row(row: &SqliteRow) -> Result<SkuRecord, sqlx::Error> {
-    let patch_count: i64 = row.try_get("patch_count")?;
-    Ok(SkuRecord {
-        sku_id: row.try_get("sku_id")?,
-        display_name: row.try_get("display_name")?,
-        patch_count: u32::try_from(patch_count).unwrap_or(u32::MAX),
-        patches_version: row.try_get("patches_version")?,
-        model_id: row.try_get("model_id")?,
-        created_at_ms: row.try_get("created_at_ms")?,
-        updated_at_ms: row.try_get("updated_at_ms")?,
-    })
+    #[test]
+    fn connection_failures_are_unavailable_and_statement_errors_are_not() {
+        let io = sqlx::Error::Io(std::io::Error::from(std::io::ErrorKind::ConnectionRefused));
+        assert!(StoreError::Database(io).is_unavailable());
+        assert!(StoreError::Database(sqlx::Error::PoolTimedOut).is_unavailable());
+        assert!(StoreError::Unavailable("x".into()).is_unavailable());
+        assert!(!StoreError::Database(sqlx::Error::RowNotFound).is_unavailable());
+        assert!(!StoreError::Conflict("x".into()).is_unavailable());
+        assert!(!StoreError::NotFound("x".into()).is_unavailable());
+    }
 }

@@ -1,0 +1,82 @@
+//! Health follows both halves of serving: the model (loaded and warmed up) and the registry database
+//! (answering). A load balancer or Kubernetes then routes around a replica that cannot reach the
+//! database, and routes to it again once the database is back, without a restart.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use tonic_health::server::HealthReporter;
+use tonic_health::ServingStatus;
+
+use crate::store::Store;
+
+pub struct Readiness {
+    reporter: HealthReporter,
+    model_ready: AtomicBool,
+    database_ok: AtomicBool,
+}
+
+impl Readiness {
+    /// Starts NOT_SERVING: no model yet; the database was reachable when the store opened.
+    pub async fn new(reporter: HealthReporter) -> Arc<Self> {
+        let r = Arc::new(Self {
+            reporter,
+            model_ready: AtomicBool::new(false),
+            database_ok: AtomicBool::new(true),
+        });
+        r.publish().await;
+        r
+    }
+
+    pub async fn set_model_ready(&self) {
+        self.model_ready.store(true, Ordering::SeqCst);
+        self.publish().await;
+    }
+
+    async fn set_database_ok(&self, ok: bool) {
+        let was = self.database_ok.swap(ok, Ordering::SeqCst);
+        if was != ok {
+            if ok {
+                tracing::info!("the registry database answers again");
+            } else {
+                tracing::warn!("the registry database does not answer; health is NOT_SERVING");
+            }
+            self.publish().await;
+        }
+    }
+
+    async fn publish(&self) {
+        let serving =
+            self.model_ready.load(Ordering::SeqCst) && self.database_ok.load(Ordering::SeqCst);
+        let status = if serving {
+            ServingStatus::Serving
+        } else {
+            ServingStatus::NotServing
+        };
+        super::set_health(&self.reporter, status).await;
+    }
+
+    /// Pings the database every `interval` (each ping bounded by the same) until aborted. The
+    /// store remembers the outcome, so calls fail fast with UNAVAILABLE between a failed ping and
+    /// the next good one.
+    pub fn watch_database(
+        self: &Arc<Self>,
+        store: Store,
+        interval: Duration,
+    ) -> tokio::task::JoinHandle<()> {
+        let this = self.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(interval);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                tick.tick().await;
+                let result = store.ping(interval).await;
+                if let Err(e) = &result {
+                    tracing::debug!(error = %e, "database ping failed");
+                }
+                this.set_database_ok(result.is_ok()).await;
+            }
+        })
+    }
+}
