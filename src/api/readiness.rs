@@ -11,6 +11,10 @@ use tonic_health::ServingStatus;
 
 use crate::store::Store;
 
+/// A health entry that is SERVING whenever the process answers at all: for liveness probes, which
+/// must not restart a replica because the database (or the model load) is not ready.
+pub const LIVENESS_SERVICE: &str = "liveness";
+
 pub struct Readiness {
     reporter: HealthReporter,
     model_ready: AtomicBool,
@@ -25,6 +29,9 @@ impl Readiness {
             model_ready: AtomicBool::new(false),
             database_ok: AtomicBool::new(true),
         });
+        r.reporter
+            .set_service_status(LIVENESS_SERVICE, ServingStatus::Serving)
+            .await;
         r.publish().await;
         r
     }
