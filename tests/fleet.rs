@@ -496,22 +496,37 @@ http {{
         "score_threshold": 0.01,
     })
     .to_string();
-    // Several calls, so round-robin reaches both replicas.
-    for i in 0..4 {
+    for i in 0..2 {
         let (ok, out) = grpcurl_run(
             &["-d", "@", &proxy_addr, "skupatch.v1.Segmenter/Segment"],
             Some(body.clone()),
         );
-        assert!(ok, "Segment {i} through nginx: {out}");
+        assert!(ok, "grpcurl Segment {i} through nginx: {out}");
         let resp: serde_json::Value = serde_json::from_str(&out).expect("grpcurl prints JSON");
         assert_eq!(resp["imageWidth"], 640, "{out}");
         assert!(resp["instances"].as_array().is_some_and(|v| !v.is_empty()), "{out}");
     }
+    // A gRPC client on one HTTP/2 connection to nginx: its calls (streams) are balanced one by
+    // one, so consecutive Segment calls reach both replicas, and all answer alike.
+    let mut through_proxy =
+        SegmenterClient::new(channel(&format!("http://{proxy_addr}")).await)
+            .max_decoding_message_size(64 << 20);
+    let mut answers = Vec::new();
+    for _ in 0..4 {
+        let r = through_proxy
+            .segment(segment_req(image, "bin-sku"))
+            .await
+            .expect("Segment through nginx")
+            .into_inner();
+        answers.push(fingerprint(&r));
+    }
+    assert!(answers.windows(2).all(|w| w[0] == w[1]), "replicas disagree");
     let _ = proxy.kill();
     let _ = proxy.wait();
     let log = std::fs::read_to_string(ngx.join("access.log")).unwrap_or_default();
-    let segment_lines: Vec<&str> = log.lines().filter(|l| l.contains("/Segment")).collect();
-    assert_eq!(segment_lines.len(), 4, "{log}");
+    let segment_lines: Vec<&str> = log.lines().filter(|l| l.contains("/Segment ")).collect();
+    assert_eq!(segment_lines.len(), 6, "{log}");
+    assert!(segment_lines.iter().all(|l| l.contains(" 200 ")), "{log}");
     for r in [a, b] {
         assert!(
             segment_lines.iter().any(|l| l.contains(&r.addr)),
@@ -519,7 +534,7 @@ http {{
             r.name
         );
     }
-    println!("nginx: grpcurl list, health and 4 Segment calls spread over both replicas");
+    println!("nginx: grpcurl list, health and Segment; 4 client calls spread over both replicas");
 }
 
 /// The database stopped under both replicas: health NOT_SERVING and calls UNAVAILABLE within

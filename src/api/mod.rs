@@ -1,6 +1,7 @@
 //! The gRPC server: `SkuRegistry` and `Segmenter` (package `skupatch.v1`), server reflection (v1 and
 //! v1alpha, for grpcurl 1.8), `grpc.health.v1` (NOT_SERVING until the model is loaded and warmed up,
-//! and while the registry database does not answer), bearer auth, TLS, Prometheus metrics and graceful shutdown.
+//! and while the registry database does not answer), bearer auth, TLS, Prometheus metrics and
+//! graceful shutdown.
 
 pub mod auth;
 pub mod convert;

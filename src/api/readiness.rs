@@ -19,6 +19,8 @@ pub struct Readiness {
     reporter: HealthReporter,
     model_ready: AtomicBool,
     database_ok: AtomicBool,
+    /// One publish at a time, so a late one cannot overwrite a newer state.
+    publishing: tokio::sync::Mutex<()>,
 }
 
 impl Readiness {
@@ -28,6 +30,7 @@ impl Readiness {
             reporter,
             model_ready: AtomicBool::new(false),
             database_ok: AtomicBool::new(true),
+            publishing: tokio::sync::Mutex::new(()),
         });
         r.reporter
             .set_service_status(LIVENESS_SERVICE, ServingStatus::Serving)
@@ -54,6 +57,7 @@ impl Readiness {
     }
 
     async fn publish(&self) {
+        let _one_at_a_time = self.publishing.lock().await;
         let serving =
             self.model_ready.load(Ordering::SeqCst) && self.database_ok.load(Ordering::SeqCst);
         let status = if serving {

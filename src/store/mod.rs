@@ -284,12 +284,6 @@ pub(crate) mod sql {
     pub const RECORD_BY_ID: &str = record_sql!("WHERE s.sku_id = $1");
     pub const LIST_AFTER: &str = record_sql!("WHERE s.sku_id > $1 ORDER BY s.sku_id LIMIT $2");
     pub const LIST_FIRST: &str = record_sql!("ORDER BY s.sku_id LIMIT $1");
-    /// Create, or (keeping created_at) rename and move to the new version.
-    pub const UPSERT_SKU: &str =
-        "INSERT INTO skus (sku_id, display_name, patches_version, created_at_ms, updated_at_ms)
-         VALUES ($1, $2, $3, $4, $4)
-         ON CONFLICT (sku_id) DO UPDATE SET display_name = excluded.display_name,
-           patches_version = excluded.patches_version, updated_at_ms = excluded.updated_at_ms";
     pub const SET_VERSION: &str =
         "UPDATE skus SET patches_version = $2, updated_at_ms = $3 WHERE sku_id = $1";
     pub const DELETE_PATCHES: &str = "DELETE FROM patches WHERE sku_id = $1";

@@ -1,8 +1,9 @@
 //! The fleet backend: one PostgreSQL database shared by any number of replicas.
 //!
 //! Concurrency (READ COMMITTED, the default): a write locks its SKU's row first (the upsert of
-//! RegisterSku, `SELECT ... FOR UPDATE` in AddPatches), so writers of one SKU from any replicas
-//! run one after the other and each sees the committed result of the previous. AddPatches then
+//! RegisterSku, `SELECT ... FOR UPDATE` in AddPatches) and draws its new patches_version only
+//! then, so writers of one SKU from any replicas run one after the other, each sees the committed
+//! result of the previous, and the SKU's versions grow in commit order. AddPatches then
 //! compares the version it was given with the one it locked: a writer that lost the race gets
 //! Conflict (ABORTED to the client), never a lost update. put_embedding holds a share lock on the
 //! row while it checks the version, so a concurrent patch change waits for it (and then deletes
@@ -23,6 +24,14 @@ pub(crate) struct PgBackend {
     pool: PgPool,
 }
 
+/// Create, or (keeping created_at) rename and move to a new version, drawn inside the statement:
+/// in the update branch, after the row lock is held.
+const REGISTER_SKU: &str =
+    "INSERT INTO skus (sku_id, display_name, patches_version, created_at_ms, updated_at_ms)
+     VALUES ($1, $2, nextval('patches_version_seq'), $3, $3)
+     ON CONFLICT (sku_id) DO UPDATE SET display_name = excluded.display_name,
+       patches_version = nextval('patches_version_seq'), updated_at_ms = excluded.updated_at_ms
+     RETURNING patches_version";
 const LOCK_FOR_UPDATE: &str = "SELECT patches_version FROM skus WHERE sku_id = $1 FOR UPDATE";
 const LOCK_FOR_SHARE: &str = "SELECT patches_version FROM skus WHERE sku_id = $1 FOR SHARE";
 
@@ -64,14 +73,13 @@ impl PgBackend {
 impl Backend for PgBackend {
     async fn register_sku(&self, req: &RegisterSku<'_>, now: i64) -> Result<SkuRecord, StoreError> {
         let mut tx = self.pool.begin().await?;
-        let version = next_version(&mut tx).await?;
-        // The upsert takes the row lock (waiting for a concurrent writer of this SKU to commit).
-        sqlx::query(sql::UPSERT_SKU)
+        // The upsert takes the row lock (waiting for a concurrent writer of this SKU to commit)
+        // and only then draws the version: versions of one SKU grow in commit order.
+        let version: i64 = sqlx::query_scalar(REGISTER_SKU)
             .bind(req.sku_id)
             .bind(req.display_name)
-            .bind(version)
             .bind(now)
-            .execute(&mut *tx)
+            .fetch_one(&mut *tx)
             .await?;
         for stmt in [sql::DELETE_PATCHES, sql::DELETE_EMBEDDINGS] {
             sqlx::query(stmt).bind(req.sku_id).execute(&mut *tx).await?;

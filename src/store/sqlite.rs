@@ -19,6 +19,14 @@ use super::{
     RegisterSku, SkuRecord, StoreConfig, StoreError, ACQUIRE_TIMEOUT,
 };
 
+/// Create, or (keeping created_at) rename and move to the new version. (PostgreSQL draws the
+/// version inside its own form of this statement.)
+const UPSERT_SKU: &str =
+    "INSERT INTO skus (sku_id, display_name, patches_version, created_at_ms, updated_at_ms)
+     VALUES ($1, $2, $3, $4, $4)
+     ON CONFLICT (sku_id) DO UPDATE SET display_name = excluded.display_name,
+       patches_version = excluded.patches_version, updated_at_ms = excluded.updated_at_ms";
+
 /// How long a connection waits for another process's lock before failing with SQLITE_BUSY.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
 
@@ -88,7 +96,7 @@ impl Backend for SqliteBackend {
     async fn register_sku(&self, req: &RegisterSku<'_>, now: i64) -> Result<SkuRecord, StoreError> {
         let mut tx = self.write_tx().await?;
         let version = next_version(&mut tx).await?;
-        sqlx::query(sql::UPSERT_SKU)
+        sqlx::query(UPSERT_SKU)
             .bind(req.sku_id)
             .bind(req.display_name)
             .bind(version)
