@@ -33,7 +33,11 @@ pub struct ServeConfig {
     #[arg(long, env = "SKUPATCH_DATABASE_MAX_CONNECTIONS", default_value_t = 4)]
     pub database_max_connections: u32,
     /// How often health pings the database (NOT_SERVING while it does not answer).
-    #[arg(long, env = "SKUPATCH_HEALTH_CHECK_INTERVAL_MS", default_value_t = 1000)]
+    #[arg(
+        long,
+        env = "SKUPATCH_HEALTH_CHECK_INTERVAL_MS",
+        default_value_t = 1000
+    )]
     pub health_check_interval_ms: u64,
     /// Checkpoint directory (config.json + model.safetensors).
     #[arg(long, env = "SKUPATCH_MODEL", default_value = DEFAULT_MODEL_DIR)]

@@ -261,8 +261,12 @@ async fn two_replicas_share_one_postgres_registry() {
     let dir = TempDir::new().unwrap();
     let mut a = Replica::spawn("replica-a", &db, dir.path());
     let mut b = Replica::spawn("replica-b", &db, dir.path());
-    let ready_a = a.wait_health(ServingStatus::Serving, Duration::from_secs(240)).await;
-    let ready_b = b.wait_health(ServingStatus::Serving, Duration::from_secs(240)).await;
+    let ready_a = a
+        .wait_health(ServingStatus::Serving, Duration::from_secs(240))
+        .await;
+    let ready_b = b
+        .wait_health(ServingStatus::Serving, Duration::from_secs(240))
+        .await;
     println!("both replicas SERVING (a after {ready_a:?}, b {ready_b:?} later)");
     let image = scene();
 
@@ -302,10 +306,17 @@ async fn two_replicas_share_one_postgres_registry() {
     assert_eq!(get_sku(&a, "fleet-sku").await.unwrap().patch_count, 5);
     let after_on_a = fingerprint(&segment(&a, &image, "fleet-sku").await);
     let after_on_b = fingerprint(&segment(&b, &image, "fleet-sku").await);
-    assert_eq!(after_on_a, after_on_b, "both replicas use the same embedding");
+    assert_eq!(
+        after_on_a, after_on_b,
+        "both replicas use the same embedding"
+    );
     assert_ne!(after_on_a, before, "A no longer uses the 3-patch embedding");
     let (version, embedded) = db_versions(&db, "fleet-sku").await;
-    assert_eq!(embedded, vec![version], "one embedding row, of the current patch set");
+    assert_eq!(
+        embedded,
+        vec![version],
+        "one embedding row, of the current patch set"
+    );
     let mut conn = sqlx::PgConnection::connect(&db).await.unwrap();
     let bytes: i32 = sqlx::query_scalar("SELECT octet_length(data) FROM embeddings")
         .fetch_one(&mut conn)
@@ -327,9 +338,16 @@ async fn two_replicas_share_one_postgres_registry() {
         }
     }
     assert!(ok >= 1, "{res_a:?} {res_b:?}");
-    println!("concurrent AddPatches on A and B: {ok} succeeded, {} ABORTED", 2 - ok);
+    println!(
+        "concurrent AddPatches on A and B: {ok} succeeded, {} ABORTED",
+        2 - ok
+    );
     let count = get_sku(&b, "fleet-sku").await.unwrap().patch_count;
-    assert_eq!(count as usize, 5 + ok, "every successful append is there, nothing else");
+    assert_eq!(
+        count as usize,
+        5 + ok,
+        "every successful append is there, nothing else"
+    );
     let (version, embedded) = db_versions(&db, "fleet-sku").await;
     assert_eq!(embedded, vec![version]);
 
@@ -344,7 +362,10 @@ async fn two_replicas_share_one_postgres_registry() {
         .unwrap()
         .into_inner();
     assert!(deleted.deleted);
-    assert_eq!(get_sku(&b, "fleet-sku").await.unwrap_err().code(), Code::NotFound);
+    assert_eq!(
+        get_sku(&b, "fleet-sku").await.unwrap_err().code(),
+        Code::NotFound
+    );
     let gone = b
         .segmenter()
         .await
@@ -504,13 +525,15 @@ http {{
         assert!(ok, "grpcurl Segment {i} through nginx: {out}");
         let resp: serde_json::Value = serde_json::from_str(&out).expect("grpcurl prints JSON");
         assert_eq!(resp["imageWidth"], 640, "{out}");
-        assert!(resp["instances"].as_array().is_some_and(|v| !v.is_empty()), "{out}");
+        assert!(
+            resp["instances"].as_array().is_some_and(|v| !v.is_empty()),
+            "{out}"
+        );
     }
     // A gRPC client on one HTTP/2 connection to nginx: its calls (streams) are balanced one by
     // one, so consecutive Segment calls reach both replicas, and all answer alike.
-    let mut through_proxy =
-        SegmenterClient::new(channel(&format!("http://{proxy_addr}")).await)
-            .max_decoding_message_size(64 << 20);
+    let mut through_proxy = SegmenterClient::new(channel(&format!("http://{proxy_addr}")).await)
+        .max_decoding_message_size(64 << 20);
     let mut answers = Vec::new();
     for _ in 0..4 {
         let r = through_proxy
@@ -520,7 +543,10 @@ http {{
             .into_inner();
         answers.push(fingerprint(&r));
     }
-    assert!(answers.windows(2).all(|w| w[0] == w[1]), "replicas disagree");
+    assert!(
+        answers.windows(2).all(|w| w[0] == w[1]),
+        "replicas disagree"
+    );
     let _ = proxy.kill();
     let _ = proxy.wait();
     let log = std::fs::read_to_string(ngx.join("access.log")).unwrap_or_default();
@@ -549,7 +575,9 @@ async fn database_restart(a: &mut Replica, b: &mut Replica, image: &[u8]) {
     };
     let stopped = StoppedDatabase::stop(&pg_dir);
     for r in [&mut *a, &mut *b] {
-        let t = r.wait_health(ServingStatus::NotServing, Duration::from_secs(10)).await;
+        let t = r
+            .wait_health(ServingStatus::NotServing, Duration::from_secs(10))
+            .await;
         println!("{}: NOT_SERVING {t:?} after the database stopped", r.name);
     }
     for r in [&*a, &*b] {
@@ -569,7 +597,9 @@ async fn database_restart(a: &mut Replica, b: &mut Replica, image: &[u8]) {
     }
     drop(stopped);
     for r in [&mut *a, &mut *b] {
-        let t = r.wait_health(ServingStatus::Serving, Duration::from_secs(15)).await;
+        let t = r
+            .wait_health(ServingStatus::Serving, Duration::from_secs(15))
+            .await;
         println!("{}: SERVING again {t:?} after the database started", r.name);
     }
     assert_eq!(get_sku(a, "bin-sku").await.unwrap().patch_count, 2);

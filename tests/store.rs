@@ -282,10 +282,9 @@ async fn register_again_replaces_patches_keeps_created_at_and_drops_embeddings(d
             "old {model} embedding must be gone"
         );
     }
-    let rows = db.count("SELECT COUNT(*) FROM embeddings WHERE sku_id = $1",
-        "sku",
-    )
-    .await;
+    let rows = db
+        .count("SELECT COUNT(*) FROM embeddings WHERE sku_id = $1", "sku")
+        .await;
     assert_eq!(rows, 0, "old embedding rows deleted, not just hidden");
     assert_eq!(store.count_skus().await.unwrap(), 1);
 
@@ -455,10 +454,9 @@ async fn failed_add_patches_leaves_data_and_cache_intact(db: &TestDb) {
         bytes(reopened.get_embeddings(&ids(&["sku"]), "m1").await.unwrap()),
         vec![Some(b"good".to_vec())]
     );
-    let n = db.count("SELECT COUNT(*) FROM patches WHERE sku_id = $1",
-        "sku",
-    )
-    .await;
+    let n = db
+        .count("SELECT COUNT(*) FROM patches WHERE sku_id = $1", "sku")
+        .await;
     assert_eq!(n, 3);
 }
 
@@ -632,10 +630,8 @@ async fn delete_cascades_to_patches_and_embeddings(db: &TestDb) {
         assert_eq!(db.count(sql, "gone").await, 0, "{sql}");
     }
     assert_eq!(
-        db.count("SELECT COUNT(*) FROM patches WHERE sku_id = $1",
-            "kept"
-        )
-        .await,
+        db.count("SELECT COUNT(*) FROM patches WHERE sku_id = $1", "kept")
+            .await,
         2
     );
     assert!(matches!(
@@ -871,7 +867,10 @@ async fn concurrent_appends_from_two_instances_one_wins_the_other_conflicts(db: 
     let rec = register(&a, "sku", &patches("base", 2), Some(emb("m1", b"base"))).await;
     for round in 0..5 {
         let (version, before) = a.get_patches("sku").await.unwrap().unwrap();
-        let (pa, pb) = (patches(&format!("a{round}"), 1), patches(&format!("b{round}"), 1));
+        let (pa, pb) = (
+            patches(&format!("a{round}"), 1),
+            patches(&format!("b{round}"), 1),
+        );
         let append = |store: &Store, p: &[Vec<u8>], tag: &'static str| {
             let store = store.clone();
             let p = p.to_vec();
@@ -965,7 +964,10 @@ async fn embedding_claims_go_to_one_caller_until_they_expire(db: &TestDb) {
     let v = rec.patches_version;
     assert!(a.claim_embedding(claim(60_000, v)).await.unwrap());
     assert!(!b.claim_embedding(claim(60_000, v)).await.unwrap(), "held");
-    assert!(!a.claim_embedding(claim(60_000, v)).await.unwrap(), "held, also for its holder");
+    assert!(
+        !a.claim_embedding(claim(60_000, v)).await.unwrap(),
+        "held, also for its holder"
+    );
     // Another model is another claim.
     assert!(b
         .claim_embedding(Claim {
@@ -976,7 +978,10 @@ async fn embedding_claims_go_to_one_caller_until_they_expire(db: &TestDb) {
         .unwrap());
     // Expired: the next caller takes it over.
     tokio::time::sleep(Duration::from_millis(20)).await;
-    assert!(b.claim_embedding(claim(10, v)).await.unwrap(), "expired claim taken over");
+    assert!(
+        b.claim_embedding(claim(10, v)).await.unwrap(),
+        "expired claim taken over"
+    );
     assert!(!a.claim_embedding(claim(60_000, v)).await.unwrap());
     // A new patch set makes the old claim moot.
     let rec2 = register(&b, "sku", &patches("q", 2), None).await;
@@ -994,8 +999,11 @@ async fn embedding_claims_go_to_one_caller_until_they_expire(db: &TestDb) {
         .unwrap());
     assert!(a.delete_sku("sku").await.unwrap());
     assert_eq!(
-        db.count("SELECT COUNT(*) FROM embedding_claims WHERE sku_id = $1", "sku")
-            .await,
+        db.count(
+            "SELECT COUNT(*) FROM embedding_claims WHERE sku_id = $1",
+            "sku"
+        )
+        .await,
         0
     );
 }

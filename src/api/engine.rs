@@ -183,7 +183,10 @@ impl Engine {
                 return Ok(Some(bytes.as_ref().clone()));
             }
         }
-        tracing::warn!(sku_id, "a claimed embedding did not appear in time; computing it here");
+        tracing::warn!(
+            sku_id,
+            "a claimed embedding did not appear in time; computing it here"
+        );
         Ok(None)
     }
 

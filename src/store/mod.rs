@@ -363,18 +363,19 @@ impl Store {
     /// One round trip to the database, bounded by `timeout`; records the outcome for the fast
     /// failure of other calls (see [`StoreError::Unavailable`]).
     pub async fn ping(&self, timeout: Duration) -> Result<(), StoreError> {
-        let result = match tokio::time::timeout(timeout, async {
-            on_backend!(self, b => b.ping().await)
-        })
-        .await
-        {
-            Ok(r) => r,
-            Err(_) => Err(StoreError::Unavailable(format!(
-                "no answer within {} ms",
-                timeout.as_millis()
-            ))),
-        };
-        self.inner.reachable.store(result.is_ok(), Ordering::Relaxed);
+        let result =
+            match tokio::time::timeout(timeout, async { on_backend!(self, b => b.ping().await) })
+                .await
+            {
+                Ok(r) => r,
+                Err(_) => Err(StoreError::Unavailable(format!(
+                    "no answer within {} ms",
+                    timeout.as_millis()
+                ))),
+            };
+        self.inner
+            .reachable
+            .store(result.is_ok(), Ordering::Relaxed);
         result
     }
 
@@ -459,7 +460,8 @@ impl Store {
         emb: Embedding,
     ) -> Result<bool, StoreError> {
         self.gate()?;
-        let stored = on_backend!(self, b => b.put_embedding(sku_id, version, &emb, now_ms()).await)?;
+        let stored =
+            on_backend!(self, b => b.put_embedding(sku_id, version, &emb, now_ms()).await)?;
         if stored {
             self.inner.cache.invalidate(sku_id);
             self.inner
@@ -626,10 +628,18 @@ mod tests {
 
     #[test]
     fn url_selects_backend() {
-        for pg in ["postgres://u@h/db", "postgresql://u:p@127.0.0.1:5432/x?sslmode=disable"] {
+        for pg in [
+            "postgres://u@h/db",
+            "postgresql://u:p@127.0.0.1:5432/x?sslmode=disable",
+        ] {
             assert_eq!(BackendKind::of_url(pg), BackendKind::Postgres, "{pg}");
         }
-        for lite in ["sqlite://x.db?mode=rwc", "sqlite::memory:", "registry.db", "/a/b.db"] {
+        for lite in [
+            "sqlite://x.db?mode=rwc",
+            "sqlite::memory:",
+            "registry.db",
+            "/a/b.db",
+        ] {
             assert_eq!(BackendKind::of_url(lite), BackendKind::Sqlite, "{lite}");
         }
     }

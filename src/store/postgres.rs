@@ -16,8 +16,8 @@ use sqlx::postgres::{PgConnectOptions, PgConnection, PgPoolOptions, PgRow};
 use sqlx::{PgPool, Row};
 
 use super::{
-    check_append, claim_cutoff, count_u32, sql, AddPatches, Backend, Claim, Embedding,
-    RegisterSku, SkuRecord, StoreConfig, StoreError, ACQUIRE_TIMEOUT,
+    check_append, claim_cutoff, count_u32, sql, AddPatches, Backend, Claim, Embedding, RegisterSku,
+    SkuRecord, StoreConfig, StoreError, ACQUIRE_TIMEOUT,
 };
 
 pub(crate) struct PgBackend {

@@ -15,8 +15,8 @@ use sqlx::sqlite::{
 use sqlx::{Row, SqlitePool};
 
 use super::{
-    check_append, claim_cutoff, count_u32, sql, AddPatches, Backend, Claim, Embedding,
-    RegisterSku, SkuRecord, StoreConfig, StoreError, ACQUIRE_TIMEOUT,
+    check_append, claim_cutoff, count_u32, sql, AddPatches, Backend, Claim, Embedding, RegisterSku,
+    SkuRecord, StoreConfig, StoreError, ACQUIRE_TIMEOUT,
 };
 
 /// Create, or (keeping created_at) rename and move to the new version. (PostgreSQL draws the
