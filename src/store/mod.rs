@@ -513,7 +513,7 @@ impl Store {
         let cache = &self.inner.cache;
         let mut out: Vec<Option<Arc<Vec<u8>>>> = sku_ids
             .iter()
-            .map(|id| cache.get(id, model_id, versions[id]))
+            .map(|id| versions.get(id).and_then(|v| cache.get(id, model_id, *v)))
             .collect();
         let mut misses: Vec<&str> = Vec::new();
         for (id, hit) in sku_ids.iter().zip(&out) {
