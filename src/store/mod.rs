@@ -237,13 +237,17 @@ enum Db {
     Postgres(postgres::PgBackend),
 }
 
-/// `$backend.$call` on whichever backend this store has.
+/// `$call` on whichever backend this store has, bounded by [`OPERATION_TIMEOUT`].
 macro_rules! on_backend {
     ($self:ident, $b:ident => $call:expr) => {
-        match &$self.inner.db {
-            Db::Sqlite($b) => $call,
-            Db::Postgres($b) => $call,
-        }
+        $self
+            .bounded(async {
+                match &$self.inner.db {
+                    Db::Sqlite($b) => $call,
+                    Db::Postgres($b) => $call,
+                }
+            })
+            .await
     };
 }
 
@@ -259,6 +263,10 @@ struct Inner {
     /// Unavailable instead of each waiting out the pool's connect timeout.
     reachable: AtomicBool,
 }
+
+/// Longest any one store operation may take. A connection whose peer vanished without a reset (a
+/// network partition) would otherwise hold its caller until TCP gives up, minutes later.
+pub const OPERATION_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// How long one call waits for a pooled connection (PostgreSQL: including connecting) before the
 /// store reports the database unavailable.
@@ -349,6 +357,24 @@ impl Store {
         }
     }
 
+    /// `fut`, or Unavailable after [`OPERATION_TIMEOUT`] (then calls fail fast until a ping
+    /// succeeds again).
+    async fn bounded<T>(
+        &self,
+        fut: impl Future<Output = Result<T, StoreError>>,
+    ) -> Result<T, StoreError> {
+        match tokio::time::timeout(OPERATION_TIMEOUT, fut).await {
+            Ok(result) => result,
+            Err(_) => {
+                self.inner.reachable.store(false, Ordering::Relaxed);
+                Err(StoreError::Unavailable(format!(
+                    "no answer within {} s",
+                    OPERATION_TIMEOUT.as_secs()
+                )))
+            }
+        }
+    }
+
     /// Fails fast while the last ping failed.
     fn gate(&self) -> Result<(), StoreError> {
         if self.inner.reachable.load(Ordering::Relaxed) {
@@ -363,16 +389,19 @@ impl Store {
     /// One round trip to the database, bounded by `timeout`; records the outcome for the fast
     /// failure of other calls (see [`StoreError::Unavailable`]).
     pub async fn ping(&self, timeout: Duration) -> Result<(), StoreError> {
-        let result =
-            match tokio::time::timeout(timeout, async { on_backend!(self, b => b.ping().await) })
-                .await
-            {
-                Ok(r) => r,
-                Err(_) => Err(StoreError::Unavailable(format!(
-                    "no answer within {} ms",
-                    timeout.as_millis()
-                ))),
-            };
+        let ping = async {
+            match &self.inner.db {
+                Db::Sqlite(b) => b.ping().await,
+                Db::Postgres(b) => b.ping().await,
+            }
+        };
+        let result = match tokio::time::timeout(timeout, ping).await {
+            Ok(r) => r,
+            Err(_) => Err(StoreError::Unavailable(format!(
+                "no answer within {} ms",
+                timeout.as_millis()
+            ))),
+        };
         self.inner
             .reachable
             .store(result.is_ok(), Ordering::Relaxed);
@@ -576,7 +605,10 @@ impl Store {
     /// Closes the pools, waiting for connections in use to be returned (SQLite: checkpoints the
     /// WAL).
     pub async fn close(&self) {
-        on_backend!(self, b => b.close().await)
+        match &self.inner.db {
+            Db::Sqlite(b) => b.close().await,
+            Db::Postgres(b) => b.close().await,
+        }
     }
 }
 
