@@ -204,7 +204,7 @@ fn fingerprint(r: &SegmentResponse) -> (String, Vec<(String, u32, [u32; 4])>) {
         .instances
         .iter()
         .map(|i| {
-            let b = i.r#box.clone().unwrap_or_default();
+            let b = i.r#box.unwrap_or_default();
             (
                 i.sku_id.clone(),
                 i.score.to_bits(),

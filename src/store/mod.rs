@@ -39,6 +39,9 @@ pub struct SkuRecord {
     pub updated_at_ms: i64,
 }
 
+/// A SKU's patches_version and its patches in insertion order, read from one snapshot.
+pub type VersionedPatches = (i64, Vec<Vec<u8>>);
+
 /// An embedding of a SKU's patch set by one model; `data` is opaque to the store.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Embedding {
@@ -194,7 +197,7 @@ pub(crate) trait Backend {
     fn get_patches(
         &self,
         sku_id: &str,
-    ) -> impl Future<Output = Result<Option<(i64, Vec<Vec<u8>>)>, StoreError>> + Send;
+    ) -> impl Future<Output = Result<Option<VersionedPatches>, StoreError>> + Send;
     /// Stores `emb` only while the SKU is still at `version`.
     fn put_embedding(
         &self,
@@ -472,10 +475,7 @@ impl Store {
     }
 
     /// The current patches_version and the patches in insertion order, or None if unknown.
-    pub async fn get_patches(
-        &self,
-        sku_id: &str,
-    ) -> Result<Option<(i64, Vec<Vec<u8>>)>, StoreError> {
+    pub async fn get_patches(&self, sku_id: &str) -> Result<Option<VersionedPatches>, StoreError> {
         self.gate()?;
         on_backend!(self, b => b.get_patches(sku_id).await)
     }

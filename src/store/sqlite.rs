@@ -16,7 +16,7 @@ use sqlx::{Row, SqlitePool};
 
 use super::{
     check_append, claim_cutoff, count_u32, sql, AddPatches, Backend, Claim, Embedding, RegisterSku,
-    SkuRecord, StoreConfig, StoreError, ACQUIRE_TIMEOUT,
+    SkuRecord, StoreConfig, StoreError, VersionedPatches, ACQUIRE_TIMEOUT,
 };
 
 /// Create, or (keeping created_at) rename and move to the new version. (PostgreSQL draws the
@@ -186,7 +186,7 @@ impl Backend for SqliteBackend {
         Ok(deleted)
     }
 
-    async fn get_patches(&self, sku_id: &str) -> Result<Option<(i64, Vec<Vec<u8>>)>, StoreError> {
+    async fn get_patches(&self, sku_id: &str) -> Result<Option<VersionedPatches>, StoreError> {
         let rows = sqlx::query_as::<_, (i64, Option<Vec<u8>>)>(sql::PATCHES_OF)
             .bind(sku_id)
             .fetch_all(&self.reader)
