@@ -72,6 +72,9 @@ pub struct ServeConfig {
     /// Threads for the model worker's compute (0: all cores).
     #[arg(long, env = "SKUPATCH_THREADS", default_value_t = 0)]
     pub threads: usize,
+    /// Decode pool, connection and shutdown limits.
+    #[command(flatten)]
+    pub limits: crate::api::limits::ServerLimits,
 }
 
 /// A flag in (0, 1] ([`crate::model::config::in_unit_interval`]): score thresholds and IoUs.

@@ -278,14 +278,18 @@ fn main() -> Result<()> {
 
 fn serve(cfg: ServeConfig) -> Result<()> {
     let rt = skupatch::api::runtime()?;
-    rt.block_on(async move {
+    let result = rt.block_on(async move {
         if let Some(addr) = cfg.metrics_listen {
             skupatch::api::install_metrics(addr)?;
             tracing::info!(%addr, "metrics on /metrics");
         }
         let server = skupatch::api::start(cfg, skupatch::api::shutdown_signal()).await?;
         server.wait().await
-    })
+    });
+    // Dropping a runtime waits for every blocking task; a call cut off by the shutdown grace period
+    // must not hold the exit up.
+    rt.shutdown_timeout(std::time::Duration::from_secs(2));
+    result
 }
 
 fn segment(a: SegmentArgs) -> Result<()> {

@@ -5,6 +5,7 @@ use std::sync::Arc;
 
 use image::RgbImage;
 
+use super::admission::DecodePool;
 use super::error::ApiError;
 use crate::batcher::{Batcher, BatcherConfig};
 use crate::imageio::{self, DecodeLimits};
@@ -22,17 +23,23 @@ pub const PATCH_LIMITS: DecodeLimits = DecodeLimits {
 pub struct Engine {
     pub pipeline: Arc<Pipeline>,
     pub batcher: Batcher<SegmentItem, RawDetections>,
+    /// Patch photos decode in the same bounded pool as scenes.
+    decode: Arc<DecodePool>,
 }
 
 impl Engine {
-    pub fn new(pipeline: Arc<Pipeline>, cfg: BatcherConfig) -> Self {
+    pub fn new(pipeline: Arc<Pipeline>, cfg: BatcherConfig, decode: Arc<DecodePool>) -> Self {
         let batcher = Batcher::new(
             cfg,
             SegmentRunner {
                 pipeline: pipeline.clone(),
             },
         );
-        Self { pipeline, batcher }
+        Self {
+            pipeline,
+            batcher,
+            decode,
+        }
     }
 
     pub fn model_id(&self) -> &str {
@@ -54,7 +61,8 @@ impl Engine {
     }
 
     /// Decodes patch bytes (field names for messages start at `first_index`) and embeds them, off the
-    /// async threads.
+    /// async threads, holding a decode slot: 32 full-size photos decoded at once are the largest
+    /// allocation a client can cause.
     pub async fn embed_encoded(
         self: &Arc<Self>,
         field: &'static str,
@@ -62,7 +70,9 @@ impl Engine {
         first_index: usize,
     ) -> Result<(Vec<Vec<u8>>, Vec<u8>), ApiError> {
         let engine = self.clone();
+        let permit = self.decode.acquire(None).await?;
         tokio::task::spawn_blocking(move || {
+            let _permit = permit;
             let mut images = Vec::with_capacity(patches.len());
             for (i, p) in patches.iter().enumerate() {
                 let img = imageio::decode_rgb(p, &PATCH_LIMITS)

@@ -2,18 +2,21 @@
 //! v1alpha, for grpcurl 1.8), `grpc.health.v1` (NOT_SERVING until the model is loaded and warmed up),
 //! bearer auth, TLS, Prometheus metrics and graceful shutdown.
 
+pub mod admission;
 pub mod auth;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod limits;
 pub mod registry;
 pub mod segmenter;
 pub mod validate;
 
 use std::future::Future;
 use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, OnceLock};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use tokio::net::TcpListener;
@@ -28,6 +31,7 @@ use crate::pipeline::Pipeline;
 use crate::proto::segmenter_server::SegmenterServer;
 use crate::proto::sku_registry_server::SkuRegistryServer;
 use crate::store::{Store, StoreConfig};
+use admission::{Admission, DecodePool};
 use engine::Engine;
 use error::ApiError;
 
@@ -35,6 +39,12 @@ use error::ApiError;
 pub struct AppState {
     pub config: ServeConfig,
     pub store: Store,
+    /// Queue capacity checked before any decoding.
+    pub admission: Admission,
+    /// Bounds concurrent image decoding (shared with the engine).
+    pub decode: Arc<DecodePool>,
+    /// Set on shutdown: new calls get UNAVAILABLE while in-flight ones finish.
+    draining: AtomicBool,
     engine: OnceLock<Arc<Engine>>,
 }
 
@@ -45,6 +55,20 @@ impl AppState {
             ApiError::Unavailable("the model is still loading; retry shortly".into())
         })
     }
+
+    pub fn is_draining(&self) -> bool {
+        self.draining.load(Ordering::SeqCst)
+    }
+}
+
+/// New calls on a draining server: UNAVAILABLE at once, so clients retry on another replica.
+fn refuse_while_draining(state: &AppState) -> Result<(), Status> {
+    if state.is_draining() {
+        return Err(Status::unavailable(
+            "the server is shutting down; retry on another replica",
+        ));
+    }
+    Ok(())
 }
 
 /// Runs a handler body, counts the call by method and status code, and converts its error.
@@ -145,9 +169,18 @@ pub async fn start(
         .with_context(|| format!("binding {}", config.listen))?;
     let addr = listener.local_addr()?;
 
+    let decode = Arc::new(DecodePool::new(config.limits.decode_concurrency));
+    tracing::info!(
+        decode_concurrency = decode.size(),
+        max_queue = config.batcher().max_queue,
+        "admission limits"
+    );
     let state = Arc::new(AppState {
         config: config.clone(),
         store: store.clone(),
+        admission: Admission::new(config.batcher().max_queue),
+        decode: decode.clone(),
+        draining: AtomicBool::new(false),
         engine: OnceLock::new(),
     });
     let (health, health_service) = tonic_health::server::health_reporter();
@@ -164,13 +197,18 @@ pub async fn start(
 
     let max = config.max_message_bytes();
     let registry_auth = auth.clone();
+    let registry_state = state.clone();
+    let segmenter_state = state.clone();
     let registry = InterceptedService::new(
         SkuRegistryServer::new(registry::RegistryService {
             state: state.clone(),
         })
         .max_decoding_message_size(max)
         .max_encoding_message_size(max),
-        move |r| registry_auth.check(r),
+        move |r| {
+            refuse_while_draining(&registry_state)?;
+            registry_auth.check(r)
+        },
     );
     let segmenter = InterceptedService::new(
         SegmenterServer::new(segmenter::SegmenterService {
@@ -178,12 +216,19 @@ pub async fn start(
         })
         .max_decoding_message_size(max)
         .max_encoding_message_size(max),
-        move |r| auth.check(r),
+        move |r| {
+            refuse_while_draining(&segmenter_state)?;
+            auth.check(r)
+        },
     );
 
-    let mut builder = tonic::transport::Server::builder().layer(
-        tower::util::MapResponseLayer::new(too_large_is_resource_exhausted),
-    );
+    let mut builder = config
+        .limits
+        .apply(
+            tonic::transport::Server::builder().layer(tower::util::MapResponseLayer::new(
+                too_large_is_resource_exhausted,
+            )),
+        );
     if let Some(tls) = tls {
         builder = builder.tls_config(tls).context("TLS configuration")?;
     }
@@ -208,7 +253,7 @@ pub async fn start(
                 pipeline.set_refine_top(top);
             }
             let pipeline = Arc::new(pipeline);
-            let engine = Engine::new(pipeline, batcher_cfg);
+            let engine = Engine::new(pipeline, batcher_cfg, decode);
             engine.warm_up()?;
             tracing::info!(
                 model_id = engine.model_id(),
@@ -222,7 +267,10 @@ pub async fn start(
             Ok(Ok(engine)) => {
                 let engine = Arc::new(engine);
                 let _ = loader_state.engine.set(engine.clone());
-                set_health(&loader_health, ServingStatus::Serving).await;
+                // A server told to stop while loading stays NOT_SERVING.
+                if !loader_state.is_draining() {
+                    set_health(&loader_health, ServingStatus::Serving).await;
+                }
                 engine.backfill(loader_state.store.clone()).await;
             }
             Ok(Err(e)) => tracing::error!(
@@ -235,24 +283,58 @@ pub async fn start(
 
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
     let task_state = state.clone();
+    let (drain, grace) = (config.limits.drain(), config.limits.grace());
+    let keepalive = config.limits.tcp_keepalive();
     let task = tokio::spawn(async move {
+        let (closing_tx, closing_rx) = oneshot::channel::<()>();
+        let signal_state = task_state.clone();
+        // Rolling restart: NOT_SERVING and UNAVAILABLE first, so a load balancer moves traffic away
+        // while this replica still answers; only then the listener closes.
         let signal = async move {
             tokio::select! {
                 _ = shutdown => {},
                 _ = stop_rx => {},
             }
-            tracing::info!("shutting down: no new calls; finishing queued work");
+            signal_state.draining.store(true, Ordering::SeqCst);
+            set_health(&health, ServingStatus::NotServing).await;
+            tracing::info!(
+                drain_ms = drain.as_millis() as u64,
+                "shutting down: health NOT_SERVING, new calls refused"
+            );
+            tokio::time::sleep(drain).await;
+            tracing::info!("closing the listener; finishing in-flight calls");
+            let _ = closing_tx.send(());
         };
-        let served = router
-            .serve_with_incoming_shutdown(incoming(listener), signal)
-            .await;
-        if let Some(engine) = task_state.engine.get() {
+        let serve = router.serve_with_incoming_shutdown(incoming(listener, keepalive), signal);
+        let grace_over = async move {
+            match closing_rx.await {
+                Ok(()) => tokio::time::sleep(grace).await,
+                Err(_) => std::future::pending().await,
+            }
+        };
+        let (served, finished) = tokio::select! {
+            r = serve => (r, true),
+            _ = grace_over => {
+                tracing::warn!(
+                    grace_s = grace.as_secs(),
+                    "calls still in flight after the shutdown grace period; stopping anyway"
+                );
+                (Ok(()), false)
+            }
+        };
+        if let (Some(engine), true) = (task_state.engine.get(), finished) {
             let engine = engine.clone();
             tokio::task::spawn_blocking(move || engine.batcher.shutdown())
                 .await
                 .ok();
         }
-        task_state.store.close().await;
+        // A call cut off by the grace period may still hold a connection; do not wait for it forever.
+        if tokio::time::timeout(Duration::from_secs(5), task_state.store.close())
+            .await
+            .is_err()
+        {
+            tracing::warn!("the database did not close within 5 s");
+        }
         served.context("gRPC server")
     });
     tracing::info!(%addr, "listening");
@@ -344,8 +426,14 @@ pub fn install_metrics(addr: SocketAddr) -> Result<()> {
 /// listeners it binds itself; on ours, every reply's last small frame waited for the client's delayed
 /// ACK: a single-client Segment call took 92 ms of which the server accounted for ~50 (one client, a
 /// constant ~40 ms gap on every call).
-pub fn incoming(listener: TcpListener) -> tonic::transport::server::TcpIncoming {
-    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
+/// `keepalive`: TCP keepalive idle time (`--tcp-keepalive-s`), which finds vanished peers.
+pub fn incoming(
+    listener: TcpListener,
+    keepalive: Option<Duration>,
+) -> tonic::transport::server::TcpIncoming {
+    tonic::transport::server::TcpIncoming::from(listener)
+        .with_nodelay(Some(true))
+        .with_keepalive(keepalive)
 }
 
 #[cfg(test)]
@@ -356,7 +444,7 @@ mod incoming_tests {
     async fn accepted_connections_have_nagle_off() {
         let listener = super::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
-        let mut incoming = super::incoming(listener);
+        let mut incoming = super::incoming(listener, None);
         let _client = tokio::net::TcpStream::connect(addr).await.unwrap();
         let accepted = incoming.next().await.unwrap().unwrap();
         assert!(accepted.nodelay().unwrap());

@@ -1,5 +1,6 @@
 //! `skupatch.v1.Segmenter`: one bin image + SKU ids -> instances. The request becomes one batcher item
 //! per (scene, SKU); decoding and post-processing run on blocking threads, never on the model worker.
+//! Admission (queue capacity, then a decode slot) is decided before the image is decoded.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -52,8 +53,15 @@ impl SegmenterService {
             cfg.default_score_threshold
                 .unwrap_or_else(|| engine.pipeline.config().default_score_threshold())
         });
+        // Capacity first: a refusal must not cost a decode (it took ~150 ms when it did).
+        let n_items = req.sku_ids.len() * if req.mirror { 2 } else { 1 };
+        let reservation = self
+            .state
+            .admission
+            .reserve(n_items, engine.batcher.queue_depth())?;
         // Unknown SKUs are answered before the image is decoded.
         let embeddings = engine.embeddings(&self.state.store, &req.sku_ids).await?;
+        let permit = self.state.decode.acquire(deadline).await?;
 
         let limits = imageio::DecodeLimits {
             max_pixels: cfg.max_image_pixels(),
@@ -63,6 +71,7 @@ impl SegmenterService {
         let image = req.image;
         let mirror = req.mirror;
         let (scene, mirrored) = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
             let rgb = imageio::decode_rgb(&image, &limits)
                 .map_err(|e| ApiError::invalid(format!("image {e}")))?;
             pipeline
@@ -86,6 +95,8 @@ impl SegmenterService {
             })
             .collect();
         let ticket = engine.batcher.submit(items, deadline)?;
+        // The items are in the batcher's queue now and count there.
+        drop(reservation);
         // Answer at the deadline even while queued; dropping the ticket makes the worker skip the items.
         let results = match deadline {
             Some(d) => tokio::time::timeout_at(d.into(), ticket)
