@@ -5,6 +5,9 @@
 //! `loadgen --addr 127.0.0.1:50051 --register` once, then e.g.
 //! `loadgen --addr ... --mode open --rate 60 --seconds 60` or `--mode closed --clients 64`.
 //! Prints one line: calls, accepted/s, accepted and refusal latency p50/p99, other errors.
+//! Hostile sizes: `--image-megapixels 40` (a scene at the pixel limit), `--skus 16` (registered with
+//! `--register`, all asked in every call), `--mode register --patches 32 --patch-megapixels 16`
+//! (closed-loop RegisterSku calls with full-size photos).
 
 use std::io::Cursor;
 use std::sync::{Arc, Mutex};
@@ -25,6 +28,10 @@ struct Args {
     seconds: f64,
     register: bool,
     channels: usize,
+    skus: usize,
+    patches: usize,
+    patch_megapixels: f64,
+    image_megapixels: f64,
 }
 
 fn args() -> Args {
@@ -36,6 +43,10 @@ fn args() -> Args {
         seconds: 20.0,
         register: false,
         channels: 4,
+        skus: 1,
+        patches: 5,
+        patch_megapixels: 0.0,
+        image_megapixels: 0.0,
     };
     let argv: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -48,6 +59,10 @@ fn args() -> Args {
             "--rate" => a.rate = next().parse().expect("--rate CALLS_PER_S"),
             "--seconds" => a.seconds = next().parse().expect("--seconds S"),
             "--channels" => a.channels = next().parse().expect("--channels N"),
+            "--skus" => a.skus = next().parse().expect("--skus N"),
+            "--patches" => a.patches = next().parse().expect("--patches N"),
+            "--patch-megapixels" => a.patch_megapixels = next().parse().expect("MP"),
+            "--image-megapixels" => a.image_megapixels = next().parse().expect("MP"),
             "--register" => {
                 a.register = true;
                 i += 1;
@@ -77,13 +92,47 @@ fn product(w: u32, h: u32) -> RgbImage {
     })
 }
 
-/// The 640x480 bin of benches/load.rs.
-fn scene() -> Vec<u8> {
-    let mut img = RgbImage::from_pixel(640, 480, Rgb([60, 70, 85]));
+/// (w, h) of about `mp` megapixels at 4:3; `mp` 0 gives `default`.
+fn dims(mp: f64, default: (u32, u32)) -> (u32, u32) {
+    if mp <= 0.0 {
+        return default;
+    }
+    let w = (mp * 1e6 * 4.0 / 3.0).sqrt();
+    (w as u32, (w * 0.75) as u32)
+}
+
+/// The 640x480 bin of benches/load.rs, or a flat bin of that look at `mp` megapixels (flat so the
+/// PNG stays small: the point is the decoded size).
+fn scene(mp: f64) -> Vec<u8> {
+    let (w, h) = dims(mp, (640, 480));
+    let mut img = RgbImage::from_pixel(w, h, Rgb([60, 70, 85]));
+    let s = w as f64 / 640.0;
     for (x, y) in [(30, 40), (250, 60), (420, 200), (100, 300), (300, 330)] {
-        image::imageops::overlay(&mut img, &product(110, 80), x, y);
+        let item = product((110.0 * s) as u32, (80.0 * s) as u32);
+        image::imageops::overlay(
+            &mut img,
+            &item,
+            (x as f64 * s) as i64,
+            (y as f64 * s) as i64,
+        );
     }
     png(&img)
+}
+
+fn patches(n: usize, mp: f64, salt: usize) -> Vec<Vec<u8>> {
+    (0..n)
+        .map(|i| {
+            let (w, h) = dims(mp, (100 + 6 * i as u32, 90));
+            let mut p = product(w, h);
+            // Distinct bytes per SKU.
+            p.put_pixel(0, 0, Rgb([salt as u8, i as u8, 0]));
+            png(&p)
+        })
+        .collect()
+}
+
+fn sku_ids(n: usize) -> Vec<String> {
+    (0..n).map(|i| format!("load-sku-{i}")).collect()
 }
 
 #[derive(Default)]
@@ -111,15 +160,29 @@ fn pct(v: &mut [f64], p: f64) -> f64 {
     v[((v.len() - 1) as f64 * p).round() as usize]
 }
 
-async fn call(mut c: SegmenterClient<Channel>, image: Vec<u8>) -> (Result<(), Code>, f64) {
-    let req = SegmentRequest {
-        image,
-        sku_ids: vec!["load-sku".into()],
-        ..Default::default()
-    };
+/// One call of the run's kind: Segment, or (`--mode register`) RegisterSku.
+#[derive(Clone)]
+enum Call {
+    Segment(SegmentRequest),
+    Register(RegisterSkuRequest),
+}
+
+async fn call(ch: Channel, what: Call) -> (Result<(), Code>, f64) {
     let t = Instant::now();
-    let r = c.segment(req).await.map(|_| ()).map_err(|e| e.code());
-    (r, t.elapsed().as_secs_f64() * 1e3)
+    let r = match what {
+        Call::Segment(req) => SegmenterClient::new(ch)
+            .max_decoding_message_size(64 << 20)
+            .max_encoding_message_size(64 << 20)
+            .segment(req)
+            .await
+            .map(|_| ()),
+        Call::Register(req) => SkuRegistryClient::new(ch)
+            .max_encoding_message_size(64 << 20)
+            .register_sku(req)
+            .await
+            .map(|_| ()),
+    };
+    (r.map_err(|e| e.code()), t.elapsed().as_secs_f64() * 1e3)
 }
 
 fn main() {
@@ -140,38 +203,49 @@ async fn run(a: Args) {
             .connect()
             .await
             .expect("connecting");
-        channels.push(SegmenterClient::new(ch).max_decoding_message_size(64 << 20));
+        channels.push(ch);
     }
     if a.register {
-        let ch = Channel::from_shared(format!("http://{}", a.addr))
-            .unwrap()
-            .connect()
-            .await
-            .unwrap();
-        SkuRegistryClient::new(ch)
-            .register_sku(RegisterSkuRequest {
-                sku_id: "load-sku".into(),
-                patches: (0..5).map(|i| png(&product(100 + 6 * i, 90))).collect(),
+        for (i, id) in sku_ids(a.skus).into_iter().enumerate() {
+            let req = RegisterSkuRequest {
+                sku_id: id,
+                patches: patches(5, 0.0, i),
                 display_name: String::new(),
-            })
-            .await
-            .expect("RegisterSku");
-        println!("registered load-sku");
+            };
+            let (r, _) = call(channels[0].clone(), Call::Register(req)).await;
+            if let Err(c) = r {
+                eprintln!("RegisterSku: {c:?}");
+                std::process::exit(1);
+            }
+        }
+        println!("registered {} SKUs", a.skus);
         return;
     }
-    let image = scene();
+    let what = if a.mode == "register" {
+        Call::Register(RegisterSkuRequest {
+            sku_id: "load-big".into(),
+            patches: patches(a.patches, a.patch_megapixels, 255),
+            display_name: String::new(),
+        })
+    } else {
+        Call::Segment(SegmentRequest {
+            image: scene(a.image_megapixels),
+            sku_ids: sku_ids(a.skus),
+            ..Default::default()
+        })
+    };
     let stats = Arc::new(Mutex::new(Stats::default()));
     let start = Instant::now();
     let end = start + Duration::from_secs_f64(a.seconds);
     let mut tasks = Vec::new();
     match a.mode.as_str() {
-        "closed" => {
+        "closed" | "register" => {
             for i in 0..a.clients {
                 let c = channels[i % channels.len()].clone();
-                let (image, stats) = (image.clone(), stats.clone());
+                let (what, stats) = (what.clone(), stats.clone());
                 tasks.push(tokio::spawn(async move {
                     while Instant::now() < end {
-                        let (r, ms) = call(c.clone(), image.clone()).await;
+                        let (r, ms) = call(c.clone(), what.clone()).await;
                         stats.lock().unwrap().record(r, ms);
                     }
                 }));
@@ -186,15 +260,15 @@ async fn run(a: Args) {
                 }
                 tokio::time::sleep_until(at.into()).await;
                 let c = channels[n as usize % channels.len()].clone();
-                let (image, stats) = (image.clone(), stats.clone());
+                let (what, stats) = (what.clone(), stats.clone());
                 tasks.push(tokio::spawn(async move {
-                    let (r, ms) = call(c, image).await;
+                    let (r, ms) = call(c, what).await;
                     stats.lock().unwrap().record(r, ms);
                 }));
                 n += 1;
             }
         }
-        other => panic!("--mode {other}: closed or open"),
+        other => panic!("--mode {other}: closed, open or register"),
     }
     for t in tasks {
         t.await.unwrap();

@@ -90,13 +90,20 @@ impl Pipeline {
 
     /// N-to-1 fused embedding of one SKU's patches.
     pub fn embed_patches(&self, patches: &[RgbImage]) -> Result<PatchEmbedding> {
-        anyhow::ensure!(!patches.is_empty(), "no patches to embed");
-        let size = self.config().patch_size;
-        let tensors: Vec<Tensor> = patches
-            .iter()
-            .map(|p| preprocess::patch_to_tensor(p, size))
-            .collect();
-        let batch = Tensor::stack(&tensors, 0)?;
+        let tensors: Vec<Tensor> = patches.iter().map(|p| self.patch_tensor(p)).collect();
+        self.embed_patch_tensors(&tensors)
+    }
+
+    /// One patch photo as the network's input: lets a caller drop each full-size photo as soon as it
+    /// is converted (32 photos at the 16 MP limit are 1.5 GB decoded at once).
+    pub fn patch_tensor(&self, patch: &RgbImage) -> Tensor {
+        preprocess::patch_to_tensor(patch, self.config().patch_size)
+    }
+
+    /// [`Pipeline::embed_patches`] on tensors from [`Pipeline::patch_tensor`].
+    pub fn embed_patch_tensors(&self, tensors: &[Tensor]) -> Result<PatchEmbedding> {
+        anyhow::ensure!(!tensors.is_empty(), "no patches to embed");
+        let batch = Tensor::stack(tensors, 0)?;
         Ok(self.net.embed_patches(&batch)?)
     }
 

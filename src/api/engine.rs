@@ -73,15 +73,16 @@ impl Engine {
         let permit = self.decode.acquire(None).await?;
         tokio::task::spawn_blocking(move || {
             let _permit = permit;
-            let mut images = Vec::with_capacity(patches.len());
+            // One full-size photo decoded at a time: peak memory is the largest photo, not all 32.
+            let mut tensors = Vec::with_capacity(patches.len());
             for (i, p) in patches.iter().enumerate() {
                 let img = imageio::decode_rgb(p, &PATCH_LIMITS)
                     .map_err(|e| ApiError::invalid(format!("{field}[{}] {e}", i + first_index)))?;
-                images.push(img);
+                tensors.push(engine.pipeline.patch_tensor(&img));
             }
             let emb = engine
                 .pipeline
-                .embed_patches(&images)
+                .embed_patch_tensors(&tensors)
                 .map_err(ApiError::internal)?;
             Ok((patches, emb.to_bytes()))
         })

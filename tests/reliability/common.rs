@@ -166,7 +166,7 @@ impl ServerProcess {
                 panic!("the server exited while starting: {status}");
             }
             if let Ok(ch) = channel(&self.addr).await {
-                if health(&ch).await == Ok(ServingStatus::Serving) {
+                if matches!(health(&ch).await, Ok(ServingStatus::Serving)) {
                     return ch;
                 }
             }

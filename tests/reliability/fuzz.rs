@@ -290,7 +290,7 @@ proptest! {
     }
 
     #[test]
-    fn huge_jpeg_headers_are_refused_before_decoding(w in 1u16.., h in 1u16.., seed: u8) {
+    fn huge_jpeg_headers_are_refused_before_decoding(w in 1u16..=u16::MAX, h in 1u16..=u16::MAX, seed: u8) {
         let mut j = make(Kind::JpegRgb, 16, 16, seed);
         let sof = j.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
         j[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
