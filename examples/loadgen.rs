@@ -32,6 +32,7 @@ struct Args {
     patches: usize,
     patch_megapixels: f64,
     image_megapixels: f64,
+    score_threshold: f32,
 }
 
 fn args() -> Args {
@@ -47,6 +48,7 @@ fn args() -> Args {
         patches: 5,
         patch_megapixels: 0.0,
         image_megapixels: 0.0,
+        score_threshold: 0.0,
     };
     let argv: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -63,6 +65,7 @@ fn args() -> Args {
             "--patches" => a.patches = next().parse().expect("--patches N"),
             "--patch-megapixels" => a.patch_megapixels = next().parse().expect("MP"),
             "--image-megapixels" => a.image_megapixels = next().parse().expect("MP"),
+            "--score-threshold" => a.score_threshold = next().parse().expect("T"),
             "--register" => {
                 a.register = true;
                 i += 1;
@@ -231,6 +234,7 @@ async fn run(a: Args) {
         Call::Segment(SegmentRequest {
             image: scene(a.image_megapixels),
             sku_ids: sku_ids(a.skus),
+            score_threshold: a.score_threshold,
             ..Default::default()
         })
     };

@@ -150,7 +150,10 @@ impl ServerProcess {
             .arg("--model")
             .arg(model_dir())
             .args(extra)
-            .env("RUST_LOG", "info")
+            .env(
+                "RUST_LOG",
+                std::env::var("SKUPATCH_TEST_LOG").unwrap_or_else(|_| "info".into()),
+            )
             .stdout(Stdio::null())
             .stderr(log)
             .spawn()

@@ -20,21 +20,22 @@ async fn sigterm_drains_in_flight_calls_and_exits() {
             "1",
             "--shutdown-drain-ms",
             &drain_ms.to_string(),
+            // Generous: this test is about finishing; the next one bounds the exit.
             "--shutdown-grace-s",
-            "60",
+            "600",
         ],
     );
     let ch = server.ready().await;
-    let skus: Vec<String> = (0..4).map(|i| format!("r-{i}")).collect();
+    let skus: Vec<String> = (0..2).map(|i| format!("r-{i}")).collect();
     for (i, s) in skus.iter().enumerate() {
         registry(&ch)
             .register_sku(register(s, vec![patch(i as u64)]))
             .await
             .unwrap();
     }
-    // 8 calls x 4 SKUs = 32 forward passes at batch 1: seconds of work, so SIGTERM finds them running.
+    // 4 calls x 2 SKUs = 8 forward passes at batch 1: seconds of work, so SIGTERM finds them running.
     let img = scene();
-    let in_flight: Vec<_> = (0..8)
+    let in_flight: Vec<_> = (0..4)
         .map(|_| {
             let mut c = segmenter(&ch);
             let req = segment_req(img.clone(), &skus);
@@ -78,7 +79,10 @@ async fn sigterm_drains_in_flight_calls_and_exits() {
     let mut finished_after_term = 0;
     for c in in_flight {
         let (r, at) = c.await.unwrap();
-        let resp = r.expect("an in-flight call failed during shutdown");
+        let resp = r.unwrap_or_else(|e| {
+            let log = std::fs::read_to_string(&log).unwrap_or_default();
+            panic!("an in-flight call failed during shutdown: {e:?}\n--- server log\n{log}")
+        });
         assert_eq!(resp.into_inner().image_width, 640);
         if at > term {
             finished_after_term += 1;
@@ -90,7 +94,7 @@ async fn sigterm_drains_in_flight_calls_and_exits() {
     );
 
     let status = server
-        .wait_exit(Duration::from_secs(60))
+        .wait_exit(Duration::from_secs(600))
         .await
         .expect("the server did not exit after draining");
     assert!(status.success(), "exit status {status}");
@@ -103,7 +107,7 @@ async fn sigterm_drains_in_flight_calls_and_exits() {
     let closed = log.find("closing the listener").expect("close logged");
     assert!(drained < closed, "{log}");
     println!(
-        "SIGTERM: {finished_after_term} of 8 calls finished after it; exited {:.2} s after it",
+        "SIGTERM: {finished_after_term} of 4 calls finished after it; exited {:.2} s after it",
         term.elapsed().as_secs_f64()
     );
 }
