@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use image::RgbImage;
 
+use super::admission::DecodePool;
 use super::error::ApiError;
 use crate::batcher::{Batcher, BatcherConfig};
 use crate::imageio::{self, DecodeLimits};
@@ -29,17 +30,23 @@ pub const PATCH_LIMITS: DecodeLimits = DecodeLimits {
 pub struct Engine {
     pub pipeline: Arc<Pipeline>,
     pub batcher: Batcher<SegmentItem, RawDetections>,
+    /// Patch photos decode in the same bounded pool as scenes.
+    decode: Arc<DecodePool>,
 }
 
 impl Engine {
-    pub fn new(pipeline: Arc<Pipeline>, cfg: BatcherConfig) -> Self {
+    pub fn new(pipeline: Arc<Pipeline>, cfg: BatcherConfig, decode: Arc<DecodePool>) -> Self {
         let batcher = Batcher::new(
             cfg,
             SegmentRunner {
                 pipeline: pipeline.clone(),
             },
         );
-        Self { pipeline, batcher }
+        Self {
+            pipeline,
+            batcher,
+            decode,
+        }
     }
 
     pub fn model_id(&self) -> &str {
@@ -61,7 +68,8 @@ impl Engine {
     }
 
     /// Decodes patch bytes (field names for messages start at `first_index`) and embeds them, off the
-    /// async threads.
+    /// async threads, holding a decode slot: 32 full-size photos decoded at once are the largest
+    /// allocation a client can cause.
     pub async fn embed_encoded(
         self: &Arc<Self>,
         field: &'static str,
@@ -69,16 +77,19 @@ impl Engine {
         first_index: usize,
     ) -> Result<(Vec<Vec<u8>>, Vec<u8>), ApiError> {
         let engine = self.clone();
+        let permit = self.decode.acquire(None).await?;
         tokio::task::spawn_blocking(move || {
-            let mut images = Vec::with_capacity(patches.len());
+            let _permit = permit;
+            // One full-size photo decoded at a time: peak memory is the largest photo, not all 32.
+            let mut tensors = Vec::with_capacity(patches.len());
             for (i, p) in patches.iter().enumerate() {
                 let img = imageio::decode_rgb(p, &PATCH_LIMITS)
                     .map_err(|e| ApiError::invalid(format!("{field}[{}] {e}", i + first_index)))?;
-                images.push(img);
+                tensors.push(engine.pipeline.patch_tensor(&img));
             }
             let emb = engine
                 .pipeline
-                .embed_patches(&images)
+                .embed_patch_tensors(&tensors)
                 .map_err(ApiError::internal)?;
             Ok((patches, emb.to_bytes()))
         })

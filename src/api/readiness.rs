@@ -19,6 +19,8 @@ pub struct Readiness {
     reporter: HealthReporter,
     model_ready: AtomicBool,
     database_ok: AtomicBool,
+    /// Shutting down: NOT_SERVING for good, whatever the model and the database do.
+    draining: AtomicBool,
     /// One publish at a time, so a late one cannot overwrite a newer state.
     publishing: tokio::sync::Mutex<()>,
 }
@@ -30,6 +32,7 @@ impl Readiness {
             reporter,
             model_ready: AtomicBool::new(false),
             database_ok: AtomicBool::new(true),
+            draining: AtomicBool::new(false),
             publishing: tokio::sync::Mutex::new(()),
         });
         r.reporter
@@ -41,6 +44,12 @@ impl Readiness {
 
     pub async fn set_model_ready(&self) {
         self.model_ready.store(true, Ordering::SeqCst);
+        self.publish().await;
+    }
+
+    /// Rolling restart: NOT_SERVING from now on, so a load balancer drains this replica.
+    pub async fn set_draining(&self) {
+        self.draining.store(true, Ordering::SeqCst);
         self.publish().await;
     }
 
@@ -58,8 +67,9 @@ impl Readiness {
 
     async fn publish(&self) {
         let _one_at_a_time = self.publishing.lock().await;
-        let serving =
-            self.model_ready.load(Ordering::SeqCst) && self.database_ok.load(Ordering::SeqCst);
+        let serving = self.model_ready.load(Ordering::SeqCst)
+            && self.database_ok.load(Ordering::SeqCst)
+            && !self.draining.load(Ordering::SeqCst);
         let status = if serving {
             ServingStatus::Serving
         } else {
