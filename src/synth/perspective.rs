@@ -32,14 +32,15 @@ impl Homography {
             }
             a.swap(col, p);
             let d = a[col][col];
-            for k in col..9 {
-                a[col][k] /= d;
+            for v in a[col].iter_mut().skip(col) {
+                *v /= d;
             }
-            for r in 0..8 {
+            let pivot = a[col];
+            for (r, row) in a.iter_mut().enumerate() {
                 if r != col {
-                    let f = a[r][col];
-                    for k in col..9 {
-                        a[r][k] -= f * a[col][k];
+                    let f = row[col];
+                    for (x, p) in row.iter_mut().zip(pivot).skip(col) {
+                        *x -= f * p;
                     }
                 }
             }
