@@ -924,6 +924,16 @@ async fn deadlines_cancellation_and_queue_limits() {
     let h = tokio::spawn(async move { cancel_client.segment(req).await });
     tokio::time::sleep(Duration::from_millis(5)).await;
     h.abort();
+    // Its queue places (reserved on arrival, before decoding) are released once the server sees the
+    // cancellation; until then the 4-item queue is full.
+    let t = std::time::Instant::now();
+    while server.state.admission.reserved() > 0 {
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "cancelled call kept its places"
+        );
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
     let mut after = seg.clone();
     after.segment(segment_req(img, &["q-1"])).await.unwrap();
     server.shutdown().await.unwrap();
