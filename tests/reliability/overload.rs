@@ -82,9 +82,14 @@ async fn refusals_and_expired_calls_never_decode() {
         matches!(err.code(), Code::DeadlineExceeded | Code::Cancelled),
         "{err:?}"
     );
+    // Either the server's deadline fires (counted as expired) or the client's cancellation drops the
+    // call first (not counted): in both cases its places come back and it is never decoded.
     let t = Instant::now();
-    while state.decode.expired() < 1 {
-        assert!(t.elapsed() < Duration::from_secs(10), "expiry not counted");
+    while state.admission.reserved() > 0 {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "the expired call neither counted nor released"
+        );
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
     drop(slot);
