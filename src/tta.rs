@@ -9,7 +9,8 @@
 //! second view's other mask for the same box (one view separates two touching items the other merged;
 //! recall at the operating threshold 0.70 -> 0.74), not agreement between views. Over more draws the
 //! gain is smaller and steady: stage 15, hard +0.004 to +0.019 on all eight sets of unseen SKUs, easy
-//! -0.004 to +0.011 (README). The cost: twice the network's work, and both views' false positives.
+//! -0.004 to +0.011 (docs/TRAINING.md). The cost: twice the network's work, and both views' false
+//! positives.
 //!
 //! Everything here works on [`RawDetections`] in the canvas's normalised coordinates; the scene sits at
 //! the canvas's left edge ([`crate::postprocess::Letterbox`]), so mirroring the image maps

@@ -38,7 +38,7 @@ pub struct SceneSpec<'a> {
     /// The first target SKU (so that a run covers every SKU).
     pub lead_sku: usize,
     /// A tote of the lead SKU's packaging colour: only its edges separate it from the floor (meant as
-    /// a hard case for masks; stage 15 turned out no worse on it, README).
+    /// a hard case for masks; stage 15 turned out no worse on it, docs/TRAINING.md).
     pub camouflage: bool,
     /// Draw the scene with the wider camera and scene model of `synth --realism`: item scale 0.55x to
     /// 1.45x, harder and softer shadows, glare, camera tilt and [`Look::realistic`].
