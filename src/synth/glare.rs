@@ -72,22 +72,28 @@ mod tests {
             }
         }
         let before = c.clone();
-        add(&mut c, &[1.0, 0.0], &mut SmallRng::seed_from_u64(2));
-        let mut brighter = 0;
+        // Gloss 1 glares with probability 0.6: take the first seed that does, so the pixel checks
+        // below always run on a canvas with glare.
+        let glared = (0..20)
+            .map(|seed| {
+                let mut d = before.clone();
+                add(&mut d, &[1.0, 0.0], &mut SmallRng::seed_from_u64(seed));
+                d
+            })
+            .find(|d| d.rgb != before.rgb)
+            .expect("no seed of 20 glared");
         for i in 0..w * h {
-            if c.rgb[i] != before.rgb[i] {
-                assert_eq!(c.owner[i], 0, "glare outside the glossy item");
-                assert!(color::luma(c.rgb[i]) > color::luma(before.rgb[i]));
-                brighter += 1;
+            if glared.rgb[i] != before.rgb[i] {
+                assert_eq!(glared.owner[i], 0, "glare outside the glossy item");
+                assert!(color::luma(glared.rgb[i]) > color::luma(before.rgb[i]));
             }
         }
-        assert_eq!(c.owner, before.owner);
-        // Gloss 1 glares with probability 0.6: try seeds until one does.
-        let any = (0..10).any(|s| {
+        assert_eq!(glared.owner, before.owner);
+        // A matte item never glares.
+        for seed in 0..20 {
             let mut d = before.clone();
-            add(&mut d, &[1.0, 0.0], &mut SmallRng::seed_from_u64(s));
-            d.rgb != before.rgb
-        });
-        assert!(any || brighter > 0);
+            add(&mut d, &[0.0, 0.0], &mut SmallRng::seed_from_u64(seed));
+            assert_eq!(d.rgb, before.rgb);
+        }
     }
 }
