@@ -8,9 +8,9 @@ use std::path::{Path, PathBuf};
 
 use ab_glyph::FontVec;
 use anyhow::{ensure, Context, Result};
-use image::imageops::FilterType;
 use image::{RgbImage, RgbaImage};
 
+use super::photos::open_downscaled;
 use super::Split;
 
 /// Photos are kept at most this long a side: a face is 256 texels wide.
@@ -90,37 +90,21 @@ impl ArtLibrary {
             files_under(&root.join("photos"), &[".jpg", ".jpeg", ".png"]),
             MAX_PHOTOS,
         ) {
-            match image::open(&p) {
-                Ok(img) => {
-                    let img = if img.width().max(img.height()) > PHOTO_SIDE {
-                        img.resize(PHOTO_SIDE, PHOTO_SIDE, FilterType::Triangle)
-                    } else {
-                        img
-                    };
-                    if img.width() >= 32 && img.height() >= 32 {
-                        photos.push(img.to_rgb8());
-                    }
+            if let Some(img) = open_downscaled(&p, PHOTO_SIDE) {
+                if img.width() >= 32 && img.height() >= 32 {
+                    photos.push(img.to_rgb8());
                 }
-                Err(e) => tracing::warn!(path = %p.display(), error = %e, "skipping photo"),
             }
         }
         let mut stickers = Vec::new();
         for p in thin(files_under(&root.join("stickers"), &[".png"]), MAX_STICKERS) {
-            match image::open(&p) {
-                Ok(img) => {
-                    let img = if img.width().max(img.height()) > STICKER_SIDE {
-                        img.resize(STICKER_SIDE, STICKER_SIDE, FilterType::Triangle)
-                    } else {
-                        img
-                    };
-                    let img = img.to_rgba8();
-                    // Skip near-empty icons (all transparent or a few stray pixels).
-                    let opaque = img.pixels().filter(|p| p[3] > 128).count();
-                    if img.width() >= 16 && opaque * 10 > (img.width() * img.height()) as usize {
-                        stickers.push(img);
-                    }
+            if let Some(img) = open_downscaled(&p, STICKER_SIDE) {
+                let img = img.to_rgba8();
+                // Skip near-empty icons (all transparent or a few stray pixels).
+                let opaque = img.pixels().filter(|p| p[3] > 128).count();
+                if img.width() >= 16 && opaque * 10 > (img.width() * img.height()) as usize {
+                    stickers.push(img);
                 }
-                Err(e) => tracing::warn!(path = %p.display(), error = %e, "skipping sticker"),
             }
         }
         let mut fonts = Vec::new();

@@ -31,6 +31,21 @@ pub fn split_of(file_name: &str) -> Split {
     }
 }
 
+/// Opens an image and shrinks it to at most `max_side` a side (aspect kept); an unreadable file is
+/// skipped with a warning.
+pub fn open_downscaled(path: &Path, max_side: u32) -> Option<image::DynamicImage> {
+    match image::open(path) {
+        Ok(img) if img.width().max(img.height()) > max_side => {
+            Some(img.resize(max_side, max_side, FilterType::Triangle))
+        }
+        Ok(img) => Some(img),
+        Err(e) => {
+            tracing::warn!(path = %path.display(), error = %e, "skipping unreadable image");
+            None
+        }
+    }
+}
+
 /// Loads the photos of `split` from `dir` (PNG/JPEG; unreadable files are skipped with a warning).
 pub fn load(dir: &Path, split: Split) -> Result<Vec<Texture>> {
     let mut names: Vec<String> = std::fs::read_dir(dir)
@@ -49,19 +64,9 @@ pub fn load(dir: &Path, split: Split) -> Result<Vec<Texture>> {
     let mut out = Vec::with_capacity(names.len());
     for n in names {
         let path = dir.join(&n);
-        match image::open(&path) {
-            Ok(img) => {
-                let img = if img.width().max(img.height()) > MAX_SIDE {
-                    img.resize(MAX_SIDE, MAX_SIDE, FilterType::Triangle)
-                } else {
-                    img
-                };
-                if img.width() >= 16 && img.height() >= 16 {
-                    out.push(Texture::from_image(&img.to_rgb8()));
-                }
-            }
-            Err(e) => {
-                tracing::warn!(path = %path.display(), error = %e, "skipping unreadable photo")
+        if let Some(img) = open_downscaled(&path, MAX_SIDE) {
+            if img.width() >= 16 && img.height() >= 16 {
+                out.push(Texture::from_image(&img.to_rgb8()));
             }
         }
     }
