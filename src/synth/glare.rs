@@ -10,13 +10,18 @@ use super::render::Canvas;
 /// Adds glare spots to the items of `canvas` (owner index k has gloss `gloss[k]`, 0..1).
 pub fn add<R: Rng>(canvas: &mut Canvas, gloss: &[f32], rng: &mut R) {
     let (w, h) = (canvas.w, canvas.h);
+    // Each item's pixels, in one pass over the owner map.
+    let mut pixels: Vec<Vec<usize>> = vec![Vec::new(); gloss.len()];
+    for (i, &o) in canvas.owner.iter().enumerate() {
+        if let Some(p) = pixels.get_mut(o as usize) {
+            p.push(i);
+        }
+    }
     for (k, &g) in gloss.iter().enumerate() {
         if !rng.random_bool((g as f64 * 0.6).clamp(0.0, 1.0)) {
             continue;
         }
-        let owned: Vec<usize> = (0..w * h)
-            .filter(|&i| canvas.owner[i] as usize == k)
-            .collect();
+        let owned = &pixels[k];
         if owned.len() < 30 {
             continue;
         }
