@@ -60,6 +60,9 @@ fn main() -> anyhow::Result<()> {
             (net, cfg, "random weights (no checkpoint)".to_string())
         }
     };
+    let opts = skupatch::inference::config::InferenceConfig::load(&model_dir)
+        .unwrap_or_else(|_| skupatch::inference::config::InferenceConfig::for_model(&cfg))
+        .forward_options();
     let [cw, ch] = cfg.canvas;
     let (cw, ch) = (cw as usize, ch as usize);
     // `--loop-forward N [--loop-batch B]`: only N forward passes at batch B (default 1), for `perf`.
@@ -72,7 +75,7 @@ fn main() -> anyhow::Result<()> {
         let images = Tensor::rand(0f32, 255.0, (bsz, 3, ch, cw), &dev)?;
         let embs: Vec<_> = (0..bsz).map(|_| &emb).collect();
         for _ in 0..n {
-            net.forward(&images, &embs)?;
+            net.forward(&images, &embs, &opts)?;
         }
         return Ok(());
     }
@@ -130,7 +133,7 @@ fn main() -> anyhow::Result<()> {
         let images = Tensor::rand(0f32, 255.0, (bsz, 3, ch, cw), &dev)?;
         let embs: Vec<_> = (0..bsz).map(|_| &emb).collect();
         let ms = median_ms(iters, || {
-            net.forward(&images, &embs).unwrap();
+            net.forward(&images, &embs, &opts).unwrap();
         });
         fwd.push((bsz, ms));
         rows.push(Row {
@@ -145,7 +148,8 @@ fn main() -> anyhow::Result<()> {
         let scene = Tensor::rand(0f32, 255.0, (1, 3, ch, cw), &dev)?;
         let embs = [&emb, &emb, &emb, &emb];
         let ms = median_ms(iters, || {
-            net.forward_scenes(&scene, &[0, 0, 0, 0], &embs).unwrap();
+            net.forward_scenes(&scene, &[0, 0, 0, 0], &embs, &opts)
+                .unwrap();
         });
         rows.push(Row {
             name: "forward 4 SKUs of one scene (shared trunk)".into(),
@@ -168,10 +172,12 @@ fn main() -> anyhow::Result<()> {
 
     // Stages of forward batch 1 and of embed_patches, medians over the same iterations.
     let emb_ref = [&emb];
+    let recorder = skupatch::model::stage_times::StageRecorder::install_global()?;
     let mut stage_runs: Vec<Vec<(&'static str, f64)>> = Vec::new();
     for _ in 0..iters {
-        let (_, t) = net.forward_scenes_timed(&image1, &[0], &emb_ref)?;
-        stage_runs.push(t.stages);
+        recorder.take();
+        net.forward_scenes(&image1, &[0], &emb_ref, &opts)?;
+        stage_runs.push(recorder.take());
     }
     let stages: Vec<(&'static str, f64)> = (0..stage_runs[0].len())
         .map(|i| {
@@ -238,7 +244,7 @@ fn main() -> anyhow::Result<()> {
     let images2 = Tensor::rand(0f32, 255.0, (2, 3, ch, cw), &dev)?;
     let temb = tnet.embed_patches(&patches)?;
     let step_ms = median_ms(iters.min(3), || {
-        let p = tnet.forward(&images2, &[&temb, &temb]).unwrap();
+        let p = tnet.forward(&images2, &[&temb, &temb], &opts).unwrap();
         let loss =
             (p.logits.sum_all().unwrap() + p.boxes.sum_all().unwrap() + p.masks.sum_all().unwrap())
                 .unwrap();

@@ -72,7 +72,7 @@ pub struct ServeConfig {
     pub max_image_megapixels: f64,
     /// Score threshold when a request leaves it 0 (unset: the checkpoint's measured operating
     /// threshold, `score_threshold` in its config.json, else 0.3).
-    #[arg(long, env = "SKUPATCH_DEFAULT_SCORE_THRESHOLD", value_parser = parse_unit_interval)]
+    #[arg(long, env = "SKUPATCH_DEFAULT_SCORE_THRESHOLD", value_parser = crate::inference::config::parse_unit_interval)]
     pub default_score_threshold: Option<f32>,
     /// Queries per item the checkpoint's mask refinement head refines (unset: the checkpoint's, 10;
     /// 0: off, DCT masks only, ~15-20 ms less per forward pass at batch 1 on 2 cores, coarser masks).
@@ -87,16 +87,6 @@ pub struct ServeConfig {
     /// Decode pool, connection and shutdown limits.
     #[command(flatten)]
     pub limits: crate::api::limits::ServerLimits,
-}
-
-/// A flag in (0, 1] ([`crate::model::config::in_unit_interval`]): score thresholds and IoUs.
-pub fn parse_unit_interval(s: &str) -> Result<f32, String> {
-    let t: f32 = s.parse().map_err(|_| format!("{s:?} is not a number"))?;
-    if crate::model::config::in_unit_interval(t) {
-        Ok(t)
-    } else {
-        Err(format!("{t} is outside (0, 1]"))
-    }
 }
 
 impl ServeConfig {
@@ -128,19 +118,5 @@ impl ServeConfig {
             inner: ServeConfig,
         }
         <Wrapper as clap::Parser>::parse_from(["skupatch"]).inner
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn unit_interval_flags() {
-        assert_eq!(parse_unit_interval("0.33"), Ok(0.33));
-        assert_eq!(parse_unit_interval("1"), Ok(1.0));
-        for bad in ["0", "-0.1", "1.5", "NaN", "x"] {
-            assert!(parse_unit_interval(bad).is_err(), "{bad}");
-        }
     }
 }

@@ -5,21 +5,18 @@
 //! (instances out), `train`/`eval`/`synth` (reproducible checkpoint).
 
 pub mod api;
-pub mod arbitration;
 pub mod batcher;
 pub mod config;
 pub mod cpu_tuning;
 pub mod dataset;
 pub mod eval;
 pub mod imageio;
+pub mod inference;
 pub mod model;
-pub mod pipeline;
-pub mod postprocess;
 pub mod rle;
 pub mod store;
 pub mod synth;
 pub mod train;
-pub mod tta;
 
 /// Generated gRPC contract, package `skupatch.v1`.
 pub mod proto {

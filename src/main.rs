@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use skupatch::config::{LogFormat, ServeConfig, DEFAULT_MODEL_DIR};
+use skupatch::inference::config::InferenceConfig;
 
 // Large activations are allocated and freed every step; glibc returns each >= 32 MiB block to the OS
 // and page-faults it back (a third of a training step in `perf`). mimalloc keeps and reuses them
@@ -29,7 +30,7 @@ enum Command {
     /// Run the gRPC service (SkuRegistry, Segmenter, health, reflection).
     Serve(ServeConfig),
     /// Segment one image offline: patches of one SKU + a scene -> result.json (+ overlay PNG).
-    Segment(SegmentArgs),
+    Segment(skupatch::inference::offline::SegmentArgs),
     /// Write a synthetic auto-store dataset (COCO + patches).
     Synth(SynthArgs),
     /// Train the network on a dataset directory.
@@ -37,33 +38,7 @@ enum Command {
     /// Turn a training run into a shippable checkpoint (f16 safetensors + config).
     Export(ExportArgs),
     /// COCO-style evaluation of a checkpoint on a dataset directory.
-    Eval(EvalArgs),
-}
-
-#[derive(clap::Args)]
-struct SegmentArgs {
-    #[arg(long, default_value = DEFAULT_MODEL_DIR)]
-    model: PathBuf,
-    /// Folder of one SKU's patch photos (PNG/JPEG).
-    #[arg(long)]
-    patches: PathBuf,
-    #[arg(long)]
-    image: PathBuf,
-    #[arg(long, default_value = "result.json")]
-    out: PathBuf,
-    #[arg(long)]
-    overlay: Option<PathBuf>,
-    /// The SKU id written into the result.
-    #[arg(long, default_value = "sku")]
-    sku_id: String,
-    /// Keep instances scoring at least this (default: the checkpoint's operating threshold, else 0.3).
-    #[arg(long, value_parser = skupatch::config::parse_unit_interval)]
-    score_threshold: Option<f32>,
-    #[arg(long, default_value_t = 100)]
-    max_instances: usize,
-    /// Also look at the image mirrored left-right and merge both views (`SegmentRequest.mirror`)
-    #[arg(long)]
-    mirror: bool,
+    Eval(skupatch::eval::command::EvalArgs),
 }
 
 #[derive(clap::Args)]
@@ -176,67 +151,6 @@ struct ExportArgs {
     dtype: String,
 }
 
-#[derive(clap::Args)]
-struct EvalArgs {
-    #[arg(long, default_value = DEFAULT_MODEL_DIR)]
-    model: PathBuf,
-    #[arg(long)]
-    data: PathBuf,
-    /// Patch counts to evaluate with, e.g. 1,5.
-    #[arg(long, value_delimiter = ',', default_value = "1,5")]
-    patches: Vec<usize>,
-    #[arg(long, default_value = "eval_report.json")]
-    out: PathBuf,
-    /// Evaluate only the first N images.
-    #[arg(long)]
-    limit: Option<usize>,
-    /// Soft-mask level at which a pixel is object instead of the checkpoint's (`--write-threshold`
-    /// stores the level used).
-    #[arg(long)]
-    mask_threshold: Option<f32>,
-    /// Mask NMS IoU threshold (1 keeps every detection).
-    #[arg(long, default_value_t = skupatch::postprocess::DEFAULT_NMS_IOU)]
-    nms_iou: f32,
-    /// Score rule instead of the checkpoint's.
-    #[arg(long, value_enum)]
-    score: Option<skupatch::model::config::ScoreRule>,
-    /// Two-stage selection IoU instead of the checkpoint's (1: plain top-K).
-    #[arg(long, value_parser = skupatch::config::parse_unit_interval)]
-    selection_nms: Option<f32>,
-    /// Queries per item the mask refinement head refines, instead of the checkpoint's (0: none, DCT
-    /// masks only; models without the head ignore it).
-    #[arg(long)]
-    refine_top: Option<usize>,
-    /// Colour re-scoring's chromaticity radius instead of the checkpoint's (turns it on with the
-    /// default power for a head that has palette inputs).
-    #[arg(long)]
-    colour_radius: Option<f32>,
-    /// Colour re-scoring's exponent instead of the checkpoint's (0: off, the class scores alone).
-    #[arg(long)]
-    colour_power: Option<f32>,
-    /// Colour re-scoring's exponent on the palette coverage instead of the checkpoint's (0: unused).
-    #[arg(long)]
-    coverage_power: Option<f32>,
-    /// Cross-SKU arbitration: mask IoU above which two SKUs' instances are one item.
-    #[arg(long, default_value_t = skupatch::arbitration::CrossSkuConfig::default().iou)]
-    cross_sku_iou: f32,
-    /// Cross-SKU arbitration: score factor of the weaker claim (1: off, each SKU on its own).
-    #[arg(long, default_value_t = skupatch::arbitration::CrossSkuConfig::default().factor)]
-    cross_sku_factor: f32,
-    /// Folder to write each run's detections to (COCO results JSON, `detections_<N>patches.json`).
-    #[arg(long)]
-    detections: Option<PathBuf>,
-    /// Store the measured operating threshold (best F1 at mask IoU 0.5, all images, the largest
-    /// patch count) as `score_threshold` in the model's config.json: the service's default cut; and
-    /// the mask threshold the run used as `mask_threshold`.
-    #[arg(long)]
-    write_threshold: bool,
-    /// Also run every scene mirrored left-right and merge the two views (test-time mirroring, twice
-    /// the network's work; the service's `SegmentRequest.mirror`)
-    #[arg(long)]
-    mirror: bool,
-}
-
 fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
@@ -259,7 +173,8 @@ fn main() -> Result<()> {
         }
         Command::Segment(a) => {
             init_logging(LogFormat::Text);
-            segment(a)
+            println!("{}", skupatch::inference::offline::run(&a)?);
+            Ok(())
         }
         Command::Synth(a) => {
             init_logging(LogFormat::Text);
@@ -285,7 +200,9 @@ fn main() -> Result<()> {
         }
         Command::Eval(a) => {
             init_logging(LogFormat::Text);
-            eval(a)
+            let report = skupatch::eval::command::run(a)?;
+            println!("{}", report.to_json_pretty()?);
+            Ok(())
         }
     }
 }
@@ -304,51 +221,6 @@ fn serve(cfg: ServeConfig) -> Result<()> {
     // must not hold the exit up.
     rt.shutdown_timeout(std::time::Duration::from_secs(2));
     result
-}
-
-fn segment(a: SegmentArgs) -> Result<()> {
-    let pipeline = skupatch::pipeline::Pipeline::load(&a.model)?;
-    let ds_patches = skupatch::dataset::list_images(&a.patches)?;
-    anyhow::ensure!(
-        !ds_patches.is_empty(),
-        "no PNG/JPEG patches in {}",
-        a.patches.display()
-    );
-    let patches = ds_patches
-        .iter()
-        .map(|p| {
-            Ok(image::open(p)
-                .with_context(|| format!("reading {}", p.display()))?
-                .to_rgb8())
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let scene = image::open(&a.image)
-        .with_context(|| format!("reading {}", a.image.display()))?
-        .to_rgb8();
-    let t = std::time::Instant::now();
-    let emb = pipeline.embed_patches(&patches)?;
-    let defaults = pipeline.postprocess_defaults();
-    let pp = skupatch::postprocess::PostprocessConfig {
-        score_threshold: a.score_threshold.unwrap_or(defaults.score_threshold),
-        max_instances: a.max_instances,
-        ..defaults
-    };
-    let instances = pipeline.segment(&scene, &[&emb], &pp, a.mirror)?.remove(0);
-    let ms = t.elapsed().as_secs_f64() * 1e3;
-    let json =
-        skupatch::pipeline::response_json(&a.sku_id, &instances, &scene, pipeline.model_id());
-    std::fs::write(&a.out, serde_json::to_string_pretty(&json)?)?;
-    if let Some(path) = &a.overlay {
-        skupatch::pipeline::overlay(&scene, &instances).save(path)?;
-    }
-    println!(
-        "{} instances of {} in {} ({ms:.0} ms) -> {}",
-        instances.len(),
-        a.sku_id,
-        a.image.display(),
-        a.out.display()
-    );
-    Ok(())
 }
 
 fn synth(a: SynthArgs) -> Result<()> {
@@ -401,110 +273,25 @@ fn train(a: TrainArgs) -> Result<()> {
     }
     cfg.loss.mask_dice = a.mask_dice;
     if let Some(path) = &a.model_config {
-        let text =
-            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        cfg.model = Some(
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?,
-        );
+        let text = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let parse = || format!("parsing {}", path.display());
+        cfg.model = Some(serde_json::from_slice(&text).with_context(parse)?);
+        // A recipe file carries the operating point its stage trained at beside the architecture.
+        cfg.inference = Some(InferenceConfig::from_legacy_json(&text).with_context(parse)?);
     }
     if a.mask_refine {
         let mut m = cfg.model_config()?;
-        m.mask_refine.get_or_insert_with(Default::default);
+        if m.mask_refine.is_none() {
+            m.mask_refine = Some(Default::default());
+            let defaults = InferenceConfig::for_model(&m);
+            let inference = cfg.inference.get_or_insert_with(|| defaults.clone());
+            inference.refine_top = defaults.refine_top;
+            inference.colour_rescore = defaults.colour_rescore;
+        }
         cfg.model = Some(m);
     }
     cfg.train_only = a.train_only;
     let summary = skupatch::train::train(&cfg)?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
-    Ok(())
-}
-
-/// `eval --write-threshold`: the operating point of the largest patch count, all images, masks.
-fn write_operating_threshold(
-    model_dir: &std::path::Path,
-    report: &skupatch::eval::EvalReport,
-    mask_threshold: f32,
-) -> Result<()> {
-    let (patches, op) = report
-        .by_patches
-        .iter()
-        .filter_map(|(n, subsets)| {
-            Some((
-                n.parse::<usize>().ok()?,
-                subsets.get(skupatch::eval::ALL)?.segm.operating?,
-            ))
-        })
-        .max_by_key(|(n, _)| *n)
-        .context("--write-threshold: the report has no operating point (no ground truth?)")?;
-    let path = model_dir.join(skupatch::model::checkpoint::CONFIG_FILE);
-    let mut cfg: skupatch::model::config::ModelConfig = serde_json::from_slice(
-        &std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?,
-    )
-    .with_context(|| format!("parsing {}", path.display()))?;
-    cfg.score_threshold = Some(op.score_threshold as f32);
-    cfg.mask_threshold = Some(mask_threshold);
-    std::fs::write(&path, serde_json::to_vec_pretty(&cfg)?)
-        .with_context(|| format!("writing {}", path.display()))?;
-    eprintln!(
-        "{}: score_threshold {:.4}, mask_threshold {mask_threshold} ({patches} patches: precision {:.3}, recall {:.3}, F1 {:.3} at mask IoU 0.5)",
-        path.display(),
-        op.score_threshold,
-        op.precision,
-        op.recall,
-        op.f1
-    );
-    Ok(())
-}
-
-fn eval(a: EvalArgs) -> Result<()> {
-    let mut pipeline = skupatch::pipeline::Pipeline::load(&a.model)?;
-    if let Some(rule) = a.score {
-        pipeline.set_score_rule(rule);
-    }
-    if let Some(iou) = a.selection_nms {
-        pipeline.set_selection_nms(iou);
-    }
-    if let Some(top) = a.refine_top {
-        pipeline.set_refine_top(top);
-    }
-    if a.colour_radius.is_some() || a.colour_power.is_some() || a.coverage_power.is_some() {
-        let mut c = pipeline
-            .config()
-            .mask_refine
-            .and_then(|r| r.colour_rescore)
-            .unwrap_or_default();
-        c.chroma_radius = a.colour_radius.unwrap_or(c.chroma_radius);
-        c.power = a.colour_power.unwrap_or(c.power);
-        c.coverage_power = a.coverage_power.unwrap_or(c.coverage_power);
-        c.validate().map_err(anyhow::Error::msg)?;
-        pipeline.set_colour_rescore((c.power > 0.0 || c.coverage_power > 0.0).then_some(c));
-    }
-    let mask_threshold = a
-        .mask_threshold
-        .unwrap_or_else(|| pipeline.config().default_mask_threshold());
-    skupatch::model::config::check_mask_threshold(mask_threshold).map_err(anyhow::Error::msg)?;
-    let cross_sku = skupatch::arbitration::CrossSkuConfig {
-        iou: a.cross_sku_iou,
-        factor: a.cross_sku_factor,
-    };
-    cross_sku.validate().map_err(anyhow::Error::msg)?;
-    let report = skupatch::eval::predict::evaluate_model(
-        &pipeline,
-        &skupatch::eval::predict::PredictConfig {
-            data_dir: a.data,
-            patch_counts: a.patches,
-            limit: a.limit,
-            nms_iou: (a.nms_iou < 1.0).then_some(a.nms_iou),
-            mask_threshold,
-            // Factor 1 changes nothing (`arbitrate` returns at once).
-            cross_sku: Some(cross_sku),
-            detections_dir: a.detections,
-            mirror: a.mirror,
-        },
-    )?;
-    report.save_json(&a.out)?;
-    if a.write_threshold {
-        write_operating_threshold(&a.model, &report, mask_threshold)?;
-    }
-    println!("{}", report.to_json_pretty()?);
     Ok(())
 }

@@ -12,10 +12,10 @@ use candle_core::{DType, Device, Tensor, D};
 use candle_nn::VarBuilder;
 use image::imageops::FilterType;
 use skupatch::model::backbone::Backbone;
-use skupatch::model::depthwise::{
+use skupatch::model::efficientnet::EfficientNetLite0;
+use skupatch::model::kernels::depthwise::{
     dense_conv2d, depthwise_conv2d, pointwise_conv2d, Activation, DepthwiseConfig, Padding,
 };
-use skupatch::model::efficientnet::EfficientNetLite0;
 
 fn pretrained(rel: &str) -> Result<PathBuf> {
     let p = Path::new(env!("CARGO_MANIFEST_DIR"))

@@ -6,11 +6,30 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
+use skupatch::inference::config::InferenceConfig;
+use skupatch::inference::scoring;
 use skupatch::model::backbone::Backbone;
 use skupatch::model::checkpoint;
-use skupatch::model::config::{ModelConfig, ScoreRule};
-use skupatch::model::net::{PatchEmbedding, SkuPatchNet};
+use skupatch::model::colour_match::ColourMatch;
+use skupatch::model::config::ModelConfig;
+use skupatch::model::forward_options::{ForwardOptions, ScoreRule};
+use skupatch::model::net::{PatchEmbedding, Predictions, SkuPatchNet};
 use skupatch::model::sampling::{bilinear_sample, bilinear_sample_shared, resize_bilinear};
+
+/// What the `tiny` preset runs with: two-stage selection at IoU 0.5, ten refined queries.
+fn opts() -> ForwardOptions {
+    InferenceConfig::for_model(&ModelConfig::tiny()).forward_options()
+}
+
+/// Scores at an operating point with this rule and colour re-scoring.
+fn scores_of(
+    pred: &Predictions,
+    score: ScoreRule,
+    colour_rescore: Option<scoring::ColourRescoreConfig>,
+) -> Vec<Vec<f32>> {
+    let rows = ColourMatch::palette_rows(ModelConfig::tiny().patch_size as usize);
+    scoring::scores(pred, score, colour_rescore.as_ref(), rows).unwrap()
+}
 
 /// A small trunk for fast tests: average pooling to strides 8/16/32 and a 1x1 conv per level.
 struct StandIn {
@@ -82,7 +101,11 @@ fn output_shapes_tiny() {
     }
     let [w, h] = cfg.canvas;
     let out = net
-        .forward(&rand_images(2, h as usize, w as usize, 0.0), &[&emb, &emb])
+        .forward(
+            &rand_images(2, h as usize, w as usize, 0.0),
+            &[&emb, &emb],
+            &opts(),
+        )
         .unwrap();
     let k = cfg.num_queries;
     assert_eq!(out.logits.dims(), &[2, k]);
@@ -114,11 +137,11 @@ fn batched_forward_equals_per_item_across_trunk_calls() {
         0,
     )
     .unwrap();
-    let batched = net.forward(&images, &[&e, &e]).unwrap();
+    let batched = net.forward(&images, &[&e, &e], &opts()).unwrap();
     let mut worst = 0f32;
     for i in 0..2 {
         let single = net
-            .forward(&images.narrow(0, i, 1).unwrap(), &[&e])
+            .forward(&images.narrow(0, i, 1).unwrap(), &[&e], &opts())
             .unwrap();
         for (a, b) in [
             (&batched.boxes, &single.boxes),
@@ -147,11 +170,11 @@ fn batched_forward_equals_per_item() {
     // Items 0 and 1 share a scene with different SKUs, item 2 is another scene.
     let images = Tensor::cat(&[&scene, &scene, &other], 0).unwrap();
     let embs = [&e1, &e2, &e1];
-    let batched = net.forward(&images, &embs).unwrap();
+    let batched = net.forward(&images, &embs, &opts()).unwrap();
     let mut worst = 0f32;
     for (i, emb) in embs.iter().enumerate() {
         let single = net
-            .forward(&images.narrow(0, i, 1).unwrap(), &[*emb])
+            .forward(&images.narrow(0, i, 1).unwrap(), &[*emb], &opts())
             .unwrap();
         for (a, b) in [
             (&batched.logits, &single.logits),
@@ -435,10 +458,10 @@ fn shared_scenes_equal_duplicated_scenes() {
     let a = rand_images(1, h as usize, w as usize, 20.0);
     let b = rand_images(1, h as usize, w as usize, 90.0);
     let dup = Tensor::cat(&[&a, &b, &a], 0).unwrap();
-    let full = net.forward(&dup, &[&e1, &e2, &e2]).unwrap();
+    let full = net.forward(&dup, &[&e1, &e2, &e2], &opts()).unwrap();
     let uniq = Tensor::cat(&[&a, &b], 0).unwrap();
     let shared = net
-        .forward_scenes(&uniq, &[0, 1, 0], &[&e1, &e2, &e2])
+        .forward_scenes(&uniq, &[0, 1, 0], &[&e1, &e2, &e2], &opts())
         .unwrap();
     let worst = [
         (&full.logits, &shared.logits),
@@ -450,7 +473,8 @@ fn shared_scenes_equal_duplicated_scenes() {
     .fold(0.0, f32::max);
     assert!(worst <= 1e-5, "shared-scene forward differs by {worst}");
     assert!(
-        net.forward_scenes(&uniq, &[0, 2], &[&e1, &e2]).is_err(),
+        net.forward_scenes(&uniq, &[0, 2], &[&e1, &e2], &opts())
+            .is_err(),
         "scene index out of range"
     );
 }
@@ -492,12 +516,15 @@ fn prior_colour_tokens_and_colour_match_start_as_the_network_without_them() {
     assert_eq!(rows(&emb_on), 2 * rows(&one));
     let [w, h] = on.canvas;
     let img = rand_images(2, h as usize, w as usize, 3.0);
-    let a = net_off.forward(&img, &[&emb, &emb]).unwrap();
-    let b = net_on.forward(&img, &[&emb_on, &emb_on]).unwrap();
+    let a = net_off.forward(&img, &[&emb, &emb], &opts()).unwrap();
+    let b = net_on.forward(&img, &[&emb_on, &emb_on], &opts()).unwrap();
     assert_eq!(max_abs_diff(&a.logits, &b.logits), 0.0);
     assert_eq!(max_abs_diff(&a.boxes, &b.boxes), 0.0);
     // An embedding without a palette (another model's) is refused, not silently matched.
-    let err = net_on.forward(&img, &[&emb, &emb]).unwrap_err().to_string();
+    let err = net_on
+        .forward(&img, &[&emb, &emb], &opts())
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("palette"), "{err}");
     // Once their output layers are non-zero, each changes the predictions.
     for name in [
@@ -510,7 +537,7 @@ fn prior_colour_tokens_and_colour_match_start_as_the_network_without_them() {
         w.set(&Tensor::randn(0f32, 0.5, w.dims(), &Device::Cpu).unwrap())
             .unwrap();
         let emb_on = net_on.embed_patches(&rand_images(2, p, p, 7.0)).unwrap();
-        let c = net_on.forward(&img, &[&emb_on, &emb_on]).unwrap();
+        let c = net_on.forward(&img, &[&emb_on, &emb_on], &opts()).unwrap();
         assert!(max_abs_diff(&a.logits, &c.logits) > 1e-4, "{name}");
         w.set(&before).unwrap();
     }
@@ -526,7 +553,11 @@ fn training_mode_backward_reaches_new_layers() {
     let emb = net.fuse(&each).unwrap();
     let [w, h] = cfg.canvas;
     let out = net
-        .forward(&rand_images(1, h as usize, w as usize, 0.0), &[&emb])
+        .forward(
+            &rand_images(1, h as usize, w as usize, 0.0),
+            &[&emb],
+            &opts(),
+        )
         .unwrap();
     let props = out.proposals.as_ref().expect("tiny is two-stage");
     let loss = (out.logits.sum_all().unwrap()
@@ -591,7 +622,7 @@ fn checkpoint_round_trip_identical_outputs() {
     let [w, h] = cfg.canvas;
     let images = rand_images(1, h as usize, w as usize, 25.0);
     let emb = net.embed_patches(&patches).unwrap();
-    let before = net.forward(&images, &[&emb]).unwrap();
+    let before = net.forward(&images, &[&emb], &opts()).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let id = checkpoint::save(dir.path(), &vm, &cfg, DType::F32).unwrap();
     assert!(
@@ -601,7 +632,7 @@ fn checkpoint_round_trip_identical_outputs() {
     let loaded = checkpoint::load(dir.path(), &Device::Cpu).unwrap();
     assert_eq!(loaded.model_id, id);
     let emb2 = loaded.net.embed_patches(&patches).unwrap();
-    let after = loaded.net.forward(&images, &[&emb2]).unwrap();
+    let after = loaded.net.forward(&images, &[&emb2], &opts()).unwrap();
     // Same weights bit for bit; outputs agree to rounding (SIMD kernels round by buffer alignment:
     // one net is deterministic run to run, two copies differ in the last bits).
     let diff = [
@@ -621,7 +652,11 @@ fn checkpoint_round_trip_identical_outputs() {
     let l16 = checkpoint::load(dir16.path(), &Device::Cpu).unwrap();
     let out16 = l16
         .net
-        .forward(&images, &[&l16.net.embed_patches(&patches).unwrap()])
+        .forward(
+            &images,
+            &[&l16.net.embed_patches(&patches).unwrap()],
+            &opts(),
+        )
         .unwrap();
     let d16 = max_abs_diff(&before.boxes, &out16.boxes);
     println!("f16 checkpoint: max box diff {d16:e}");
@@ -639,7 +674,7 @@ fn swin_t_preset_small_canvas() {
         SkuPatchNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
     let emb = net.embed_patches(&rand_images(1, 64, 64, 0.0)).unwrap();
     let out = net
-        .forward(&rand_images(2, 128, 128, 9.0), &[&emb, &emb])
+        .forward(&rand_images(2, 128, 128, 9.0), &[&emb, &emb], &opts())
         .unwrap();
     assert_eq!(out.logits.dims(), &[2, 20]);
     assert_eq!(out.boxes.dims(), &[2, 20, 4]);
@@ -663,12 +698,12 @@ fn cpu_preset_latency() {
     for batch in [1usize, 4] {
         let images = rand_images(batch, h as usize, w as usize, 0.0);
         let embs: Vec<&PatchEmbedding> = (0..batch).map(|_| &emb).collect();
-        let out = net_inf.forward(&images, &embs).unwrap(); // warm-up
+        let out = net_inf.forward(&images, &embs, &opts()).unwrap(); // warm-up
         assert_eq!(out.logits.dims(), &[batch, cfg.num_queries]);
         let runs = 3;
         let t = Instant::now();
         for _ in 0..runs {
-            net_inf.forward(&images, &embs).unwrap();
+            net_inf.forward(&images, &embs, &opts()).unwrap();
         }
         let ms = t.elapsed().as_secs_f64() * 1000.0 / runs as f64;
         let trunk = Instant::now();
@@ -697,12 +732,16 @@ fn max_abs(t: &Tensor) -> f32 {
 fn two_stage_scores_follow_the_rule_and_queries_start_at_top_proposals() {
     let cfg = ModelConfig::tiny();
     let vm = VarMap::new();
-    let mut net = tiny_net(&vm, &cfg);
+    let net = tiny_net(&vm, &cfg);
     let p = cfg.patch_size as usize;
     let emb = net.embed_patches(&rand_images(2, p, p, 10.0)).unwrap();
     let [w, h] = cfg.canvas;
     let out = net
-        .forward(&rand_images(2, h as usize, w as usize, 30.0), &[&emb, &emb])
+        .forward(
+            &rand_images(2, h as usize, w as usize, 30.0),
+            &[&emb, &emb],
+            &opts(),
+        )
         .unwrap();
     let props = out.proposals.as_ref().unwrap();
     let sel: Vec<Vec<f32>> = out
@@ -721,9 +760,8 @@ fn two_stage_scores_follow_the_rule_and_queries_start_at_top_proposals() {
     }
     let sig = |x: f32| 1.0 / (1.0 + (-x).exp());
     let logits: Vec<Vec<f32>> = out.logits.to_vec2().unwrap();
-    let mean: Vec<Vec<f32>> = net.scores(&out).unwrap().to_vec2().unwrap();
-    net.set_score_rule(ScoreRule::Class);
-    let class: Vec<Vec<f32>> = net.scores(&out).unwrap().to_vec2().unwrap();
+    let mean = scores_of(&out, ScoreRule::ClassProposalMean, None);
+    let class = scores_of(&out, ScoreRule::Class, None);
     for i in 0..2 {
         for q in 0..cfg.num_queries {
             assert!((class[i][q] - sig(logits[i][q])).abs() < 1e-6);
@@ -751,11 +789,15 @@ fn interleaved_scenes_in_halves_equal_per_item() {
     let scenes = rand_images(3, h as usize, w as usize, 11.0);
     let scene_of = [1usize, 0, 2, 0, 0];
     let items = [&embs[0], &embs[1], &embs[2], &embs[2], &embs[0]];
-    let batched = net.forward_scenes(&scenes, &scene_of, &items).unwrap();
+    let batched = net
+        .forward_scenes(&scenes, &scene_of, &items, &opts())
+        .unwrap();
     assert_eq!(batched.logits.dims(), &[5, cfg.num_queries]);
     let mut worst = 0f32;
     for (i, (&s, e)) in scene_of.iter().zip(items).enumerate() {
-        let single = net.forward(&scenes.narrow(0, s, 1).unwrap(), &[e]).unwrap();
+        let single = net
+            .forward(&scenes.narrow(0, s, 1).unwrap(), &[e], &opts())
+            .unwrap();
         for (a, b) in [
             (&batched.logits, &single.logits),
             (&batched.boxes, &single.boxes),
@@ -779,11 +821,9 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
         mask_refine: Some(MaskRefineConfig {
             grid: 8,
             channels: 8,
-            top: 3,
             expand: 1.2,
             palette: true,
             others: true,
-            colour_rescore: None,
         }),
         ..ModelConfig::tiny()
     };
@@ -808,14 +848,20 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
     let scenes = rand_images(2, h as usize, w as usize, 5.0);
     let scene_of = [1usize, 0, 1];
     let items = [&embs[0], &embs[1], &embs[1]];
-    let batched = net.forward_scenes(&scenes, &scene_of, &items).unwrap();
+    let top3 = ForwardOptions {
+        refine_top: 3,
+        ..opts()
+    };
+    let batched = net
+        .forward_scenes(&scenes, &scene_of, &items, &top3)
+        .unwrap();
     let r = batched
         .refined
         .as_ref()
         .expect("the config has a refinement head");
     assert_eq!(r.logits.dims(), &[3, 3, 8, 8]);
     // The refined queries are the three best by score, best first.
-    let scores = net.scores(&batched).unwrap().to_vec2::<f32>().unwrap();
+    let scores = scores_of(&batched, ScoreRule::ClassProposalMean, None);
     let query = r.query.to_vec2::<u32>().unwrap();
     let boxes = batched.boxes.to_vec3::<f32>().unwrap();
     let refined_boxes = r.boxes.to_vec3::<f32>().unwrap();
@@ -832,7 +878,9 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
     }
     // Each item's refined masks equal its own single-item pass (halves, shared scenes).
     for (i, (&s, e)) in scene_of.iter().zip(items).enumerate() {
-        let single = net.forward(&scenes.narrow(0, s, 1).unwrap(), &[e]).unwrap();
+        let single = net
+            .forward(&scenes.narrow(0, s, 1).unwrap(), &[e], &top3)
+            .unwrap();
         let one = single.refined.unwrap();
         assert_eq!(one.query.to_vec2::<u32>().unwrap()[0], query[i]);
         let d = max_abs_diff(&r.logits.narrow(0, i, 1).unwrap(), &one.logits);
@@ -842,14 +890,16 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
     // times the coverage's in [0.02^2, 1.02^2] (the patch embeddings pool one and two photos: only
     // the second has coverage), the queries left unrefined by their item's smallest, so their order
     // among themselves holds; and the same in a batch as alone.
-    let mut rescoring = cfg.clone();
-    if let Some(r) = &mut rescoring.mask_refine {
-        r.colour_rescore = Some(Default::default());
-    }
-    let net = tiny_net(&vm, &rescoring);
-    let again = net.forward_scenes(&scenes, &scene_of, &items).unwrap();
-    let coverage = again.refined.as_ref().unwrap().palette_coverage.as_ref();
-    let coverage = coverage.unwrap().to_vec2::<f32>().unwrap();
+    let rescore_cfg = scoring::ColourRescoreConfig::default();
+    let rescore = Some(rescore_cfg);
+    let evidence = scoring::colour_evidence(
+        batched.refined.as_ref().unwrap(),
+        &rescore_cfg,
+        ColourMatch::palette_rows(p),
+    )
+    .unwrap()
+    .expect("a head with palette inputs measures colours");
+    let coverage = evidence.coverage.as_ref().unwrap();
     assert!(
         coverage[0].iter().all(|v| v.is_nan()),
         "one photo: not measured"
@@ -858,14 +908,16 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
         coverage[1].iter().all(|v| (0.0..=1.0).contains(v)),
         "{coverage:?}"
     );
-    let share = again.refined.as_ref().unwrap().colour_share.as_ref();
-    let share = share.expect("the head computes the share it re-scores with");
-    let share = share.to_vec2::<f32>().unwrap();
     assert!(
-        share.iter().flatten().all(|v| (0.0..=1.0).contains(v)),
-        "{share:?}"
+        evidence
+            .share
+            .iter()
+            .flatten()
+            .all(|v| (0.0..=1.0).contains(v)),
+        "{:?}",
+        evidence.share
     );
-    let rescored = net.scores(&again).unwrap().to_vec2::<f32>().unwrap();
+    let rescored = scores_of(&batched, ScoreRule::ClassProposalMean, rescore);
     for ((raw, new), q) in scores.iter().zip(&rescored).zip(&query) {
         let unrefined: Vec<usize> = (0..raw.len())
             .filter(|k| !q.contains(&(*k as u32)))
@@ -882,8 +934,10 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
         }
     }
     for (i, (&s, e)) in scene_of.iter().zip(items).enumerate() {
-        let single = net.forward(&scenes.narrow(0, s, 1).unwrap(), &[e]).unwrap();
-        let one = net.scores(&single).unwrap().to_vec2::<f32>().unwrap();
+        let single = net
+            .forward(&scenes.narrow(0, s, 1).unwrap(), &[e], &top3)
+            .unwrap();
+        let one = scores_of(&single, ScoreRule::ClassProposalMean, rescore);
         for (a, b) in one[0].iter().zip(&rescored[i]) {
             assert!((a - b).abs() < 1e-4, "item {i}: {a} vs {b}");
         }
@@ -891,7 +945,7 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
     // A checkpoint without the head loads as before: no refined masks.
     let plain = tiny_net(&VarMap::new(), &ModelConfig::tiny());
     let out = plain
-        .forward(&scenes.narrow(0, 0, 1).unwrap(), &[&embs[0]])
+        .forward(&scenes.narrow(0, 0, 1).unwrap(), &[&embs[0]], &opts())
         .unwrap();
     assert!(out.refined.is_none());
 }

@@ -325,12 +325,10 @@ async fn segment_finds_unseen_skus_in_synthetic_bins() {
         .await
         .unwrap();
     }
-    let shipped = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/cpu/config.json");
-    let cut = serde_json::from_slice::<skupatch::model::config::ModelConfig>(
-        &std::fs::read(shipped).unwrap(),
-    )
-    .unwrap()
-    .default_score_threshold();
+    let shipped = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/cpu");
+    let cut = skupatch::inference::config::InferenceConfig::load(&shipped)
+        .unwrap()
+        .default_score_threshold();
     let mut top_hits = 0;
     for image in &ds.coco.images {
         // Per bin, the SKU with the largest visible instance, and all of its visible instances.
@@ -408,7 +406,7 @@ async fn segment_finds_unseen_skus_in_synthetic_bins() {
 /// nothing else changes.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn skus_of_one_request_compete_for_an_item_unless_independent() {
-    use skupatch::arbitration::CrossSkuConfig;
+    use skupatch::inference::arbitration::CrossSkuConfig;
     let dir = tempfile::tempdir().unwrap();
     let ds = synth_bins(dir.path(), 1, 3);
     let image = &ds.coco.images[0];
@@ -783,6 +781,59 @@ async fn restart_keeps_everything() {
             b.mask.as_ref().unwrap().counts
         );
     }
+    server.shutdown().await.unwrap();
+}
+
+/// A new operating point (what `eval --write-threshold` writes) keeps the model id, so every stored
+/// embedding stays valid and nothing is re-embedded; the new cut applies to the next calls.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_new_operating_threshold_re_embeds_nothing() {
+    use skupatch::inference::config::InferenceConfig;
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    std::fs::create_dir(&model).unwrap();
+    for f in ["config.json", "inference.json", "model.safetensors"] {
+        std::fs::copy(model_dir().join(f), model.join(f)).unwrap();
+    }
+    let db = dir.path().join("t.db");
+    let mut cfg = config(&db);
+    cfg.model = model.clone();
+    let server = start(cfg.clone()).await;
+    let (mut reg, mut seg) = clients(&server).await;
+    reg.register_sku(register("op-1", 3)).await.unwrap();
+    let mut req = segment_req(png(&scene(120)), &["op-1"]);
+    req.score_threshold = 0.0;
+    let before = seg.segment(req.clone()).await.unwrap().into_inner();
+    server.shutdown().await.unwrap();
+
+    let mut op = InferenceConfig::load(&model).unwrap();
+    op.score_threshold = Some(0.9);
+    op.mask_threshold = Some(0.4);
+    op.save(&model).unwrap();
+
+    let store = skupatch::store::Store::open(&skupatch::store::StoreConfig {
+        url: format!("sqlite://{}", db.display()),
+        max_connections: 1,
+        embedding_cache_capacity: 0,
+    })
+    .await
+    .unwrap();
+    let missing = store
+        .skus_missing_embedding(&before.model_id, 10)
+        .await
+        .unwrap();
+    assert!(missing.is_empty(), "would re-embed {missing:?}");
+    store.close().await;
+    let server = start(cfg).await;
+    let (_, mut seg) = clients(&server).await;
+    let after = seg.segment(req).await.unwrap().into_inner();
+    assert_eq!(after.model_id, before.model_id);
+    // The checkpoint's new cut (0.9) applies to requests that leave theirs 0.
+    assert!(
+        after.instances.iter().all(|i| i.score >= 0.9),
+        "{:?}",
+        after.instances.iter().map(|i| i.score).collect::<Vec<_>>()
+    );
     server.shutdown().await.unwrap();
 }
 

@@ -584,11 +584,9 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
         mask_refine: Some(MaskRefineConfig {
             grid: 8,
             channels: 8,
-            top: 10,
             expand: 1.2,
             palette: true,
             others: true,
-            colour_rescore: None,
         }),
         ..test_model()
     });

@@ -1,6 +1,6 @@
 //! Domain values -> proto messages.
 
-use crate::postprocess::Instance;
+use crate::inference::instance::Instance;
 use crate::proto;
 use crate::store::SkuRecord;
 

@@ -10,9 +10,9 @@ use super::admission::DecodePool;
 use super::error::ApiError;
 use crate::batcher::{Batcher, BatcherConfig};
 use crate::imageio::{self, DecodeLimits};
+use crate::inference::pipeline::{Pipeline, SegmentItem, SegmentRunner};
+use crate::inference::postprocess::RawDetections;
 use crate::model::net::PatchEmbedding;
-use crate::pipeline::{Pipeline, SegmentItem, SegmentRunner};
-use crate::postprocess::RawDetections;
 use crate::store::{Claim, Embedding, Store};
 
 /// How long a claim on computing an embedding holds before another caller takes it over; well

@@ -29,7 +29,8 @@ use tonic::{Response, Status};
 use tonic_health::ServingStatus;
 
 use crate::config::ServeConfig;
-use crate::pipeline::Pipeline;
+use crate::inference::config::InferenceOverrides;
+use crate::inference::pipeline::Pipeline;
 use crate::proto::segmenter_server::SegmenterServer;
 use crate::proto::sku_registry_server::SkuRegistryServer;
 use crate::store::{Store, StoreConfig};
@@ -253,7 +254,12 @@ pub async fn start(
             let t = Instant::now();
             let mut pipeline = Pipeline::load(&model_dir)?;
             if let Some(top) = refine_top {
-                pipeline.set_refine_top(top);
+                let overrides = InferenceOverrides {
+                    refine_top: Some(top),
+                    ..Default::default()
+                };
+                let cfg = overrides.apply(pipeline.inference())?;
+                pipeline.set_inference(cfg);
             }
             let pipeline = Arc::new(pipeline);
             let engine = Engine::new(pipeline, batcher_cfg, decode);

@@ -10,8 +10,8 @@ use tonic::{Request, Response, Status};
 use super::error::ApiError;
 use super::{convert, observe, validate, AppState};
 use crate::imageio;
-use crate::pipeline::SegmentItem;
-use crate::postprocess::PostprocessConfig;
+use crate::inference::job::SegmentJob;
+use crate::inference::postprocess::PostprocessConfig;
 use crate::proto;
 use crate::proto::segmenter_server::Segmenter;
 
@@ -51,7 +51,7 @@ impl SegmenterService {
         let engine = self.state.engine()?;
         let score_threshold = asked_threshold.unwrap_or_else(|| {
             cfg.default_score_threshold
-                .unwrap_or_else(|| engine.pipeline.config().default_score_threshold())
+                .unwrap_or_else(|| engine.pipeline.inference().default_score_threshold())
         });
         // Capacity first: a refusal must not cost a decode (it took ~150 ms when it did).
         let n_items = req.sku_ids.len() * if req.mirror { 2 } else { 1 };
@@ -70,31 +70,17 @@ impl SegmenterService {
         let pipeline = engine.pipeline.clone();
         let image = req.image;
         let mirror = req.mirror;
-        let (scene, mirrored) = tokio::task::spawn_blocking(move || {
+        let job = tokio::task::spawn_blocking(move || {
             let _permit = permit;
             let rgb = imageio::decode_rgb(&image, &limits)
                 .map_err(|e| ApiError::invalid(format!("image {e}")))?;
-            pipeline
-                .prepare_views(&rgb, mirror)
-                .map_err(ApiError::internal)
+            SegmentJob::prepare(&pipeline, &rgb, embeddings, mirror).map_err(ApiError::internal)
         })
         .await
         .map_err(ApiError::internal)??;
-        let scene = Arc::new(scene);
         let preprocess_ms = ms(started.elapsed());
-
-        // One item per SKU, then (mirroring) one per SKU on the mirrored view: each is one network
-        // item, so the batcher's sizes and queue bound count the real work.
-        let views = std::iter::once(scene.clone()).chain(mirrored.map(Arc::new));
-        let items = views
-            .flat_map(|v| {
-                embeddings.iter().map(move |e| SegmentItem {
-                    scene: v.clone(),
-                    embedding: e.clone(),
-                })
-            })
-            .collect();
-        let ticket = engine.batcher.submit(items, deadline)?;
+        let letterbox = *job.letterbox();
+        let ticket = engine.batcher.submit(job.items(), deadline)?;
         // The items are in the batcher's queue now and count there.
         drop(reservation);
         // Answer at the deadline even while queued; dropping the ticket makes the worker skip the items.
@@ -130,11 +116,8 @@ impl SegmenterService {
         };
         let pipeline = engine.pipeline.clone();
         let sku_ids = req.sku_ids;
-        let letterbox = scene.letterbox;
-        let n_skus = sku_ids.len();
         let mut instances = tokio::task::spawn_blocking(move || {
-            let raws = pipeline.merge_mirrored(raws, n_skus, &letterbox);
-            let per_sku = pipeline.postprocess_scene(&raws, &letterbox, &pp);
+            let per_sku = job.finish(&pipeline, raws, &pp);
             let mut out = Vec::new();
             for (instances, id) in per_sku.iter().zip(&sku_ids) {
                 out.extend(instances.iter().map(|inst| convert::instance(id, inst)));
@@ -147,8 +130,8 @@ impl SegmenterService {
         instances.truncate(max_instances as usize);
         Ok(proto::SegmentResponse {
             instances,
-            image_width: scene.letterbox.orig_width,
-            image_height: scene.letterbox.orig_height,
+            image_width: letterbox.orig_width,
+            image_height: letterbox.orig_height,
             model_id: engine.model_id().to_string(),
             timing: Some(proto::Timing {
                 queue_ms: ms(queue),

@@ -6,6 +6,7 @@
 //! - `report`: [`EvalReport`], the metrics grouped by patch count and image subset, as JSON.
 
 mod coco;
+pub mod command;
 mod iou;
 pub mod predict;
 mod report;

@@ -6,14 +6,16 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use anyhow::{Context, Result};
 
 use super::{EvalReport, PatchRun};
 use crate::dataset::{CocoDetection, CocoRle, DatasetDir};
+use crate::inference::job::SegmentJob;
+use crate::inference::pipeline::Pipeline;
+use crate::inference::postprocess::PostprocessConfig;
 use crate::model::net::PatchEmbedding;
-use crate::pipeline::Pipeline;
-use crate::postprocess::PostprocessConfig;
 
 pub struct PredictConfig {
     pub data_dir: PathBuf,
@@ -21,21 +23,23 @@ pub struct PredictConfig {
     pub patch_counts: Vec<usize>,
     /// Only the first N images.
     pub limit: Option<usize>,
-    /// Mask NMS IoU (the service uses [`crate::postprocess::DEFAULT_NMS_IOU`]; `None` turns NMS off).
+    /// Mask NMS IoU (the service uses [`crate::inference::postprocess::DEFAULT_NMS_IOU`]; `None` turns NMS off).
     pub nms_iou: Option<f32>,
     /// Soft-mask level at which a pixel is object (the service uses the checkpoint's).
     pub mask_threshold: f32,
     /// Cross-SKU arbitration between the SKUs of an image (the service's default; `None`: off).
-    pub cross_sku: Option<crate::arbitration::CrossSkuConfig>,
+    pub cross_sku: Option<crate::inference::arbitration::CrossSkuConfig>,
     /// Also write each run's detections in COCO results format (pycocotools' `loadRes`) to
     /// `<dir>/detections_<N>patches.json`, for error analysis.
     pub detections_dir: Option<PathBuf>,
-    /// Test-time mirroring ([`crate::tta`]).
+    /// Test-time mirroring ([`crate::inference::mirror`]).
     pub mirror: bool,
 }
 
 /// Detections kept per image and category, as COCOeval's maxDets.
 pub const MAX_DETS: usize = 100;
+/// SKUs of an image per forward pass.
+const SKUS_PER_PASS: usize = 8;
 /// Low, so the precision-recall curve is complete.
 pub const EVAL_SCORE_THRESHOLD: f32 = 0.05;
 
@@ -83,7 +87,7 @@ pub fn predict(
         .iter()
         .map(|c| (c.id, c.name.as_str()))
         .collect();
-    let mut embeddings: BTreeMap<u64, PatchEmbedding> = BTreeMap::new();
+    let mut embeddings: BTreeMap<u64, Arc<PatchEmbedding>> = BTreeMap::new();
     let by_image = ds.coco.annotations_by_image();
     let pp = PostprocessConfig {
         score_threshold: EVAL_SCORE_THRESHOLD,
@@ -122,7 +126,7 @@ pub fn predict(
                     })
                     .collect::<Result<Vec<_>>>()?;
                 anyhow::ensure!(!patches.is_empty(), "SKU {sku} has no patches");
-                slot.insert(pipeline.embed_patches(&patches)?);
+                slot.insert(Arc::new(pipeline.embed_patches(&patches)?));
             }
         }
         let path = ds.image_path(image);
@@ -130,16 +134,12 @@ pub fn predict(
             .with_context(|| format!("reading {}", path.display()))?
             .to_rgb8();
         let cat_list: Vec<u64> = cats.into_iter().collect();
-        let embs: Vec<&PatchEmbedding> = cat_list.iter().map(|c| &embeddings[c]).collect();
-        // The scene is fitted onto the canvas once; SKUs go through the model 8 at a time (with their
-        // mirrored views when mirroring: 16 items).
-        let (scene, mirrored) = pipeline.prepare_views(&rgb, cfg.mirror)?;
-        let mut raws = Vec::with_capacity(embs.len());
-        for chunk in embs.chunks(8) {
-            raws.extend(pipeline.infer_scene(&scene, mirrored.as_ref(), chunk)?);
-        }
-        // All of the image's SKUs in one request, as a WMS that knows the bin's contents asks.
-        let per_sku = pipeline.postprocess_scene(&raws, &scene.letterbox, &pp);
+        let embs: Vec<Arc<PatchEmbedding>> =
+            cat_list.iter().map(|c| embeddings[c].clone()).collect();
+        // All of the image's SKUs in one request, as a WMS that knows the bin's contents asks; they go
+        // through the model 8 at a time (with their mirrored views when mirroring: 16 items).
+        let job = SegmentJob::prepare(pipeline, &rgb, embs, cfg.mirror)?;
+        let per_sku = job.run(pipeline, &pp, SKUS_PER_PASS)?;
         for (&c, instances) in cat_list.iter().zip(per_sku) {
             for inst in instances {
                 out.push(CocoDetection {

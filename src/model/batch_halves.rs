@@ -9,10 +9,7 @@
 
 use candle_core::{Device, Result, Tensor};
 
-use crate::model::heads::LayerOutput;
-use crate::model::mask_refine::RefinedMasks;
-use crate::model::net::Predictions;
-use crate::model::proposals::ProposalOutput;
+use crate::model::predictions::Predictions;
 
 /// One half: which scenes it holds (indices into the batch's scenes), which items (indices into the
 /// batch's items, in order), and each item's scene within the half.
@@ -66,73 +63,16 @@ pub fn join(halves: &[Half; 2], parts: [Predictions; 2], device: &Device) -> Res
         .iter()
         .flat_map(|h| h.items.iter().copied())
         .collect();
-    // Position of original item i in the concatenation; None when the halves are already in order.
-    let gather = if order.iter().enumerate().all(|(k, &i)| k == i) {
-        None
-    } else {
-        let mut pos = vec![0u32; order.len()];
-        for (k, &i) in order.iter().enumerate() {
-            pos[i] = k as u32;
-        }
-        Some(Tensor::from_vec(pos, order.len(), device)?)
-    };
-    let cat = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
-        let t = Tensor::cat(&[a, b], 0)?;
-        match &gather {
-            Some(idx) => t.index_select(idx, 0),
-            None => Ok(t),
-        }
-    };
-    // Optional tensors: joined when both halves have them.
-    let cat_opt = |x: &Option<Tensor>, y: &Option<Tensor>| -> Result<Option<Tensor>> {
-        match (x, y) {
-            (Some(x), Some(y)) => cat(x, y).map(Some),
-            _ => Ok(None),
-        }
-    };
-    let [a, b] = parts;
-    let aux = a
-        .aux
-        .iter()
-        .zip(&b.aux)
-        .map(|(x, y)| {
-            Ok(LayerOutput {
-                logits: cat(&x.logits, &y.logits)?,
-                boxes: cat(&x.boxes, &y.boxes)?,
-                masks: cat(&x.masks, &y.masks)?,
-            })
-        })
-        .collect::<Result<_>>()?;
-    let proposals = match (&a.proposals, &b.proposals) {
-        (Some(x), Some(y)) => Some(ProposalOutput {
-            logits: cat(&x.logits, &y.logits)?,
-            boxes: cat(&x.boxes, &y.boxes)?,
-            // Token centres depend on the canvas only: the same for both halves.
-            centres: x.centres.clone(),
-        }),
-        _ => None,
-    };
-    let query_proposal_logits = cat_opt(&a.query_proposal_logits, &b.query_proposal_logits)?;
-    let refined = match (&a.refined, &b.refined) {
-        (Some(x), Some(y)) => Some(RefinedMasks {
-            query: cat(&x.query, &y.query)?,
-            boxes: cat(&x.boxes, &y.boxes)?,
-            regions: cat(&x.regions, &y.regions)?,
-            logits: cat(&x.logits, &y.logits)?,
-            colour_share: cat_opt(&x.colour_share, &y.colour_share)?,
-            palette_coverage: cat_opt(&x.palette_coverage, &y.palette_coverage)?,
-        }),
-        _ => None,
-    };
-    Ok(Predictions {
-        logits: cat(&a.logits, &b.logits)?,
-        boxes: cat(&a.boxes, &b.boxes)?,
-        masks: cat(&a.masks, &b.masks)?,
-        aux,
-        proposals,
-        query_proposal_logits,
-        refined,
-    })
+    let joined = Predictions::cat(&[&parts[0], &parts[1]])?;
+    if order.iter().enumerate().all(|(k, &i)| k == i) {
+        return Ok(joined);
+    }
+    // Position of original item i in the concatenation.
+    let mut pos = vec![0u32; order.len()];
+    for (k, &i) in order.iter().enumerate() {
+        pos[i] = k as u32;
+    }
+    joined.gather(&Tensor::from_vec(pos, order.len(), device)?)
 }
 
 #[cfg(test)]

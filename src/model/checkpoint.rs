@@ -1,5 +1,7 @@
-//! Checkpoint directory: `config.json` (ModelConfig) + `model.safetensors` (f16 or f32 weights).
-//! The model id (`<preset>-<12 hex>`) hashes both files, so a cache keyed by it never mixes models.
+//! Checkpoint directory: `config.json` (the architecture, `ModelConfig`) + `model.safetensors` (f16 or
+//! f32 weights), and the operating point beside them (`inference.json`, `inference::config`). The
+//! model id (`<preset>-<12 hex>`) hashes the architecture and the weights, so a cache keyed by it never
+//! mixes models, and a new threshold or score rule keeps it (and every stored embedding).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -35,16 +37,15 @@ pub fn frozen_tensors(vars: &VarMap) -> candle_core::Result<HashMap<String, Tens
         .collect())
 }
 
-/// `preset + "-" +` the first 12 hex digits of sha256(config bytes || weight bytes).
-pub fn model_id(config_json: &[u8], weights: &[u8]) -> String {
-    let preset = serde_json::from_slice::<ModelConfig>(config_json)
-        .map(|c| c.preset)
-        .unwrap_or_else(|_| "model".into());
+/// `preset + "-" +` the first 12 hex digits of sha256(canonical architecture JSON || weight bytes).
+/// The architecture is re-serialised from the parsed config, so fields it does not hold (the
+/// operating point older files carry) and formatting leave the id alone.
+pub fn model_id(config: &ModelConfig, weights: &[u8]) -> anyhow::Result<String> {
     let mut h = Sha256::new();
-    h.update(config_json);
+    h.update(serde_json::to_vec(config)?);
     h.update(weights);
     let digest = hex::encode(h.finalize());
-    format!("{preset}-{}", &digest[..12])
+    Ok(format!("{}-{}", config.preset, &digest[..12]))
 }
 
 /// Loads a checkpoint dir; f16 weights are cast to f32.
@@ -70,10 +71,11 @@ pub fn load(dir: &Path, device: &Device) -> anyhow::Result<LoadedModel> {
     }
     let vb = VarBuilder::from_tensors(f32_tensors, DType::F32, device);
     let net = SkuPatchNet::new(&config, vb).context("building the network from the checkpoint")?;
+    let model_id = model_id(&config, &weights)?;
     Ok(LoadedModel {
         net,
         config,
-        model_id: model_id(&config_json, &weights),
+        model_id,
     })
 }
 
@@ -107,5 +109,31 @@ pub fn save(
         .with_context(|| format!("writing {}", weights_path.display()))?;
     std::fs::write(dir.join(CONFIG_FILE), &config_json)?;
     let weights = std::fs::read(&weights_path)?;
-    Ok(model_id(&config_json, &weights))
+    model_id(config, &weights)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_model_id_covers_the_architecture_not_the_operating_point() {
+        let plain = serde_json::to_vec(&ModelConfig::cpu()).unwrap();
+        let mut legacy: serde_json::Value = serde_json::from_slice(&plain).unwrap();
+        legacy["score_threshold"] = 0.25.into();
+        legacy["selection_nms"] = 0.5.into();
+        let parse = |b: &[u8]| serde_json::from_slice::<ModelConfig>(b).unwrap();
+        let weights = b"weights";
+        let id = model_id(&parse(&plain), weights).unwrap();
+        let legacy = serde_json::to_vec_pretty(&legacy).unwrap();
+        assert_eq!(model_id(&parse(&legacy), weights).unwrap(), id);
+        assert!(id.starts_with("cpu-"), "{id}");
+        // Other weights or another architecture: another id.
+        assert_ne!(model_id(&parse(&plain), b"other").unwrap(), id);
+        let wider = ModelConfig {
+            d_model: 256,
+            ..ModelConfig::cpu()
+        };
+        assert_ne!(model_id(&wider, weights).unwrap(), id);
+    }
 }

@@ -12,11 +12,12 @@
 //! (another side of the package) adds colours instead of being averaged away. The output layer starts
 //! at zero: a checkpoint trained without colour match starts from the same predictions.
 
-use candle_core::{DType, Result, Tensor, D};
+use candle_core::{DType, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 use crate::model::attention::{apply_linear, linear, linear_const};
 use crate::model::colour::{cell_mean, fit_grid};
+use crate::model::palette::{chroma, sq_dist};
 
 /// Per token: min RGB distance, min chromaticity distance, two soft counts of near chromaticities,
 /// the token's own saturation (distance of its chromaticity from grey) and brightness.
@@ -29,9 +30,6 @@ const PALETTE_STRIDES: [usize; 2] = [16, 32];
 /// Soft-count widths in chromaticity units (a 0.12-turn hue shift of a saturated colour moves it ~0.1).
 const SIGMAS: [f64; 2] = [0.03, 0.08];
 
-/// Keeps chromaticity of near-black cells finite and damps their noise.
-pub(crate) const CHROMA_EPS: f64 = 0.03;
-
 /// Most palette rows an embedding may carry (from_bytes guard; 40 per 128 px patch).
 pub const MAX_PALETTE: usize = 4096;
 
@@ -39,27 +37,6 @@ pub const MAX_PALETTE: usize = 4096;
 pub struct ColourMatch {
     hidden: Linear,
     out: Linear,
-}
-
-/// `[.., 3]` colours -> chromaticities `[.., 3]`.
-fn chroma(c: &Tensor) -> Result<Tensor> {
-    let s = (c.sum_keepdim(D::Minus1)? + CHROMA_EPS)?;
-    c.broadcast_div(&s)
-}
-
-/// One 0..1 RGB colour -> its chromaticity, as [`chroma`] (the scalar loops of the refinement head's
-/// palette inputs and the colour re-scoring).
-pub(crate) fn chroma_rgb(c: &[f32]) -> [f32; 3] {
-    let s = c[0] + c[1] + c[2] + CHROMA_EPS as f32;
-    [c[0] / s, c[1] / s, c[2] / s]
-}
-
-/// Squared distances `[T, P]` between rows of `a` `[T, 3]` and `b` `[P, 3]`.
-fn sq_dist(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    let aa = a.sqr()?.sum_keepdim(1)?;
-    let bb = b.sqr()?.sum_keepdim(1)?.t()?;
-    let ab = a.matmul(&b.t()?)?;
-    (aa.broadcast_add(&bb)? - (ab * 2.0)?)?.relu()
 }
 
 impl ColourMatch {

@@ -1,5 +1,8 @@
-//! Network sizes: one config type, presets `cpu` (EfficientNet-Lite0 trunk, what we train and ship) and
-//! `swin-t` (the paper's), plus `tiny` for tests. Same code path, different numbers.
+//! The network's architecture: what the weights mean (sizes, which optional parts exist). Presets `cpu`
+//! (EfficientNet-Lite0 trunk, what we train and ship) and `swin-t` (the paper's), plus `tiny` for
+//! tests. How a loaded network is run and its outputs scored (score rule, thresholds, how many masks
+//! to refine) is the operating point, `inference::config`, kept out of here so that changing it
+//! leaves the model id and every stored embedding as they are.
 
 use serde::{Deserialize, Serialize};
 
@@ -15,21 +18,6 @@ pub enum BackboneKind {
     EfficientNetLite0,
     /// Swin-T (paper): four stages at strides 4/8/16/32.
     SwinT(SwinConfig),
-}
-
-/// How a detection's score is formed from the heads.
-#[derive(Serialize, Deserialize, Clone, Copy, Debug, PartialEq, Eq, Default, clap::ValueEnum)]
-#[serde(rename_all = "snake_case")]
-#[value(rename_all = "snake_case")]
-pub enum ScoreRule {
-    /// The final decoder layer's class probability.
-    Class,
-    /// Geometric mean of that and the probability of the encoder proposal the query started from
-    /// (two-stage models; others fall back to `Class`). The dense proposal head learns "this token
-    /// is on the target SKU" far sooner than the set-matched class head: on `data/heldout` after 600
-    /// steps it doubled mask mAP50 (easy, 5 patches, 40 images: 0.145 -> 0.283).
-    #[default]
-    ClassProposalMean,
 }
 
 #[derive(Serialize, Deserialize, Clone, Debug)]
@@ -68,27 +56,10 @@ pub struct ModelConfig {
     /// tokens instead of learned, image-independent queries. Absent in older checkpoints: off.
     #[serde(default)]
     pub two_stage: bool,
-    #[serde(default)]
-    pub score: ScoreRule,
     /// Patch-similarity prior (`model::similarity`) on the image tokens before the encoder. Absent in
     /// older checkpoints: off.
     #[serde(default)]
     pub similarity_prior: bool,
-    /// Two-stage selection skips a token whose proposal box overlaps a chosen one by more than this
-    /// IoU (`ProposalHead::select`); 1 keeps plain top-K, what older checkpoints were trained with.
-    #[serde(default = "no_selection_nms")]
-    pub selection_nms: f32,
-    /// Operating score threshold measured on held-out data (`eval --write-threshold`: best F1 at mask
-    /// IoU 0.5 with the most patches evaluated). Scores are not probabilities a client can guess a cut
-    /// for, so the service uses this when a request leaves `score_threshold` 0 and no
-    /// `--default-score-threshold` is set.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub score_threshold: Option<f32>,
-    /// Soft-mask level at which a pixel is object, chosen for this checkpoint (stage 12: 0.45, its
-    /// refinement head being a little shy at edges); `eval --write-threshold` stores the level it ran
-    /// at. Absent: 0.5, what checkpoints before it were measured at.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub mask_threshold: Option<f32>,
     /// Colour tokens (`model::colour`): pooled RGB statistics added to every level's tokens. Absent in
     /// older checkpoints: off.
     #[serde(default)]
@@ -103,42 +74,7 @@ pub struct ModelConfig {
     pub mask_refine: Option<MaskRefineConfig>,
 }
 
-/// Whether `t` lies in (0, 1], the range of score thresholds (0 would keep every query, above 1
-/// nothing) and IoUs.
-pub fn in_unit_interval(t: f32) -> bool {
-    t > 0.0 && t <= 1.0
-}
-
-/// Default score threshold for a checkpoint that carries none.
-pub const FALLBACK_SCORE_THRESHOLD: f32 = 0.3;
-
-/// Mask threshold of a checkpoint that carries none.
-pub const FALLBACK_MASK_THRESHOLD: f32 = 0.5;
-
-/// A soft-mask level keeps some pixels and drops others only inside (0, 1).
-pub fn check_mask_threshold(t: f32) -> Result<(), String> {
-    if t > 0.0 && t < 1.0 {
-        Ok(())
-    } else {
-        Err(format!("mask_threshold {t} must be in (0, 1)"))
-    }
-}
-
-fn no_selection_nms() -> f32 {
-    1.0
-}
-
 impl ModelConfig {
-    /// The threshold a request that leaves it 0 gets, unless the server overrides it.
-    pub fn default_score_threshold(&self) -> f32 {
-        self.score_threshold.unwrap_or(FALLBACK_SCORE_THRESHOLD)
-    }
-
-    /// The soft-mask level post-processing thresholds at (service, `segment`, `eval`).
-    pub fn default_mask_threshold(&self) -> f32 {
-        self.mask_threshold.unwrap_or(FALLBACK_MASK_THRESHOLD)
-    }
-
     /// The CPU preset: frozen EfficientNet-Lite0 at 384x384, d = 128, K = 50. The shipped checkpoint's
     /// stages 1-15 trained at this canvas (4-8, 10 and 11 from this preset); its last stage moved to
     /// 512x384 (`configs/cpu_stage18.json`: a 640x480 bin at 0.8x, no padding), which the checkpoint's own
@@ -166,11 +102,7 @@ impl ModelConfig {
             mlp_ratio: 2.0,
             mask: MaskCodecConfig::default(),
             two_stage: true,
-            score: ScoreRule::ClassProposalMean,
             similarity_prior: true,
-            selection_nms: 0.5,
-            score_threshold: None,
-            mask_threshold: None,
             colour_tokens: true,
             colour_match: true,
             mask_refine: None,
@@ -198,11 +130,7 @@ impl ModelConfig {
             mlp_ratio: 4.0,
             mask: MaskCodecConfig::default(),
             two_stage: true,
-            score: ScoreRule::ClassProposalMean,
             similarity_prior: true,
-            selection_nms: 1.0,
-            score_threshold: None,
-            mask_threshold: None,
             colour_tokens: true,
             colour_match: true,
             mask_refine: None,
@@ -283,20 +211,6 @@ impl ModelConfig {
                 "two-stage selection needs d_model {d} to be a multiple of 8"
             ));
         }
-        if !in_unit_interval(self.selection_nms) {
-            return Err(format!(
-                "selection_nms {} must be in (0, 1]",
-                self.selection_nms
-            ));
-        }
-        if let Some(t) = self.score_threshold {
-            if !in_unit_interval(t) {
-                return Err(format!("score_threshold {t} must be in (0, 1]"));
-            }
-        }
-        if let Some(t) = self.mask_threshold {
-            check_mask_threshold(t)?;
-        }
         if self.train_backbone && self.backbone == BackboneKind::EfficientNetLite0 {
             // Its fused CPU kernels are forward-only (`model::depthwise`): training it would silently
             // leave it as loaded.
@@ -346,20 +260,10 @@ mod tests {
     }
 
     #[test]
-    fn presets_validate_and_bad_thresholds_are_refused() {
+    fn presets_validate_and_a_trainable_lite0_trunk_is_refused() {
         for p in ["cpu", "swin-t", "tiny"] {
             ModelConfig::preset(p).unwrap().validate().unwrap();
         }
-        let bad_nms = ModelConfig {
-            selection_nms: 0.0,
-            ..ModelConfig::cpu()
-        };
-        assert!(bad_nms.validate().unwrap_err().contains("selection_nms"));
-        let bad_cut = ModelConfig {
-            score_threshold: Some(1.5),
-            ..ModelConfig::cpu()
-        };
-        assert!(bad_cut.validate().unwrap_err().contains("score_threshold"));
         let frozen_trunk = ModelConfig {
             train_backbone: true,
             ..ModelConfig::cpu()
@@ -368,18 +272,5 @@ mod tests {
             .validate()
             .unwrap_err()
             .contains("train_backbone"));
-        let bad_mask = ModelConfig {
-            mask_threshold: Some(1.0),
-            ..ModelConfig::cpu()
-        };
-        assert!(bad_mask.validate().unwrap_err().contains("mask_threshold"));
-        assert_eq!(
-            ModelConfig::cpu().default_mask_threshold(),
-            FALLBACK_MASK_THRESHOLD
-        );
-        assert_eq!(
-            ModelConfig::cpu().default_score_threshold(),
-            FALLBACK_SCORE_THRESHOLD
-        );
     }
 }

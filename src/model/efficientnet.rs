@@ -11,10 +11,10 @@ use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use crate::model::backbone::Backbone;
-use crate::model::depthwise::{
+use crate::model::kernels::depthwise::{
     dense_conv2d, depthwise_conv2d, pointwise_conv2d, Activation, DepthwiseConfig, Padding,
 };
-use crate::model::mbconv_bands::{BandedMbConv, ConvRef, BAND_FLOATS};
+use crate::model::kernels::mbconv_bands::{BandedMbConv, ConvRef, BAND_FLOATS};
 
 const BN_EPS: f64 = 1e-3;
 const STEM_CHANNELS: usize = 32;

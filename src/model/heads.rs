@@ -62,6 +62,29 @@ pub struct LayerOutput {
     pub masks: Tensor,
 }
 
+impl LayerOutput {
+    /// Item-wise concatenation of parts computed on consecutive items.
+    pub fn cat(parts: &[&LayerOutput]) -> Result<LayerOutput> {
+        let cat = |f: fn(&LayerOutput) -> &Tensor| -> Result<Tensor> {
+            Tensor::cat(&parts.iter().map(|p| f(p)).collect::<Vec<_>>(), 0)
+        };
+        Ok(LayerOutput {
+            logits: cat(|p| &p.logits)?,
+            boxes: cat(|p| &p.boxes)?,
+            masks: cat(|p| &p.masks)?,
+        })
+    }
+
+    /// The items at `index` (`[n]` u32), in that order.
+    pub fn gather(&self, index: &Tensor) -> Result<LayerOutput> {
+        Ok(LayerOutput {
+            logits: self.logits.index_select(index, 0)?,
+            boxes: self.boxes.index_select(index, 0)?,
+            masks: self.masks.index_select(index, 0)?,
+        })
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct Heads {
     class: Mlp,

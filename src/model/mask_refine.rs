@@ -15,24 +15,14 @@ use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::model::attention::{linear, linear_const};
-use crate::model::colour_rescore::{colour_share, palette_coverage, ColourRescoreConfig};
+use crate::model::chunking;
 use crate::model::dct::{MaskCodec, MaskCodecConfig};
 use crate::model::other_instances::{self, other_instances, QueryMasks};
+use crate::model::palette;
 use crate::model::sampling::{bilinear_sample, bilinear_sample_shared, with_f32};
 
 /// Variable prefix of the head (`train --train-only` names it).
 pub const PREFIX: &str = "mask_refine";
-
-/// Queries per pass of the conv stack: 8 x 32 x 32 cells of im2col take 9.4 MB at 32 channels.
-const CONV_CHUNK: usize = 8;
-
-/// Items per pass of the whole head. Its sampled inputs take ~7 MB per item (10 queries x 32 x 32
-/// cells x ~70 channels, before and after projection); all at once they put ~90 MB on the server's
-/// peak at batch 8 (stage 12: 445 MB against 349 MB without the head).
-const ITEM_CHUNK: usize = 1;
-
-/// Photos a palette must pool before its coverage re-scores (NaN, not measured, below it).
-pub const MIN_COVERAGE_PHOTOS: usize = 2;
 
 /// Soft masks are clamped to this margin before the logit, so an empty or full DCT cell stays finite.
 const LOGIT_EPS: f64 = 1e-2;
@@ -43,12 +33,10 @@ pub struct MaskRefineConfig {
     pub grid: usize,
     /// Channels of the conv stack.
     pub channels: usize,
-    /// Queries refined per item: the top-scored ones (the rest keep their DCT mask).
-    pub top: usize,
     /// The grid spans the box scaled by this about its centre, so a mask can reach past a box that
     /// cuts its item short.
     pub expand: f32,
-    /// Per-cell colour match against the SKU's palette ([`palette_features`]) as two more inputs.
+    /// Per-cell colour match against the SKU's palette ([`palette::nearest_distances`]) as two more inputs.
     /// Absent in the first refinement checkpoints: off.
     #[serde(default)]
     pub palette: bool,
@@ -56,10 +44,6 @@ pub struct MaskRefineConfig {
     /// inputs: the cue that splits two touching instances of one SKU. Absent before stage 12: off.
     #[serde(default)]
     pub others: bool,
-    /// Detection scores re-weighted by how much of the refined mask has the SKU's colours
-    /// (`colour_rescore`; needs `palette`). Absent in checkpoints before it: off.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub colour_rescore: Option<ColourRescoreConfig>,
 }
 
 impl Default for MaskRefineConfig {
@@ -67,33 +51,22 @@ impl Default for MaskRefineConfig {
         Self {
             grid: 32,
             channels: 32,
-            top: 10,
             expand: 1.2,
             palette: true,
             // Stages 10 and 11 (`--preset cpu --mask-refine`) ran without it; configs/cpu_stage12.json
             // turns it on.
             others: false,
-            colour_rescore: Some(ColourRescoreConfig::default()),
         }
     }
 }
 
 impl MaskRefineConfig {
     pub fn validate(&self) -> std::result::Result<(), String> {
-        if self.grid < 4 || self.grid > 128 || self.channels == 0 || self.top == 0 {
+        if self.grid < 4 || self.grid > 128 || self.channels == 0 {
             return Err(format!(
-                "mask_refine: grid {} must be in 4..=128, channels and top positive",
+                "mask_refine: grid {} must be in 4..=128, channels positive",
                 self.grid
             ));
-        }
-        if let Some(c) = &self.colour_rescore {
-            c.validate()?;
-            if !self.palette {
-                return Err(
-                    "mask_refine.colour_rescore reads the head's palette distances: it needs palette"
-                        .into(),
-                );
-            }
         }
         if !(self.expand >= 1.0 && self.expand <= 2.0) {
             return Err(format!(
@@ -126,9 +99,6 @@ pub struct RefineInput<'a> {
     pub coeffs: &'a Tensor,
     /// `[B, K]` detection scores in [0, 1] (read by a head with `others` on).
     pub scores: &'a Tensor,
-    /// Palette rows one patch photo gives (`ColourMatch::palette_rows`): how many photos a palette
-    /// pools, for the coverage re-scoring.
-    pub palette_rows_per_photo: usize,
     /// `[B, T]` u32: which queries to refine.
     pub query: &'a Tensor,
 }
@@ -144,19 +114,71 @@ pub struct RefinedMasks {
     pub regions: Tensor,
     /// `[B, T, G, G]` mask logits over the region, row-major.
     pub logits: Tensor,
-    /// `[B, T]` share of each refined mask on the SKU's colours (`colour_rescore::colour_share`;
-    /// heads with `palette` and a `colour_rescore`).
-    pub colour_share: Option<Tensor>,
-    /// `[B, T]` share of the SKU palette's colours found in each refined mask (when the re-scoring
-    /// uses it, `colour_rescore.coverage_power`); NaN for SKUs with fewer than
-    /// [`MIN_COVERAGE_PHOTOS`] photos.
-    pub palette_coverage: Option<Tensor>,
+    /// The refined grids' cells against the SKU's palette (heads with `palette`), for colour
+    /// re-scoring after the network.
+    pub colours: Option<CellColours>,
 }
 
-/// Per item, the grid cells' colours (`T * G*G * 3`, 0..1 RGB, query-major) and its palette.
-struct ColourCells {
-    rgb: Vec<Vec<f32>>,
-    palettes: Vec<Vec<f32>>,
+/// The refined queries' grid cells against their SKU's palette, per item.
+#[derive(Clone, Debug, Default)]
+pub struct CellColours {
+    /// `T * G*G * 3` 0..1 RGB of the cells, query-major.
+    pub rgb: Vec<Vec<f32>>,
+    /// `T * G*G` chromaticity distance of each cell to the nearest palette colour.
+    pub chroma_distance: Vec<Vec<f32>>,
+    /// The SKU's palette as rows of 0..1 RGB.
+    pub palettes: Vec<Vec<f32>>,
+}
+
+impl CellColours {
+    fn cat(parts: Vec<CellColours>) -> CellColours {
+        let mut all = CellColours::default();
+        for p in parts {
+            all.rgb.extend(p.rgb);
+            all.chroma_distance.extend(p.chroma_distance);
+            all.palettes.extend(p.palettes);
+        }
+        all
+    }
+}
+
+impl RefinedMasks {
+    /// Item-wise concatenation of parts computed on consecutive items.
+    pub fn cat(parts: &[&RefinedMasks]) -> Result<RefinedMasks> {
+        let cat = |f: fn(&RefinedMasks) -> &Tensor| -> Result<Tensor> {
+            Tensor::cat(&parts.iter().map(|p| f(p)).collect::<Vec<_>>(), 0)
+        };
+        let colours: Option<Vec<CellColours>> = parts.iter().map(|p| p.colours.clone()).collect();
+        Ok(RefinedMasks {
+            query: cat(|p| &p.query)?,
+            boxes: cat(|p| &p.boxes)?,
+            regions: cat(|p| &p.regions)?,
+            logits: cat(|p| &p.logits)?,
+            colours: colours.map(CellColours::cat),
+        })
+    }
+
+    /// The items at `index` (`[n]` u32), in that order.
+    pub fn gather(&self, index: &Tensor) -> Result<RefinedMasks> {
+        let rows: Vec<usize> = index
+            .to_vec1::<u32>()?
+            .into_iter()
+            .map(|i| i as usize)
+            .collect();
+        let pick =
+            |v: &[Vec<f32>]| -> Vec<Vec<f32>> { rows.iter().map(|&i| v[i].clone()).collect() };
+        Ok(RefinedMasks {
+            query: self.query.index_select(index, 0)?,
+            boxes: self.boxes.index_select(index, 0)?,
+            regions: self.regions.index_select(index, 0)?,
+            logits: self.logits.index_select(index, 0)?,
+            colours: self.colours.as_ref().map(|c| CellColours {
+                rgb: pick(&c.rgb),
+                chroma_distance: pick(&c.chroma_distance),
+                palettes: pick(&c.palettes),
+            }),
+        })
+    }
 }
 
 /// The refined queries' rows of the flattened `[B*K, ..]` tensors and what was picked with them.
@@ -243,70 +265,6 @@ fn im2col(x: &Tensor) -> Result<Tensor> {
     Tensor::from_vec(cols, (n * h * w, 9 * c), x.device())
 }
 
-/// Inputs per cell from [`palette_features`].
-pub const PALETTE_FEATURES: usize = 2;
-
-/// Per point (rows of 0..1 RGB), the distance to the nearest palette colour in RGB and in
-/// chromaticity (r, g, b over their sum: a darker light keeps it, another hue does not), as
-/// `colour_match` measures scene cells: whether this pixel's colour occurs on the SKU at all, the cue
-/// that separates the asked item from the one lying across it.
-pub fn palette_features(rgb: &[f32], palette: &[f32]) -> Vec<f32> {
-    use rayon::prelude::*;
-    /// Palette colours per step: the inner loop runs over 8 at once (it vectorises), a pixel's cost
-    /// was ~200 scalar distance pairs and the largest part of the head at serving time.
-    const LANES: usize = 8;
-    let chroma = crate::model::colour_match::chroma_rgb;
-    let n = rgb.len() / 3;
-    if palette.len() < 3 {
-        // No palette: as far as colours get.
-        return vec![1.0; n * PALETTE_FEATURES];
-    }
-    // Palette as six padded columns (RGB, chromaticity); padding is far from every colour.
-    let len = (palette.len() / 3).div_ceil(LANES) * LANES;
-    let mut cols = vec![vec![1e18f32; len]; 6];
-    for (j, c) in palette.chunks_exact(3).enumerate() {
-        let q = chroma(c);
-        for k in 0..3 {
-            cols[k][j] = c[k];
-            cols[3 + k][j] = q[k];
-        }
-    }
-    let lanes = |v: &[f32], k: usize| -> [f32; LANES] {
-        v[k..k + LANES].try_into().expect("padded to whole lanes")
-    };
-    let mut out = vec![0f32; n * PALETTE_FEATURES];
-    out.par_chunks_mut(PALETTE_FEATURES * 256)
-        .zip(rgb.par_chunks(3 * 256))
-        .for_each(|(dst, src)| {
-            for (o, c) in dst.chunks_mut(PALETTE_FEATURES).zip(src.chunks_exact(3)) {
-                let q = chroma(c);
-                let (mut m_rgb, mut m_chroma) = ([f32::INFINITY; LANES], [f32::INFINITY; LANES]);
-                for k in (0..len).step_by(LANES) {
-                    let (r, g, b) = (lanes(&cols[0], k), lanes(&cols[1], k), lanes(&cols[2], k));
-                    let (cr, cg, cb) = (lanes(&cols[3], k), lanes(&cols[4], k), lanes(&cols[5], k));
-                    for l in 0..LANES {
-                        let d = (r[l] - c[0]) * (r[l] - c[0])
-                            + (g[l] - c[1]) * (g[l] - c[1])
-                            + (b[l] - c[2]) * (b[l] - c[2]);
-                        if d < m_rgb[l] {
-                            m_rgb[l] = d;
-                        }
-                        let d = (cr[l] - q[0]) * (cr[l] - q[0])
-                            + (cg[l] - q[1]) * (cg[l] - q[1])
-                            + (cb[l] - q[2]) * (cb[l] - q[2]);
-                        if d < m_chroma[l] {
-                            m_chroma[l] = d;
-                        }
-                    }
-                }
-                let min = |m: [f32; LANES]| m.into_iter().fold(f32::INFINITY, f32::min);
-                o[0] = min(m_rgb).sqrt();
-                o[1] = min(m_chroma).sqrt();
-            }
-        });
-    out
-}
-
 #[derive(Clone, Debug)]
 pub struct MaskRefiner {
     cfg: MaskRefineConfig,
@@ -380,7 +338,7 @@ impl MaskRefiner {
             palette_proj: if cfg.palette {
                 Some(linear_const(
                     vb.pp("palette_proj"),
-                    PALETTE_FEATURES,
+                    palette::DISTANCES,
                     c,
                     0.0,
                     0.0,
@@ -423,19 +381,14 @@ impl MaskRefiner {
         self.cfg
     }
 
-    /// Refine this many queries per item (at least one).
-    pub fn set_top(&mut self, top: usize) {
-        self.cfg.top = top.max(1);
-    }
-
-    /// `[n, G*G, PALETTE_FEATURES]` palette features at the grid points (no gradient: colours only).
+    /// `[n, G*G, palette::DISTANCES]` palette features at the grid points (no gradient: colours only).
     fn palette_input(
         &self,
         x: &RefineInput,
         points: &Tensor,
         n: usize,
         g: usize,
-    ) -> Result<(Tensor, ColourCells)> {
+    ) -> Result<(Tensor, CellColours)> {
         let b = x.scene_of.len();
         if x.palettes.len() != b {
             candle_core::bail!(
@@ -453,76 +406,30 @@ impl MaskRefiner {
             x.scene_of,
         )? / 255.0)?;
         let per_item = rgb.dim(1)?;
-        let mut feats = Vec::with_capacity(b * per_item * PALETTE_FEATURES);
-        let mut cells = ColourCells {
+        let mut feats = Vec::with_capacity(b * per_item * palette::DISTANCES);
+        let mut cells = CellColours {
             rgb: Vec::with_capacity(b),
+            chroma_distance: Vec::with_capacity(b),
             palettes: Vec::with_capacity(b),
         };
         for (i, pal) in x.palettes.iter().enumerate() {
             let pal = pal.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
             let px = rgb.get(i)?.flatten_all()?.to_vec1::<f32>()?;
-            feats.extend(palette_features(&px, &pal));
+            let distances = palette::nearest_distances(&px, &pal);
+            cells.chroma_distance.push(
+                distances
+                    .iter()
+                    .skip(1)
+                    .step_by(palette::DISTANCES)
+                    .copied()
+                    .collect(),
+            );
+            feats.extend(distances);
             cells.rgb.push(px);
             cells.palettes.push(pal);
         }
-        let feats = Tensor::from_vec(feats, (n, g * g, PALETTE_FEATURES), x.raw.device())?;
+        let feats = Tensor::from_vec(feats, (n, g * g, palette::DISTANCES), x.raw.device())?;
         Ok((feats, cells))
-    }
-
-    /// Per refined query, what colour re-scoring reads (when configured): the share of its mask
-    /// on SKU colours and (SKUs with [`MIN_COVERAGE_PHOTOS`] photos or more, when its power is set;
-    /// NaN otherwise) the share of the palette found in its mask, both `[B, T]`. Computed here,
-    /// once, from the logits and the palette distances the head already holds.
-    fn colour_scores(
-        &self,
-        x: &RefineInput,
-        logits: &Tensor,
-        palette: &Tensor,
-        cells: &ColourCells,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let Some(rc) = self.cfg.colour_rescore else {
-            return Ok((None, None));
-        };
-        use rayon::prelude::*;
-        let (b, t, g, _) = logits.dims4()?;
-        let cells_per_query = g * g;
-        let l = logits.detach().flatten_all()?.to_vec1::<f32>()?;
-        let chroma = palette.narrow(2, 1, 1)?.flatten_all()?.to_vec1::<f32>()?;
-        let query = |row: usize| row * cells_per_query..(row + 1) * cells_per_query;
-        let share: Vec<f32> = (0..b * t)
-            .map(|row| colour_share(&l[query(row)], &chroma[query(row)], rc.chroma_radius))
-            .collect();
-        let dev = logits.device();
-        let share = Tensor::from_vec(share, (b, t), dev)?;
-        if rc.coverage_power <= 0.0 {
-            return Ok((Some(share), None));
-        }
-        // One photo shows one side: whether its colours are in the mask depends on the pose more
-        // than on the SKU (data/val, 1 patch: easy 0.931 -> 0.905).
-        let measured: Vec<bool> = cells
-            .palettes
-            .iter()
-            .map(|p| p.len() / 3 / x.palette_rows_per_photo.max(1) >= MIN_COVERAGE_PHOTOS)
-            .collect();
-        // Queries in parallel: a palette colour absent from the mask is compared with every
-        // covered cell (up to 200 x 1,024 per query).
-        let cov: Vec<f32> = (0..b * t)
-            .into_par_iter()
-            .map(|row| {
-                let (i, ti) = (row / t, row % t);
-                if !measured[i] {
-                    return f32::NAN;
-                }
-                let rgb = &cells.rgb[i][ti * cells_per_query * 3..(ti + 1) * cells_per_query * 3];
-                palette_coverage(rgb, &l[query(row)], &cells.palettes[i], rc.chroma_radius)
-            })
-            .collect();
-        Ok((Some(share), Some(Tensor::from_vec(cov, (b, t), dev)?)))
-    }
-
-    /// Change the re-scoring settings (the coverage it computes follows them).
-    pub fn set_colour_rescore(&mut self, rescore: Option<ColourRescoreConfig>) {
-        self.cfg.colour_rescore = rescore;
     }
 
     /// `[n, G*G, other_instances::FEATURES]` where the item's other refined queries put their DCT
@@ -565,10 +472,10 @@ impl MaskRefiner {
     }
 
     /// The `top` best queries of each row of `scores` `[B, K]`, best first, as `[B, T]` u32.
-    pub fn top_queries(&self, scores: &Tensor) -> Result<Tensor> {
+    pub fn top_queries(scores: &Tensor, top: usize) -> Result<Tensor> {
         let rows = scores.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         let k = rows.first().map_or(0, Vec::len);
-        let t = self.cfg.top.min(k);
+        let t = top.min(k);
         let mut idx = Vec::with_capacity(rows.len() * t);
         for r in &rows {
             let mut order: Vec<u32> = (0..r.len() as u32).collect();
@@ -583,16 +490,14 @@ impl MaskRefiner {
         Tensor::from_vec(idx, (rows.len(), t), scores.device())
     }
 
-    /// Refines `x.query` of every item, [`ITEM_CHUNK`] items at a time (items are independent:
-    /// other-instance inputs look within an item only).
+    /// Refines `x.query` of every item, [`chunking::REFINE_ITEMS_PER_PASS`] items at a time (items
+    /// are independent: other-instance inputs look within an item only).
     pub fn forward(&self, x: &RefineInput) -> Result<RefinedMasks> {
         let b = x.objects.dim(0)?;
-        if b <= ITEM_CHUNK {
+        if b <= chunking::REFINE_ITEMS_PER_PASS {
             return self.forward_items(x);
         }
-        let mut parts = Vec::with_capacity(b.div_ceil(ITEM_CHUNK));
-        for start in (0..b).step_by(ITEM_CHUNK) {
-            let len = ITEM_CHUNK.min(b - start);
+        let parts = chunking::in_pieces(b, chunking::REFINE_ITEMS_PER_PASS, |start, len| {
             let rows = |t: &Tensor| t.narrow(0, start, len);
             let part = RefineInput {
                 fine: &rows(x.fine)?,
@@ -606,26 +511,11 @@ impl MaskRefiner {
                 boxes: &rows(x.boxes)?,
                 coeffs: &rows(x.coeffs)?,
                 scores: &rows(x.scores)?,
-                palette_rows_per_photo: x.palette_rows_per_photo,
                 query: &rows(x.query)?,
             };
-            parts.push(self.forward_items(&part)?);
-        }
-        let cat = |f: fn(&RefinedMasks) -> &Tensor| -> Result<Tensor> {
-            Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0)
-        };
-        let cat_optional = |f: fn(&RefinedMasks) -> Option<&Tensor>| -> Result<Option<Tensor>> {
-            let all: Option<Vec<&Tensor>> = parts.iter().map(f).collect();
-            all.map(|v| Tensor::cat(&v, 0)).transpose()
-        };
-        Ok(RefinedMasks {
-            query: cat(|p| &p.query)?,
-            boxes: cat(|p| &p.boxes)?,
-            regions: cat(|p| &p.regions)?,
-            logits: cat(|p| &p.logits)?,
-            colour_share: cat_optional(|p| p.colour_share.as_ref())?,
-            palette_coverage: cat_optional(|p| p.palette_coverage.as_ref())?,
-        })
+            self.forward_items(&part)
+        })?;
+        RefinedMasks::cat(&parts.iter().collect::<Vec<_>>())
     }
 
     fn forward_items(&self, x: &RefineInput) -> Result<RefinedMasks> {
@@ -649,8 +539,7 @@ impl MaskRefiner {
                 boxes: Tensor::zeros((b, t, 4), DType::F32, dev)?,
                 regions: Tensor::zeros((b, t, 4), DType::F32, dev)?,
                 logits: Tensor::zeros((b, t, g, g), DType::F32, dev)?,
-                colour_share: None,
-                palette_coverage: None,
+                colours: None,
             });
         }
         // Rows of the flattened [B*K, ..] tensors.
@@ -725,11 +614,7 @@ impl MaskRefiner {
             Some(_) => Some(self.others_input(x, &picked, &points)?),
             None => None,
         };
-        // The conv stack in chunks of queries: its im2col buffer (9 x channels floats per cell) is
-        // the head's largest tensor and would otherwise grow with the batch.
-        let mut deltas = Vec::with_capacity(n.div_ceil(CONV_CHUNK));
-        for start in (0..n).step_by(CONV_CHUNK) {
-            let len = CONV_CHUNK.min(n - start);
+        let deltas = chunking::in_pieces(n, chunking::REFINE_QUERIES_PER_CONV, |start, len| {
             let part = stacked.narrow(0, start, len)?;
             let mut h = self.mix.forward(&part)?;
             if let (Some(proj), Some(p)) = (&self.palette_proj, &palette) {
@@ -742,21 +627,16 @@ impl MaskRefiner {
             for conv in &self.convs {
                 h = conv.forward(&h)?.relu()?;
             }
-            deltas.push(self.out.forward(&h.reshape((len * g * g, c))?)?);
-        }
+            self.out.forward(&h.reshape((len * g * g, c))?)
+        })?;
         let delta = Tensor::cat(&deltas, 0)?;
         let logits = (delta.reshape((n, g * g, 1))? + coarse)?.reshape((b, t, g, g))?;
-        let (colour_share, palette_coverage) = match (&palette, &colour_cells) {
-            (Some(p), Some(cells)) => self.colour_scores(x, &logits, p, cells)?,
-            _ => (None, None),
-        };
         Ok(RefinedMasks {
             query: x.query.to_dtype(DType::U32)?,
             boxes,
             regions,
             logits,
-            colour_share,
-            palette_coverage,
+            colours: colour_cells,
         })
     }
 }
@@ -775,34 +655,21 @@ mod tests {
     #[test]
     fn top_queries_are_best_first_and_nan_last() -> Result<()> {
         let vm = VarMap::new();
-        let h = head(
-            &vm,
-            MaskRefineConfig {
-                top: 3,
-                ..Default::default()
-            },
-        );
+        let h = head(&vm, MaskRefineConfig::default());
         let s = Tensor::from_slice(
             &[0.1f32, f32::NAN, 0.9, 0.5, 0.7, 0.2],
             (2, 3),
             &Device::Cpu,
         )?;
         assert_eq!(
-            h.top_queries(&s)?.to_vec2::<u32>()?,
+            MaskRefiner::top_queries(&s, 3)?.to_vec2::<u32>()?,
             vec![vec![2, 0, 1], vec![1, 0, 2]]
         );
         // More asked for than there are queries: all of them.
-        let h = head(
-            &vm,
-            MaskRefineConfig {
-                top: 10,
-                ..Default::default()
-            },
-        );
-        assert_eq!(h.top_queries(&s)?.dims(), &[2, 3]);
+        assert_eq!(MaskRefiner::top_queries(&s, 10)?.dims(), &[2, 3]);
         // No queries at all: nothing refined, no error.
         let none = Tensor::zeros((1, 0), DType::F32, &Device::Cpu)?;
-        let q = h.top_queries(&none)?;
+        let q = MaskRefiner::top_queries(&none, 10)?;
         assert_eq!(q.dims(), &[1, 0]);
         let dev = Device::Cpu;
         let out = h.forward(&RefineInput {
@@ -817,7 +684,6 @@ mod tests {
             boxes: &Tensor::zeros((1, 0, 4), DType::F32, &dev)?,
             coeffs: &Tensor::zeros((1, 0, 256), DType::F32, &dev)?,
             scores: &none,
-            palette_rows_per_photo: 40,
             query: &q,
         })?;
         assert_eq!(out.logits.dims(), &[1, 0, 32, 32]);
@@ -840,11 +706,9 @@ mod tests {
         let cfg = MaskRefineConfig {
             grid: 20,
             channels: 8,
-            top: 2,
             expand: 1.25,
             palette,
             others,
-            colour_rescore: None,
         };
         let h = head(&vm, cfg);
         assert_eq!(
@@ -874,7 +738,6 @@ mod tests {
             boxes: &boxes,
             coeffs: &coeffs,
             scores: &Tensor::from_slice(&[0.9f32, 0.6], (1, 2), &dev)?,
-            palette_rows_per_photo: 40,
             query: &Tensor::from_slice(&[1u32, 0], (1, 2), &dev)?,
         })?;
         assert_eq!(out.logits.dims(), &[1, 2, 20, 20]);
@@ -894,51 +757,6 @@ mod tests {
         // Slot 0 is query 1 (left half): left inside, right outside.
         assert!(p(0, 10, 4) > 0.9 && p(0, 10, 15) < 0.1);
         Ok(())
-    }
-
-    #[test]
-    fn palette_features_are_nearest_colour_distances() {
-        let palette = [0.8, 0.2, 0.1, 0.9, 0.9, 0.9];
-        // The palette's red, the same red in darker light, green.
-        let rgb = [0.8, 0.2, 0.1, 0.4, 0.1, 0.05, 0.2, 0.8, 0.1];
-        let f = palette_features(&rgb, &palette);
-        assert_eq!(f.len(), 3 * PALETTE_FEATURES);
-        assert!(f[0] < 1e-6 && f[1] < 1e-6, "{f:?}");
-        // Darker red: far in RGB, near in chromaticity; green: far in both.
-        assert!(f[2] > 0.3 && f[3] < 0.03, "{f:?}");
-        assert!(f[4] > 0.5 && f[5] > 0.3, "{f:?}");
-        // No palette: everything is far.
-        assert_eq!(palette_features(&rgb[..3], &[]), vec![1.0, 1.0]);
-    }
-
-    #[test]
-    fn palette_features_equal_a_scalar_loop() {
-        // 37 colours: not a whole number of lanes.
-        let mut x = 0.37f32;
-        let mut next = || {
-            x = (x * 997.0 + 0.123).fract();
-            x
-        };
-        let palette: Vec<f32> = (0..37 * 3).map(|_| next()).collect();
-        let rgb: Vec<f32> = (0..600 * 3).map(|_| next()).collect();
-        let eps = crate::model::colour_match::CHROMA_EPS as f32;
-        let chroma = |c: &[f32]| {
-            let s = c[0] + c[1] + c[2] + eps;
-            [c[0] / s, c[1] / s, c[2] / s]
-        };
-        let d2 =
-            |a: &[f32], b: &[f32]| -> f32 { (0..3).map(|k| (a[k] - b[k]) * (a[k] - b[k])).sum() };
-        let got = palette_features(&rgb, &palette);
-        for (i, c) in rgb.chunks_exact(3).enumerate() {
-            let q = chroma(c);
-            let (mut a, mut b) = (f32::INFINITY, f32::INFINITY);
-            for p in palette.chunks_exact(3) {
-                a = a.min(d2(p, c));
-                b = b.min(d2(&chroma(p), &q));
-            }
-            assert!((got[2 * i] - a.sqrt()).abs() < 1e-6, "pixel {i}");
-            assert!((got[2 * i + 1] - b.sqrt()).abs() < 1e-6, "pixel {i}");
-        }
     }
 
     #[test]
@@ -988,7 +806,7 @@ mod tests {
                 ..Default::default()
             },
             MaskRefineConfig {
-                top: 0,
+                channels: 0,
                 ..Default::default()
             },
             MaskRefineConfig {

@@ -3,84 +3,27 @@
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
 
-use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
 
 use crate::model::attention::{linear, sine_position_encoding, Norm};
 use crate::model::backbone::Backbone;
 use crate::model::batch_halves;
+use crate::model::chunking;
 use crate::model::colour::ColourTokens;
 use crate::model::colour_match::{self, ColourMatch};
-use crate::model::colour_rescore::{self, ColourRescoreConfig};
-use crate::model::config::{BackboneKind, ModelConfig, ScoreRule};
+use crate::model::config::{BackboneKind, ModelConfig};
 use crate::model::decoder::{Decoder, DecoderConfig, DecoderInput};
 pub use crate::model::embedding::PatchEmbedding;
 use crate::model::encoder::{Encoder, EncoderLayerConfig, EncoderState, ImageLevel};
-use crate::model::heads::LayerOutput;
-use crate::model::mask_refine::{self, MaskRefiner, RefineInput, RefinedMasks};
+use crate::model::forward_options::ForwardOptions;
+use crate::model::mask_refine::{self, MaskRefiner, RefineInput};
 use crate::model::n_to_1::NToOne;
+pub use crate::model::predictions::Predictions;
 use crate::model::proposals::{ProposalHead, ProposalOutput};
 use crate::model::similarity::SimilarityPrior;
-
-/// Input pixels per trunk call. The trunk's widest tensors (MBConv expansions: 96 channels at half
-/// resolution) grow with the batch, 113 MB each for 8 scenes of 384², and the allocator keeps their pages
-/// afterwards. One scene's worth per call bounds them at ~14 MB; the trunk kernels already use every
-/// core at batch 1, so larger calls buy nothing measurable (server under 8 clients: 185 calls in 20 s at
-/// one scene per call vs 170-177 unchunked; peak RSS 458-468 vs 591-620 MB).
-const TRUNK_PIXELS_PER_CALL: usize = 384 * 384;
-
-/// Final head outputs plus those of every earlier decoder layer (auxiliary losses).
-#[derive(Clone, Debug)]
-pub struct Predictions {
-    /// `[B, K]` class logits.
-    pub logits: Tensor,
-    /// `[B, K, 4]` `(cx, cy, w, h)` in [0, 1] of the canvas.
-    pub boxes: Tensor,
-    /// `[B, K, M]` mask coefficient vectors.
-    pub masks: Tensor,
-    pub aux: Vec<LayerOutput>,
-    /// Dense encoder proposals (two-stage models), for their loss.
-    pub proposals: Option<ProposalOutput>,
-    /// `[B, K]` proposal logit of the token each query started from (two-stage models).
-    pub query_proposal_logits: Option<Tensor>,
-    /// Refined masks of the top-scored queries (models with a refinement head).
-    pub refined: Option<RefinedMasks>,
-}
-
-/// Wall time of each stage of one forward pass, in order (benchmarks; see
-/// [`SkuPatchNet::forward_scenes_timed`]).
-#[derive(Clone, Debug, Default)]
-pub struct StageTimes {
-    /// `(stage, milliseconds)`.
-    pub stages: Vec<(&'static str, f64)>,
-}
-
-/// Marks stage boundaries when on; free when off (the serving path).
-struct Clock {
-    last: Option<Instant>,
-    times: StageTimes,
-}
-
-impl Clock {
-    fn new(on: bool) -> Self {
-        Self {
-            last: on.then(Instant::now),
-            times: StageTimes::default(),
-        }
-    }
-
-    fn mark(&mut self, stage: &'static str) {
-        if let Some(t) = self.last {
-            let now = Instant::now();
-            self.times
-                .stages
-                .push((stage, now.duration_since(t).as_secs_f64() * 1e3));
-            self.last = Some(now);
-        }
-    }
-}
+use crate::model::stage_times;
 
 /// Maps a trunk level (or the previous pyramid level) to d-dim tokens.
 #[derive(Clone, Debug)]
@@ -294,96 +237,28 @@ impl SkuPatchNet {
         &self.cfg
     }
 
-    /// Overrides how scores are formed (evaluation compares the rules on one checkpoint).
-    pub fn set_score_rule(&mut self, rule: ScoreRule) {
-        self.cfg.score = rule;
-    }
-
-    /// Overrides the two-stage selection's IoU (`ModelConfig::selection_nms`; evaluation experiments).
-    pub fn set_selection_nms(&mut self, iou: f32) {
-        self.cfg.selection_nms = iou;
-    }
-
-    /// Refines the `top` best queries per item instead of the config's; 0 turns the head off (DCT masks
-    /// only). No effect on a model without the head (evaluation experiments).
-    pub fn set_refine_top(&mut self, top: usize) {
-        if top == 0 {
-            self.mask_refine = None;
-            self.cfg.mask_refine = None;
-        } else if let (Some(head), Some(cfg)) = (&mut self.mask_refine, &mut self.cfg.mask_refine) {
-            head.set_top(top);
-            cfg.top = top;
-        }
-    }
-
-    /// Turn the refinement head's colour re-scoring on with these settings, or off (`None`).
-    pub fn set_colour_rescore(&mut self, rescore: Option<ColourRescoreConfig>) {
-        if let Some(cfg) = &mut self.cfg.mask_refine {
-            cfg.colour_rescore = rescore;
-        }
-        if let Some(head) = &mut self.mask_refine {
-            head.set_colour_rescore(rescore);
-        }
-    }
-
-    /// `[B, K]` detection scores in [0, 1] per the config's [`ScoreRule`], re-scored by the refined
-    /// masks' colours when the head is configured to (`colour_rescore`).
-    pub fn scores(&self, pred: &Predictions) -> Result<Tensor> {
-        let raw = self.score_of(&pred.logits, pred.query_proposal_logits.as_ref())?;
-        let rescore = self.cfg.mask_refine.as_ref().and_then(|r| r.colour_rescore);
-        match (rescore, &pred.refined) {
-            (Some(cfg), Some(refined)) if refined.colour_share.is_some() => {
-                let (b, k) = raw.dims2()?;
-                let mut s = raw.to_dtype(DType::F32)?.to_vec2::<f32>()?;
-                colour_rescore::rescore(&mut s, refined, &cfg)?;
-                Tensor::from_vec(s.concat(), (b, k), raw.device())
-            }
-            _ => Ok(raw),
-        }
-    }
-
-    fn score_of(&self, logits: &Tensor, query_proposal_logits: Option<&Tensor>) -> Result<Tensor> {
-        let p = candle_nn::ops::sigmoid(logits)?;
-        match (query_proposal_logits, self.cfg.score) {
-            (Some(l), ScoreRule::ClassProposalMean) => (p * candle_nn::ops::sigmoid(l)?)?.sqrt(),
-            _ => Ok(p),
-        }
-    }
-
     pub fn backbone(&self) -> &dyn Backbone {
         self.backbone.as_ref()
     }
 
-    /// Raw 0..255 images `[B, 3, H, W]` -> pyramid maps `[B, d, h_l, w_l]`, finest first.
-    fn pyramid(&self, images: &Tensor) -> Result<Vec<Tensor>> {
-        Ok(self.pyramid_timed(images, &mut Clock::new(false))?.0)
-    }
-
-    /// The trunk over a batch, [`TRUNK_PIXELS_PER_CALL`] input pixels per call, levels concatenated.
+    /// The trunk over a batch, [`chunking::TRUNK_PIXELS_PER_CALL`] input pixels per call.
     fn trunk_in_chunks(&self, x: &Tensor) -> Result<Vec<Tensor>> {
         let (n, _, h, w) = x.dims4()?;
-        let per_call = (TRUNK_PIXELS_PER_CALL / (h * w).max(1)).max(1);
+        let per_call = (chunking::TRUNK_PIXELS_PER_CALL / (h * w).max(1)).max(1);
         if n <= per_call {
             return self.backbone.forward(x);
         }
-        let mut parts: Vec<Vec<Tensor>> = Vec::new();
-        for start in (0..n).step_by(per_call) {
-            parts.push(
-                self.backbone
-                    .forward(&x.narrow(0, start, per_call.min(n - start))?)?,
-            );
-        }
+        let parts = chunking::in_pieces(n, per_call, |start, len| {
+            self.backbone.forward(&x.narrow(0, start, len)?)
+        })?;
         (0..parts[0].len())
             .map(|l| Tensor::cat(&parts.iter().map(|p| &p[l]).collect::<Vec<_>>(), 0))
             .collect()
     }
 
-    /// Pyramid maps, plus the normalised input and the finest trunk map when the model refines masks.
-    fn pyramid_timed(
-        &self,
-        images: &Tensor,
-        clock: &mut Clock,
-    ) -> Result<(Vec<Tensor>, Option<Pixels>)> {
+    /// Raw 0..255 images `[B, 3, H, W]` -> pyramid maps `[B, d, h_l, w_l]`, finest first, plus the
+    /// normalised input and the finest trunk map when the model refines masks.
+    fn pyramid(&self, images: &Tensor) -> Result<(Vec<Tensor>, Option<Pixels>)> {
         let x = self.backbone.normalize(images)?;
         // The colour statistics need only the input: pooled beside the trunk.
         let colour_pools = || -> Result<Option<Vec<Tensor>>> {
@@ -397,9 +272,12 @@ impl SkuPatchNet {
                 .collect::<Result<Vec<_>>>()
                 .map(Some)
         };
-        let (feats, colour_pools) = rayon::join(|| self.trunk_in_chunks(&x), colour_pools);
+        let (feats, colour_pools) = crate::stage!(
+            "trunk",
+            rayon::join(|| self.trunk_in_chunks(&x), colour_pools)
+        );
         let (mut feats, colour_pools) = (feats?, colour_pools?);
-        clock.mark("trunk");
+        let _span = tracing::trace_span!(target: stage_times::TARGET, "pyramid").entered();
         if !self.cfg.train_backbone {
             feats = feats.iter().map(|f| f.detach()).collect();
         }
@@ -466,7 +344,7 @@ impl SkuPatchNet {
                 patches.dims()
             );
         }
-        let maps = self.pyramid(patches)?;
+        let (maps, _) = self.pyramid(patches)?;
         let mut per_level = Vec::with_capacity(maps.len());
         for m in &maps {
             let (_, d, h, w) = m.dims4()?;
@@ -521,11 +399,15 @@ impl SkuPatchNet {
         })
     }
 
-    /// `images` `[B, 3, H, W]` raw 0..255 on the canvas; `embeddings`: one per batch item (items may
-    /// share a scene).
-    pub fn forward(&self, images: &Tensor, embeddings: &[&PatchEmbedding]) -> Result<Predictions> {
+    /// `images` `[B, 3, H, W]` raw 0..255 on the canvas; `embeddings`: one per batch item.
+    pub fn forward(
+        &self,
+        images: &Tensor,
+        embeddings: &[&PatchEmbedding],
+        opts: &ForwardOptions,
+    ) -> Result<Predictions> {
         let scene_of: Vec<usize> = (0..images.dim(0)?).collect();
-        self.forward_scenes(images, &scene_of, embeddings)
+        self.forward_scenes(images, &scene_of, embeddings, opts)
     }
 
     /// Like [`SkuPatchNet::forward`] for items that share scenes: `scenes` `[S, 3, H, W]` holds each
@@ -536,6 +418,7 @@ impl SkuPatchNet {
         scenes: &Tensor,
         scene_of: &[usize],
         embeddings: &[&PatchEmbedding],
+        opts: &ForwardOptions,
     ) -> Result<Predictions> {
         let n_scenes = scenes.dim(0)?;
         // Two or more scenes: two half-batches side by side (`batch_halves`). Mismatched inputs go
@@ -544,33 +427,128 @@ impl SkuPatchNet {
             .then(|| batch_halves::split(scene_of, n_scenes))
             .flatten();
         let Some(halves) = halves else {
-            return self.forward_inner(scenes, scene_of, embeddings, &mut Clock::new(false));
+            return self.forward_inner(scenes, scene_of, embeddings, opts);
         };
         let run = |h: &batch_halves::Half| -> Result<Predictions> {
             let idx: Vec<u32> = h.scenes.iter().map(|&i| i as u32).collect();
             let idx = Tensor::from_vec(idx, h.scenes.len(), scenes.device())?;
             let embs: Vec<&PatchEmbedding> = h.items.iter().map(|&i| embeddings[i]).collect();
-            self.forward_inner(
-                &scenes.index_select(&idx, 0)?,
-                &h.scene_of,
-                &embs,
-                &mut Clock::new(false),
-            )
+            self.forward_inner(&scenes.index_select(&idx, 0)?, &h.scene_of, &embs, opts)
         };
         let (a, b) = rayon::join(|| run(&halves[0]), || run(&halves[1]));
         batch_halves::join(&halves, [a?, b?], scenes.device())
     }
 
-    /// [`SkuPatchNet::forward_scenes`] that also reports the wall time of each stage.
-    pub fn forward_scenes_timed(
+    /// Per level, the items' patch tokens `[B, T, d]`.
+    fn patch_tokens(&self, embeddings: &[&PatchEmbedding], device: &Device) -> Result<Vec<Tensor>> {
+        let d = self.cfg.d_model;
+        (0..self.cfg.num_levels)
+            .map(|l| {
+                let items = embeddings
+                    .iter()
+                    .map(|e| match e.levels.get(l) {
+                        Some(t) if t.rank() == 2 && t.dim(1)? == d => t.to_device(device),
+                        _ => candle_core::bail!(
+                            "forward: embedding level {l} missing or not [T, {d}]"
+                        ),
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                Tensor::stack(&items, 0)
+            })
+            .collect()
+    }
+
+    /// Per item, its SKU's palette `[P, 3]` (models that match colours; empty otherwise).
+    fn palettes(&self, embeddings: &[&PatchEmbedding], device: &Device) -> Result<Vec<Tensor>> {
+        if self.colour_match.is_none() {
+            return Ok(Vec::new());
+        }
+        embeddings
+            .iter()
+            .map(|e| match &e.palette {
+                Some(p) if p.rank() == 2 && p.dim(1)? == 3 && p.dim(0)? > 0 => p.to_device(device),
+                _ => candle_core::bail!(
+                    "forward: this model matches colours and the embedding has no palette \
+                     (embedded by another model: embed the patches again)"
+                ),
+            })
+            .collect()
+    }
+
+    /// The items' pyramid maps -> image tokens per level: the patch-similarity prior and the colour
+    /// match against each item's palette applied, with their position encodings.
+    fn image_levels(
         &self,
-        scenes: &Tensor,
-        scene_of: &[usize],
-        embeddings: &[&PatchEmbedding],
-    ) -> Result<(Predictions, StageTimes)> {
-        let mut clock = Clock::new(true);
-        let p = self.forward_inner(scenes, scene_of, embeddings, &mut clock)?;
-        Ok((p, clock.times))
+        maps: &[Tensor],
+        scene: &SceneColours,
+        items: &Items,
+    ) -> Result<Vec<ImageLevel>> {
+        let d = self.cfg.d_model;
+        let b = items.scene_of.len();
+        let device = maps[0].device();
+        let keys = self
+            .similarity
+            .as_ref()
+            .map(|p| p.keys(items.patch))
+            .transpose()?;
+        maps.iter()
+            .enumerate()
+            .map(|(l, m)| {
+                let (_, _, h, w) = m.dims4()?;
+                let pos = self
+                    .position(h, w, device)?
+                    .broadcast_add(&self.level_embed.get(l)?)?;
+                let mut tokens = m.reshape((b, d, h * w))?.transpose(1, 2)?.contiguous()?;
+                if let (Some(prior), Some(keys)) = (&self.similarity, &keys) {
+                    tokens = prior.forward(&tokens, keys)?;
+                }
+                if let (Some(cm), Some(means)) = (&self.colour_match, scene.means.get(l)) {
+                    let cells = ColourMatch::cells(means, h, w)?;
+                    let cells: Vec<Tensor> = items
+                        .scene_of
+                        .iter()
+                        .map(|&i| cells.get(i))
+                        .collect::<Result<_>>()?;
+                    tokens = cm.forward(&tokens, &cells, items.palettes)?;
+                }
+                Ok(ImageLevel { tokens, h, w, pos })
+            })
+            .collect()
+    }
+
+    /// Two-stage selection (the top-scored encoder tokens seed the queries) or the learned reference
+    /// boxes of a one-stage model.
+    fn select_queries(&self, state: &EncoderState, opts: &ForwardOptions) -> Result<Queries> {
+        let (b, k, d) = state.objects.dims3()?;
+        match (&self.proposals, &self.reference) {
+            (Some(head), _) => {
+                let (out, memory) = head.forward(&state.image)?;
+                let sel = head.select(&out, &memory, k, opts.selection_nms)?;
+                let k_sel = sel.reference.dim(1)?;
+                Ok(Queries {
+                    objects: (state.objects.narrow(1, 0, k_sel)? + sel.content)?,
+                    reference: sel.reference,
+                    query_pos: sel.query_pos,
+                    proposals: Some(out),
+                    proposal_logits: Some(sel.logits),
+                })
+            }
+            (None, Some((centre, size))) => {
+                debug_assert_eq!(d, self.cfg.d_model);
+                let reference = candle_nn::ops::sigmoid(&Tensor::cat(&[centre, size], 1)?)?
+                    .unsqueeze(0)?
+                    .broadcast_as((b, k, 4))?
+                    .contiguous()?;
+                Ok(Queries {
+                    reference,
+                    objects: state.objects.clone(),
+                    query_pos: state.query_pos.clone(),
+                    proposals: None,
+                    proposal_logits: None,
+                })
+            }
+            (None, None) => candle_core::bail!("network has neither proposals nor references"),
+        }
     }
 
     fn forward_inner(
@@ -578,7 +556,7 @@ impl SkuPatchNet {
         scenes: &Tensor,
         scene_of: &[usize],
         embeddings: &[&PatchEmbedding],
-        clock: &mut Clock,
+        opts: &ForwardOptions,
     ) -> Result<Predictions> {
         let (s, c, _, _) = scenes.dims4()?;
         let b = scene_of.len();
@@ -589,173 +567,89 @@ impl SkuPatchNet {
                 embeddings.len()
             );
         }
-        let identity = s == b && scene_of.iter().enumerate().all(|(i, &j)| i == j);
-        let d = self.cfg.d_model;
         let device = scenes.device();
-        let levels = self.cfg.num_levels;
-        let mut patch = Vec::with_capacity(levels);
-        for l in 0..levels {
-            let mut items = Vec::with_capacity(b);
-            for e in embeddings {
-                match e.levels.get(l) {
-                    Some(t) if t.rank() == 2 && t.dim(1)? == d => items.push(t.to_device(device)?),
-                    _ => candle_core::bail!("forward: embedding level {l} missing or not [T, {d}]"),
-                }
-            }
-            patch.push(Tensor::stack(&items, 0)?);
-        }
-        // Scene colours for colour match, pooled beside the trunk.
+        let patch = self.patch_tokens(embeddings, device)?;
+        let palettes = self.palettes(embeddings, device)?;
+        // The scene's colours for colour match, pooled beside the trunk.
         let match_strides: &[usize] = match self.colour_match {
             Some(_) => &self.level_strides,
             None => &[],
         };
-        let (maps, scene_means) = rayon::join(
-            || self.pyramid_timed(scenes, clock),
+        let (pyramid, means) = rayon::join(
+            || self.pyramid(scenes),
             || ColourMatch::scene_means(scenes, match_strides),
         );
-        let ((mut maps, pixels), scene_means) = (maps?, scene_means?);
-        if !identity {
-            let idx = Tensor::from_vec(
-                scene_of.iter().map(|&i| i as u32).collect::<Vec<_>>(),
-                b,
-                device,
-            )?;
-            maps = maps
-                .iter()
-                .map(|m| m.index_select(&idx, 0))
-                .collect::<Result<_>>()?;
-        }
-        let keys = self
-            .similarity
-            .as_ref()
-            .map(|p| p.keys(&patch))
-            .transpose()?;
-        let (palettes, scene_cells) = if self.colour_match.is_some() {
-            let palettes = embeddings
-                .iter()
-                .map(|e| match &e.palette {
-                    Some(p) if p.rank() == 2 && p.dim(1)? == 3 && p.dim(0)? > 0 => {
-                        p.to_device(device)
-                    }
-                    _ => candle_core::bail!(
-                        "forward: this model matches colours and the embedding has no palette \
-                         (embedded by another model: embed the patches again)"
-                    ),
-                })
-                .collect::<Result<Vec<_>>>()?;
-            let cells = maps
-                .iter()
-                .zip(&scene_means)
-                .map(|(m, means)| ColourMatch::cells(means, m.dim(2)?, m.dim(3)?))
-                .collect::<Result<Vec<_>>>()?;
-            (palettes, cells)
-        } else {
-            (Vec::new(), Vec::new())
+        let ((maps, pixels), means) = (pyramid?, means?);
+        let items = Items {
+            scene_of,
+            patch: &patch,
+            palettes: &palettes,
         };
-        let mut image = Vec::with_capacity(levels);
-        for (l, m) in maps.iter().enumerate() {
-            let (_, _, h, w) = m.dims4()?;
-            let pos = self
-                .position(h, w, device)?
-                .broadcast_add(&self.level_embed.get(l)?)?;
-            let mut tokens = m.reshape((b, d, h * w))?.transpose(1, 2)?.contiguous()?;
-            if let (Some(prior), Some(keys)) = (&self.similarity, &keys) {
-                tokens = prior.forward(&tokens, keys)?;
-            }
-            if let (Some(cm), Some(cells)) = (&self.colour_match, scene_cells.get(l)) {
-                let cells: Vec<Tensor> = scene_of
-                    .iter()
-                    .map(|&i| cells.get(i))
-                    .collect::<Result<_>>()?;
-                tokens = cm.forward(&tokens, &cells, &palettes)?;
-            }
-            image.push(ImageLevel { tokens, h, w, pos });
-        }
-        clock.mark("pyramid projections");
+        let image = crate::stage!("image tokens", {
+            let maps = per_item(&maps, scene_of, s)?;
+            self.image_levels(&maps, &SceneColours { means }, &items)
+        })?;
         let k = self.cfg.num_queries;
+        let d = self.cfg.d_model;
         let objects = self
             .object_init
             .unsqueeze(0)?
             .broadcast_as((b, k, d))?
             .contiguous()?;
-        let state = self.encoder.forward(EncoderState {
-            image,
-            patch,
-            objects,
-            query_pos: self.query_pos.clone(),
-        })?;
-        clock.mark("encoder");
-        let select_queries = || -> Result<_> {
-            Ok(match (&self.proposals, &self.reference) {
-                (Some(head), _) => {
-                    let (out, memory) = head.forward(&state.image)?;
-                    let sel = head.select(&out, &memory, k, self.cfg.selection_nms)?;
-                    let k_sel = sel.reference.dim(1)?;
-                    let objects = (state.objects.narrow(1, 0, k_sel)? + sel.content)?;
-                    (
-                        sel.reference,
-                        objects,
-                        sel.query_pos,
-                        Some(out),
-                        Some(sel.logits),
-                    )
-                }
-                (None, Some((centre, size))) => {
-                    let reference = candle_nn::ops::sigmoid(&Tensor::cat(&[centre, size], 1)?)?
-                        .unsqueeze(0)?
-                        .broadcast_as((b, k, 4))?
-                        .contiguous()?;
-                    (
-                        reference,
-                        state.objects.clone(),
-                        state.query_pos.clone(),
-                        None,
-                        None,
-                    )
-                }
-                (None, None) => candle_core::bail!("network has neither proposals nor references"),
+        let state = crate::stage!(
+            "encoder",
+            self.encoder.forward(EncoderState {
+                image,
+                patch,
+                objects,
+                query_pos: self.query_pos.clone(),
             })
-        };
+        )?;
         // Independent of each other: both read only the encoder's image tokens.
-        let (selected, fused) = rayon::join(select_queries, || self.decoder.fuse(&state.image));
-        let (reference, objects, query_pos, proposals, query_proposal_logits) = selected?;
-        let fused = fused?;
-        clock.mark("query selection + pyramid fusion");
+        let (queries, fused) = crate::stage!(
+            "query selection + pyramid fusion",
+            rayon::join(
+                || self.select_queries(&state, opts),
+                || self.decoder.fuse(&state.image)
+            )
+        );
+        let (queries, fused) = (queries?, fused?);
         let input = DecoderInput {
             image: &state.image,
             patch: &state.patch,
-            objects: &objects,
-            query_pos: &query_pos,
-            reference: &reference,
+            objects: &queries.objects,
+            query_pos: &queries.query_pos,
+            reference: &queries.reference,
         };
-        let out = self.decoder.forward_full(&input, fused)?;
-        clock.mark("decoder layers + heads");
-        let mut outputs = out.layers;
-        let last = match outputs.pop() {
-            Some(o) => o,
-            None => candle_core::bail!("decoder produced no output"),
+        let out = crate::stage!(
+            "decoder layers + heads",
+            self.decoder.forward_full(&input, fused)
+        )?;
+        let mut layers = out.layers;
+        let Some(last) = layers.pop() else {
+            candle_core::bail!("decoder produced no output")
         };
         let refined = match (&self.mask_refine, &pixels) {
-            (Some(head), Some(px)) => {
-                let scores = self.score_of(&last.logits, query_proposal_logits.as_ref())?;
-                let query = head.top_queries(&scores)?;
-                let r = head.forward(&RefineInput {
-                    fine: &out.fused[0],
-                    fine_hw: (state.image[0].h, state.image[0].w),
-                    trunk: &px.trunk,
-                    image: &px.image,
-                    raw: &px.raw,
-                    scene_of,
-                    palettes: &palettes,
-                    objects: &out.objects,
-                    boxes: &last.boxes,
-                    coeffs: &last.masks,
-                    scores: &scores,
-                    palette_rows_per_photo: ColourMatch::palette_rows(self.cfg.patch_size as usize),
-                    query: &query,
-                })?;
-                clock.mark("mask refinement");
-                Some(r)
+            (Some(head), Some(px)) if opts.refine_top > 0 => {
+                Some(crate::stage!("mask refinement", {
+                    let scores = opts
+                        .score
+                        .probability(&last.logits, queries.proposal_logits.as_ref())?;
+                    head.forward(&RefineInput {
+                        fine: &out.fused[0],
+                        fine_hw: (state.image[0].h, state.image[0].w),
+                        trunk: &px.trunk,
+                        image: &px.image,
+                        raw: &px.raw,
+                        scene_of,
+                        palettes: &palettes,
+                        objects: &out.objects,
+                        boxes: &last.boxes,
+                        coeffs: &last.masks,
+                        scores: &scores,
+                        query: &MaskRefiner::top_queries(&scores, opts.refine_top)?,
+                    })
+                })?)
             }
             _ => None,
         };
@@ -763,12 +657,52 @@ impl SkuPatchNet {
             logits: last.logits,
             boxes: last.boxes,
             masks: last.masks,
-            aux: outputs,
-            proposals,
-            query_proposal_logits,
+            aux: layers,
+            proposals: queries.proposals,
+            query_proposal_logits: queries.proposal_logits,
             refined,
         })
     }
+}
+
+/// Per scene, its mean colours at each pyramid level's stride (colour match).
+struct SceneColours {
+    means: Vec<Tensor>,
+}
+
+/// What each batch item brings besides its scene.
+struct Items<'a> {
+    scene_of: &'a [usize],
+    /// Per level `[B, T, d]` patch tokens.
+    patch: &'a [Tensor],
+    /// Per item its SKU's palette (models that match colours).
+    palettes: &'a [Tensor],
+}
+
+/// The decoder's starting point.
+struct Queries {
+    /// `[B, K, 4]` reference boxes, `[B, K, d]` object tokens and their position embedding.
+    reference: Tensor,
+    objects: Tensor,
+    query_pos: Tensor,
+    /// Dense proposals and each query's proposal logit (two-stage models).
+    proposals: Option<ProposalOutput>,
+    proposal_logits: Option<Tensor>,
+}
+
+/// Per-scene maps -> per-item maps (item i looks at scene `scene_of[i]`); as they are when every item
+/// has its own scene.
+fn per_item(maps: &[Tensor], scene_of: &[usize], scenes: usize) -> Result<Vec<Tensor>> {
+    if scenes == scene_of.len() && scene_of.iter().enumerate().all(|(i, &j)| i == j) {
+        return Ok(maps.to_vec());
+    }
+    let device = maps[0].device();
+    let idx = Tensor::from_vec(
+        scene_of.iter().map(|&i| i as u32).collect::<Vec<_>>(),
+        scene_of.len(),
+        device,
+    )?;
+    maps.iter().map(|m| m.index_select(&idx, 0)).collect()
 }
 
 /// Smallest square pooling factor that leaves at most `max_tokens` tokens of an `h` x `w` map.

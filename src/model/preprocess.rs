@@ -6,7 +6,7 @@ use candle_core::{Device, Tensor};
 use image::Rgb;
 use image::RgbImage;
 
-use crate::postprocess::Letterbox;
+use crate::inference::postprocess::Letterbox;
 
 /// Mean grey used to pad patches (neutral after the trunk's normalisation).
 const PATCH_PAD: u8 = 127;

@@ -31,6 +31,30 @@ pub struct ProposalOutput {
     pub centres: Vec<[f32; 2]>,
 }
 
+impl ProposalOutput {
+    /// Item-wise concatenation of parts computed on consecutive items of one canvas.
+    pub fn cat(parts: &[&ProposalOutput]) -> Result<ProposalOutput> {
+        let cat = |f: fn(&ProposalOutput) -> &Tensor| -> Result<Tensor> {
+            Tensor::cat(&parts.iter().map(|p| f(p)).collect::<Vec<_>>(), 0)
+        };
+        Ok(ProposalOutput {
+            logits: cat(|p| &p.logits)?,
+            boxes: cat(|p| &p.boxes)?,
+            // Token centres depend on the canvas only: the same for every part.
+            centres: parts.first().map(|p| p.centres.clone()).unwrap_or_default(),
+        })
+    }
+
+    /// The items at `index` (`[n]` u32), in that order.
+    pub fn gather(&self, index: &Tensor) -> Result<ProposalOutput> {
+        Ok(ProposalOutput {
+            logits: self.logits.index_select(index, 0)?,
+            boxes: self.boxes.index_select(index, 0)?,
+            centres: self.centres.clone(),
+        })
+    }
+}
+
 /// What the decoder starts from: `K` selected proposals per item.
 #[derive(Clone, Debug)]
 pub struct Selection {

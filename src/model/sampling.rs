@@ -160,7 +160,9 @@ pub(crate) fn with_f32<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> R) -
     let t = t.to_dtype(DType::F32)?.contiguous()?;
     let (storage, layout) = t.storage_and_layout();
     match &*storage {
-        candle_core::Storage::Cpu(s) => Ok(f(crate::model::depthwise::f32_slice(s, layout, what)?)),
+        candle_core::Storage::Cpu(s) => Ok(f(crate::model::kernels::depthwise::f32_slice(
+            s, layout, what,
+        )?)),
         _ => candle_core::bail!("{what}: expected a CPU tensor"),
     }
 }

@@ -21,9 +21,9 @@ use serde::{Deserialize, Serialize};
 
 use super::loss::Target;
 use crate::dataset::DatasetDir;
+use crate::inference::postprocess::Letterbox;
 use crate::model::dct::{crop_to_box, MaskCodec, MaskCodecConfig};
 use crate::model::preprocess::{image_to_canvas, patch_to_tensor};
-use crate::postprocess::Letterbox;
 use crate::rle::Rle;
 
 /// Random augmentation strengths (all off with [`AugmentConfig::none`]).

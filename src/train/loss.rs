@@ -44,8 +44,11 @@ pub struct LossConfig {
     pub refine_min_iou: f64,
 }
 
+/// Box IoU from which a refined query learns a ground-truth mask, unless the config says otherwise.
+pub const REFINE_MIN_IOU: f64 = 0.5;
+
 fn refine_min_iou() -> f64 {
-    crate::train::refine_loss::MIN_IOU
+    REFINE_MIN_IOU
 }
 
 fn one() -> f64 {

@@ -24,6 +24,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
+use crate::inference::config::InferenceConfig;
 use crate::model::checkpoint;
 use crate::model::config::ModelConfig;
 use crate::model::dct::MaskCodec;
@@ -46,6 +47,10 @@ pub struct TrainConfig {
     /// Explicit model config (tests, experiments); overrides `preset`.
     #[serde(default)]
     pub model: Option<ModelConfig>,
+    /// The operating point the run's forward passes use (two-stage selection, refined queries) and
+    /// its checkpoints carry; `None`: [`InferenceConfig::for_model`].
+    #[serde(default)]
+    pub inference: Option<InferenceConfig>,
     pub data_dir: PathBuf,
     pub out_dir: PathBuf,
     /// Total steps of the run (a resumed run stops at the same total).
@@ -97,6 +102,7 @@ impl TrainConfig {
         Self {
             preset: preset.into(),
             model: None,
+            inference: None,
             data_dir: data_dir.into(),
             out_dir: out_dir.into(),
             steps: 1000,
@@ -218,6 +224,7 @@ pub struct TrainSummary {
 pub struct Trainer {
     cfg: TrainConfig,
     model_cfg: ModelConfig,
+    inference: InferenceConfig,
     varmap: VarMap,
     net: SkuPatchNet,
     opt: AdamW,
@@ -252,6 +259,12 @@ impl Trainer {
         } else {
             (cfg.model_config()?, None)
         };
+        let inference = match (&cfg.inference, resuming) {
+            (_, true) => InferenceConfig::load(&cfg.out_dir)?,
+            (Some(i), false) => i.clone(),
+            (None, false) => InferenceConfig::for_model(&model_cfg),
+        };
+        inference.validate().map_err(anyhow::Error::msg)?;
         // Weights must be in the VarMap before the network is built: the trunk folds batch norms at
         // construction, so values set afterwards would never reach it.
         let mut backbone_loaded = 0;
@@ -334,6 +347,7 @@ impl Trainer {
         Ok(Self {
             cfg,
             model_cfg,
+            inference,
             varmap,
             net,
             opt,
@@ -415,7 +429,9 @@ impl Trainer {
             fused.push(self.net.fuse(&mine)?);
         }
         let refs: Vec<&PatchEmbedding> = fused.iter().collect();
-        let preds = self.net.forward(&batch.images, &refs)?;
+        let preds = self
+            .net
+            .forward(&batch.images, &refs, &self.inference.forward_options())?;
         let mut layers = vec![LayerPreds {
             logits: &preds.logits,
             boxes: &preds.boxes,
@@ -500,6 +516,7 @@ impl Trainer {
     pub fn save(&self) -> Result<()> {
         let dir = &self.cfg.out_dir;
         checkpoint::save(dir, &self.varmap, &self.model_cfg, DType::F32)?;
+        self.inference.save(dir)?;
         candle_core::safetensors::save(&self.opt.state()?, dir.join(OPTIMIZER_FILE))
             .with_context(|| format!("writing optimizer state in {}", dir.display()))?;
         let state = TrainState {
@@ -836,7 +853,10 @@ pub fn export(run_dir: &Path, dest_dir: &Path, dtype: DType) -> Result<String> {
         &Device::Cpu,
     )?;
     ensure!(n > 0, "{} has no weights", run_dir.display());
-    checkpoint::save(dest_dir, &varmap, &model_cfg, dtype)
+    let inference = InferenceConfig::load(run_dir)?;
+    let id = checkpoint::save(dest_dir, &varmap, &model_cfg, dtype)?;
+    inference.save(dest_dir)?;
+    Ok(id)
 }
 
 /// Names of the variables in `vars` whose gradient is missing, all zero or not finite.

@@ -1,5 +1,5 @@
 //! Loss of the mask refinement head (`model::mask_refine`). Each refined query whose box overlaps a
-//! ground-truth box at IoU >= `min_iou` ([`MIN_IOU`] by default) learns that instance's mask resampled onto its own grid
+//! ground-truth box at IoU >= `min_iou` (`LossConfig::refine_min_iou`, 0.5 by default) learns that instance's mask resampled onto its own grid
 //! region, by binary cross-entropy and Dice; the others carry no mask loss (Mask R-CNN's rule for
 //! proposals). Training on the top-scored queries, not the Hungarian matches, trains the head on
 //! exactly the boxes it refines at inference, near-duplicates included.
@@ -9,9 +9,6 @@ use candle_core::{Result, Tensor};
 use crate::model::mask_refine::RefinedMasks;
 use crate::train::boxes::{cxcywh_to_xyxy, iou_xyxy};
 use crate::train::loss::{dice_loss, Target};
-
-/// Box IoU from which a refined query learns a ground-truth mask (`LossConfig::refine_min_iou`).
-pub const MIN_IOU: f64 = 0.5;
 
 pub struct RefineLoss {
     /// `bce + dice`, a scalar tensor (zero with no query over an instance).
@@ -132,6 +129,7 @@ pub fn refine_loss(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::train::loss::REFINE_MIN_IOU as MIN_IOU;
 
     #[test]
     fn regrid_of_the_same_box_is_the_grid_and_outside_is_empty() {
@@ -178,8 +176,7 @@ mod tests {
                 boxes: boxes.clone(),
                 regions: boxes.clone(),
                 logits: Tensor::from_vec(logits, (1, 2, 4, 4), &dev)?,
-                colour_share: None,
-                palette_coverage: None,
+                colours: None,
             })
         };
         let good = refine_loss(

@@ -12,7 +12,7 @@
 //! Only SKUs named in the same request compete, so a controller that asks for one SKU gets what it got
 //! before; `SegmentRequest.independent_skus` turns it off for ids that name one product twice.
 
-use crate::postprocess::Instance;
+use crate::inference::instance::Instance;
 use crate::rle;
 
 /// Settings, chosen on `data/val` (shipped checkpoint, 5 patches, mask mAP50 easy / hard 0.955 / 0.692
@@ -91,7 +91,7 @@ fn boxes_meet(a: &[f32; 4], b: &[f32; 4]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::postprocess::RotatedBox;
+    use crate::inference::instance::RotatedBox;
     use crate::rle::Rle;
 
     const W: u32 = 20;

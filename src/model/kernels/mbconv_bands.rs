@@ -7,14 +7,14 @@
 //!
 //! A band of output rows `[r0, r1)` needs input rows `[r0*s - top, (r1-1)*s - top + k)` (the halo is
 //! recomputed by each band's expansion); rows outside the image become the band's own zero padding,
-//! so the depthwise kernel of [`crate::model::depthwise`] runs on a band exactly as on a whole plane.
+//! so the depthwise kernel of [`crate::model::kernels::depthwise`] runs on a band exactly as on a whole plane.
 //! The result equals the layer-by-layer path (same sums, same order per output) up to float rounding.
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Storage, StorageRef, Tensor};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
 
-use crate::model::depthwise::{
+use crate::model::kernels::depthwise::{
     epilogue, f32_slice, matmul_into, simd_available, Activation, Padding, PlaneGeometry,
     Polyphase, Rows, SharedMut,
 };
@@ -323,8 +323,8 @@ impl CustomOp1 for BandedMbConv<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::depthwise::tests::max_abs_diff;
-    use crate::model::depthwise::{depthwise_conv2d, pointwise_conv2d, DepthwiseConfig};
+    use crate::model::kernels::depthwise::tests::max_abs_diff;
+    use crate::model::kernels::depthwise::{depthwise_conv2d, pointwise_conv2d, DepthwiseConfig};
     use candle_core::{DType, Device};
 
     #[test]

@@ -2,8 +2,9 @@
 //! relative DCT masks pasted into their boxes (cost ~ box area), COCO RLE, optional mask NMS, and a minimum-
 //! area rotated box per mask for grasping.
 
-use crate::arbitration::CrossSkuConfig;
-use crate::model::config::FALLBACK_MASK_THRESHOLD;
+use crate::inference::arbitration::CrossSkuConfig;
+use crate::inference::config::FALLBACK_MASK_THRESHOLD;
+use crate::inference::instance::{Instance, RotatedBox};
 use crate::model::dct::MaskCodec;
 use crate::rle::{self, Rle, RleBuilder};
 
@@ -114,8 +115,8 @@ pub struct PostprocessConfig {
     pub mask_threshold: f32,
     /// Drop an instance whose mask IoU with a higher-scored kept one exceeds this.
     pub nms_iou: Option<f32>,
-    /// Between the SKUs of one scene ([`crate::arbitration`]); `None`: each SKU on its own. Applied by
-    /// [`crate::pipeline::Pipeline::postprocess_scene`], not by [`instances`] (one SKU).
+    /// Between the SKUs of one scene ([`crate::inference::arbitration`]); `None`: each SKU on its own. Applied by
+    /// [`crate::inference::job::SegmentJob::finish`], not by [`instances`] (one SKU).
     pub cross_sku: Option<CrossSkuConfig>,
 }
 
@@ -130,27 +131,6 @@ impl Default for PostprocessConfig {
             cross_sku: Some(CrossSkuConfig::default()),
         }
     }
-}
-
-/// Minimum-area enclosing rectangle. `width` is the longer side, `angle_deg` its direction from the +x axis
-/// in image coordinates (y down, so positive angles turn clockwise on screen), in [-90, 90).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RotatedBox {
-    pub center_x: f32,
-    pub center_y: f32,
-    pub width: f32,
-    pub height: f32,
-    pub angle_deg: f32,
-}
-
-#[derive(Debug, Clone)]
-pub struct Instance {
-    pub score: f32,
-    /// xywh px, original image: the box of `mask`, so that a gripper planner reading the box and one
-    /// reading the mask see the same item (the network's own box is looser and only places the mask).
-    pub bbox: [f32; 4],
-    pub mask: Rle,
-    pub rotated_box: RotatedBox,
 }
 
 /// Predictions for one item -> instances, best first. Entries whose box or mask vector is missing or

@@ -13,11 +13,11 @@
 //! positives.
 //!
 //! Everything here works on [`RawDetections`] in the canvas's normalised coordinates; the scene sits at
-//! the canvas's left edge ([`crate::postprocess::Letterbox`]), so mirroring the image maps
+//! the canvas's left edge ([`crate::inference::postprocess::Letterbox`]), so mirroring the image maps
 //! `x -> extent - x`, where `extent` is the image's share of the canvas width.
 
+use crate::inference::postprocess::RawDetections;
 use crate::model::dct::MaskCodec;
-use crate::postprocess::RawDetections;
 
 /// Maps the detections of the mirrored view back onto the original image: box and refined-region
 /// centres mirrored, refined grids reversed along x, DCT mask vectors mirrored in their (mirrored) box.
@@ -55,8 +55,8 @@ pub fn join(mut a: RawDetections, b: RawDetections) -> RawDetections {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::inference::postprocess::SoftMask;
     use crate::model::dct::MaskCodecConfig;
-    use crate::postprocess::SoftMask;
 
     fn raw(scores: &[f32], boxes: &[[f32; 4]]) -> RawDetections {
         RawDetections {

@@ -1,0 +1,122 @@
+//! One Segment job, the same steps for the gRPC handler, the `segment` command and `eval`: the scene
+//! (and, mirroring, its mirror) fitted onto the canvas; one network item per (view, SKU); raw
+//! detections merged back per SKU, post-processed and arbitrated between the SKUs.
+
+use std::sync::Arc;
+
+use anyhow::Result;
+use image::RgbImage;
+
+use crate::inference::instance::Instance;
+use crate::inference::pipeline::{Pipeline, Scene, SegmentItem};
+use crate::inference::postprocess::{Letterbox, PostprocessConfig, RawDetections};
+use crate::inference::{arbitration, mirror};
+use crate::model::net::PatchEmbedding;
+
+pub struct SegmentJob {
+    /// The scene, then (mirroring) the scene mirrored left-right.
+    views: Vec<Arc<Scene>>,
+    embeddings: Vec<Arc<PatchEmbedding>>,
+}
+
+impl SegmentJob {
+    /// Fits `image` onto the canvas (and its mirror with `mirror`) for these SKUs, in this order.
+    pub fn prepare(
+        pipeline: &Pipeline,
+        image: &RgbImage,
+        embeddings: Vec<Arc<PatchEmbedding>>,
+        mirror: bool,
+    ) -> Result<Self> {
+        let mut views = vec![Arc::new(pipeline.prepare_scene(image)?)];
+        if mirror {
+            let flipped = image::imageops::flip_horizontal(image);
+            views.push(Arc::new(pipeline.prepare_scene(&flipped)?));
+        }
+        Ok(Self { views, embeddings })
+    }
+
+    /// Network items: every SKU on the scene, then every SKU on the mirror. Each is one item of work,
+    /// so a batcher's sizes and queue bound count the real cost.
+    pub fn items(&self) -> Vec<SegmentItem> {
+        self.views
+            .iter()
+            .flat_map(|v| {
+                self.embeddings.iter().map(move |e| SegmentItem {
+                    scene: v.clone(),
+                    embedding: e.clone(),
+                })
+            })
+            .collect()
+    }
+
+    /// How many network items the job is ([`SegmentJob::items`]).
+    pub fn item_count(&self) -> usize {
+        self.views.len() * self.embeddings.len()
+    }
+
+    pub fn letterbox(&self) -> &Letterbox {
+        &self.views[0].letterbox
+    }
+
+    /// Raw detections of [`SegmentJob::items`], in that order -> instances per SKU in the order the
+    /// SKUs were given, best first, arbitrated between SKUs when `cfg.cross_sku` is set.
+    pub fn finish(
+        &self,
+        pipeline: &Pipeline,
+        raws: Vec<RawDetections>,
+        cfg: &PostprocessConfig,
+    ) -> Vec<Vec<Instance>> {
+        let raws = self.merge_views(pipeline, raws);
+        let mut per_sku: Vec<Vec<Instance>> = raws
+            .iter()
+            .map(|r| pipeline.postprocess(r, self.letterbox(), cfg))
+            .collect();
+        if let Some(c) = &cfg.cross_sku {
+            arbitration::arbitrate(&mut per_sku, c, cfg.score_threshold);
+        }
+        per_sku
+    }
+
+    /// The whole job on `pipeline` directly (no batcher), `skus_per_pass` SKUs per forward pass with
+    /// their mirrored views.
+    pub fn run(
+        &self,
+        pipeline: &Pipeline,
+        cfg: &PostprocessConfig,
+        skus_per_pass: usize,
+    ) -> Result<Vec<Vec<Instance>>> {
+        let n = self.embeddings.len();
+        let mut per_view: Vec<Vec<RawDetections>> = vec![Vec::with_capacity(n); self.views.len()];
+        for start in (0..n).step_by(skus_per_pass.max(1)) {
+            let skus = &self.embeddings[start..n.min(start + skus_per_pass.max(1))];
+            let items: Vec<(&Scene, &PatchEmbedding)> = self
+                .views
+                .iter()
+                .flat_map(|v| skus.iter().map(move |e| (v.as_ref(), e.as_ref())))
+                .collect();
+            let mut raws = pipeline.infer(&items)?.into_iter();
+            for view in per_view.iter_mut() {
+                view.extend(raws.by_ref().take(skus.len()));
+            }
+        }
+        Ok(self.finish(pipeline, per_view.concat(), cfg))
+    }
+
+    /// One list per SKU on the scene: the mirror's detections mapped back and joined to the scene's.
+    fn merge_views(&self, pipeline: &Pipeline, mut raws: Vec<RawDetections>) -> Vec<RawDetections> {
+        let n = self.embeddings.len();
+        if raws.len() <= n {
+            return raws;
+        }
+        let letterbox = self.letterbox();
+        let extent = letterbox.resized_size().0 as f32 / letterbox.canvas_width.max(1) as f32;
+        let mirrored = raws.split_off(n);
+        raws.into_iter()
+            .zip(mirrored)
+            .map(|(a, mut b)| {
+                mirror::unmirror(&mut b, extent, pipeline.codec());
+                mirror::join(a, b)
+            })
+            .collect()
+    }
+}

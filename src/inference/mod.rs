@@ -1,0 +1,16 @@
+//! Inference: everything between a request and the network, and between the network's outputs and the
+//! instances a client gets. `config` (a checkpoint's operating point), `pipeline` (one loaded
+//! checkpoint: patches -> embedding, scenes -> canvas, batched forward), `job` (one Segment call's steps, shared by every caller), `scoring` (the network's
+//! outputs -> detection scores, colour re-scoring), `instance` (what a call returns per item), `postprocess` (raw detections -> instances at the
+//! image's size), `arbitration` (cross-SKU arbitration within a request), `mirror` (test-time
+//! mirroring), `offline` (the `segment` command).
+
+pub mod arbitration;
+pub mod config;
+pub mod instance;
+pub mod job;
+pub mod mirror;
+pub mod offline;
+pub mod pipeline;
+pub mod postprocess;
+pub mod scoring;
