@@ -433,8 +433,7 @@ pub fn install_metrics(addr: SocketAddr) -> Result<()> {
 
 /// Accepted connections with Nagle's algorithm off. tonic applies its `tcp_nodelay` setting only to
 /// listeners it binds itself; on ours, every reply's last small frame waited for the client's delayed
-/// ACK: a single-client Segment call took 92 ms of which the server accounted for ~50 (one client, a
-/// constant ~40 ms gap on every call).
+/// ACK (a constant ~40 ms on every call).
 /// `keepalive`: TCP keepalive idle time (`--tcp-keepalive-s`), which finds vanished peers.
 pub fn incoming(
     listener: TcpListener,

@@ -2,12 +2,10 @@
 //! an instance of SKU A whose mask covers (IoU > `iou`) an instance of another SKU B that scored higher
 //! has its score multiplied by `factor`, then the score cut applies again.
 //!
-//! Why: the largest error left on hard bins is an item found under the wrong SKU (look-alikes: top-down
-//! cans with the same lid, recoloured variants): `data/val`, 22 % of hard detections at the operating
-//! threshold (`scripts/error_analysis.py`). The network scores each (scene, SKU) item on its own, so it
-//! cannot see that another asked SKU claims the same pixels more strongly. A soft factor rather than a
-//! drop: dropping lost (`data/val` hard mAP50 0.692 -> 0.678), since the stronger claim is
-//! sometimes the wrong one.
+//! Why: an item found under the wrong SKU (look-alikes: cans with the same lid, recoloured variants) was
+//! the largest error on hard bins. The network scores each (scene, SKU) item on its own, so it cannot
+//! see that another asked SKU claims the same pixels more strongly. A soft factor rather than a drop,
+//! since the stronger claim is sometimes the wrong one (docs/ARCHITECTURE.md, "Measured choices").
 //!
 //! Only SKUs named in the same request compete, so a controller that asks for one SKU gets what it got
 //! before; `SegmentRequest.independent_skus` turns it off for ids that name one product twice.
@@ -15,8 +13,7 @@
 use crate::inference::instance::Instance;
 use crate::rle;
 
-/// Settings, chosen on `data/val` (shipped checkpoint, 5 patches, mask mAP50 easy / hard 0.955 / 0.692
-/// without): IoU 0.2-0.4 x factor 0.3-0.7 all gave hard 0.706-0.719; 0.3 / 0.6 the best (0.966 / 0.719).
+/// Settings; the defaults were the best of a grid on validation draws (docs/ARCHITECTURE.md).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CrossSkuConfig {
     /// Mask IoU above which two instances are taken to be one item.

@@ -3,14 +3,10 @@
 //! post-processing, whose mask NMS then keeps one mask per item where the views agree and both where
 //! they segment it differently.
 //!
-//! Why a plain union: on `data/val` (stage 13, 5 patches, hard bins) it raised mask mAP50 0.746 ->
-//! 0.770, while pairing the views' queries one-to-one (box IoU >= 0.5) and keeping one entry a pair,
-//! scored by the pair's max or mean, with or without averaged masks, gave 0.738-0.742: the gain is the
-//! second view's other mask for the same box (one view separates two touching items the other merged;
-//! recall at the operating threshold 0.70 -> 0.74), not agreement between views. Over more draws the
-//! gain is smaller and steady: stage 15, hard +0.004 to +0.019 on all eight sets of unseen SKUs, easy
-//! -0.004 to +0.011 (docs/TRAINING.md). The cost: twice the network's work, and both views' false
-//! positives.
+//! Why a plain union rather than pairing the views' queries: the gain is the second view's other mask
+//! for the same box (one view separates two touching items the other merged), not agreement between
+//! views (docs/ARCHITECTURE.md, "Measured choices"). The cost: twice the network's work, and both
+//! views' false positives.
 //!
 //! Everything here works on [`RawDetections`] in the canvas's normalised coordinates; the scene sits at
 //! the canvas's left edge ([`crate::inference::postprocess::Letterbox`]), so mirroring the image maps

@@ -99,10 +99,8 @@ pub struct SoftMask {
     pub probs: Vec<f32>,
 }
 
-/// Mask IoU above which a lower-scored instance is dropped as a duplicate. 0.5 rather than 0.7: on
-/// `data/heldout` (stage-5 checkpoint, 5 patches) mask mAP50 easy / hard 0.947 / 0.603 -> 0.953 / 0.606 and
-/// F1 at the best threshold 0.66 -> 0.69 (0.4: F1 0.70 but hard 0.601). Two items of one SKU in a bin
-/// rarely share half their pixels; two queries on one item often do.
+/// Mask IoU above which a lower-scored instance is dropped as a duplicate: two items of one SKU in a bin
+/// rarely share half their pixels; two queries on one item often do (docs/ARCHITECTURE.md).
 pub const DEFAULT_NMS_IOU: f32 = 0.5;
 
 #[derive(Debug, Clone, Copy)]

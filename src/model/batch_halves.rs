@@ -1,11 +1,10 @@
 //! A batch of several scenes runs as two halves side by side (`rayon::join`), each half a whole
 //! forward pass over its own scenes and items.
 //!
-//! Why: past the trunk the network is hundreds of small ops whose cost grows with the batch (copies,
-//! norms, softmax over token maps that fall out of cache at batch 8), and one pass keeps ~1.3 of 2
-//! cores busy. Two half-batches, each on its own core, beat one full batch split op by op: alternated
-//! runs on 2 cores, batch 8 ~345 -> ~267 ms, batch 2 ~89 -> ~64 ms per pass. Items of one scene stay
-//! in one half, so every scene still goes through the trunk once.
+//! Why: past the trunk the network is hundreds of small ops whose cost grows with the batch, and one
+//! pass keeps fewer than 2 cores busy; two half-batches, each on its own core, are faster than one
+//! batch split op by op (docs/ARCHITECTURE.md). Items of one scene stay in one half, so every scene
+//! still goes through the trunk once.
 
 use candle_core::{Device, Result, Tensor};
 

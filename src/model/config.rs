@@ -75,13 +75,10 @@ pub struct ModelConfig {
 }
 
 impl ModelConfig {
-    /// The CPU preset: frozen EfficientNet-Lite0 at 384x384, d = 128, K = 50. The shipped checkpoint's
-    /// stages 1-15 trained at this canvas (4-8, 10 and 11 from this preset); its last stage moved to
-    /// 512x384 (`configs/cpu_stage18.json`: a 640x480 bin at 0.8x, no padding), which the checkpoint's own
-    /// config carries. The preset stays so the recipe's earlier stages (README) reproduce.
-    /// Levels at strides 16, 32 (trunk) and 64 (extra conv); no stride-8 level: with it a training step
-    /// at batch 2 took 7-8 s here against 1.5 s without (`benches/model.rs`, `train` logs), and 2 CPU
-    /// cores cannot afford that. Masks are box-relative DCT vectors, so they keep their detail anyway.
+    /// The CPU preset: frozen EfficientNet-Lite0 at 384x384, d = 128, K = 50, what the recipe's early
+    /// stages train (the shipped checkpoint's own config carries its later 512x384 canvas). Levels at
+    /// strides 16, 32 (trunk) and 64 (extra conv): a stride-8 level made a training step several times
+    /// slower on 2 cores (docs/TRAINING.md), and box-relative DCT masks keep their detail without it.
     pub fn cpu() -> Self {
         Self {
             preset: "cpu".into(),

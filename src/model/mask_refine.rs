@@ -1,7 +1,7 @@
 //! Mask refinement, our addition to the paper. The DCT head (`heads`) predicts a box-relative mask from
 //! the object token alone: it knows the item's rough shape but cannot see where an occluding item's
-//! edge runs, and in cluttered bins most misses were the right box with a loose mask (stage 8, hard
-//! bins: box mAP50 0.80 against mask 0.67). This head reads pixels: for the top-scored queries it
+//! edge runs, and in cluttered bins most misses were the right box with a loose mask
+//! (docs/TRAINING.md, stage 9). This head reads pixels: for the top-ranked queries it
 //! samples a G x G grid over the (slightly enlarged) box from the fused finest pyramid level (gated by
 //! the object token), the finest trunk map (stride 8) and the normalised image itself, stacks the DCT
 //! mask as one more channel and predicts a residual on its logits with a few 3x3 convs. The last conv
@@ -41,7 +41,7 @@ pub struct MaskRefineConfig {
     #[serde(default)]
     pub palette: bool,
     /// Where the item's other refined queries put their masks ([`other_instances`]) as two more
-    /// inputs: the cue that splits two touching instances of one SKU. Absent before stage 12: off.
+    /// inputs: the cue that splits two touching instances of one SKU. Absent in older heads: off.
     #[serde(default)]
     pub others: bool,
 }

@@ -1,9 +1,8 @@
 //! Where the item's other instances lie, as seen from one refined query: an input of the mask
-//! refinement head (`mask_refine`, config `others`). At stage 11 most hard-bin misses whose box was
-//! right (mask IoU < 0.5 at box IoU >= 0.5) over-segmented: the mask was 1.5x the visible item and
-//! most of the excess lay on another instance of the same SKU, which colour cannot tell apart. The
-//! other queries of the same item already say where those instances are; this module samples their
-//! DCT masks on a query's grid.
+//! refinement head (`mask_refine`, config `others`). Masks with the right box spilled onto a touching
+//! instance of the same SKU, which colour cannot tell apart (docs/TRAINING.md, stage 12). The other
+//! queries of the same item already say where those instances are; this module samples their DCT
+//! masks on a query's grid.
 
 use rayon::prelude::*;
 

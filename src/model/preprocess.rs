@@ -80,8 +80,8 @@ fn resize_into_planes(img: &RgbImage, place: &Placement, out: &mut [f32]) {
                 acc[1] += wk * p[1];
                 acc[2] += wk * p[2];
             }
-            // Rounded as image-rs's u8 output was: the shipped checkpoint was trained on those values
-            // (unrounded, held-out mask mAP75 moved 0.483 -> 0.458 on the easy bins).
+            // Rounded as image-rs's u8 output was: the shipped checkpoint was trained on those values,
+            // and unrounded ones cost it accuracy.
             for (c, v) in acc.iter().enumerate() {
                 out[c * plane + base + ox] = v.clamp(0.0, 255.0).round();
             }
