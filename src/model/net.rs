@@ -420,23 +420,59 @@ impl SkuPatchNet {
         embeddings: &[&PatchEmbedding],
         opts: &ForwardOptions,
     ) -> Result<Predictions> {
-        let n_scenes = scenes.dim(0)?;
-        // Two or more scenes: two half-batches side by side (`batch_halves`). Mismatched inputs go
-        // straight to `forward_inner`, which says what is wrong.
-        let halves = (rayon::current_num_threads() > 1 && embeddings.len() == scene_of.len())
-            .then(|| batch_halves::split(scene_of, n_scenes))
-            .flatten();
-        let Some(halves) = halves else {
-            return self.forward_inner(scenes, scene_of, embeddings, opts);
+        let (s, c, _, _) = scenes.dims4()?;
+        let b = scene_of.len();
+        if c != 3 || b != embeddings.len() || b == 0 || scene_of.iter().any(|&i| i >= s) {
+            candle_core::bail!(
+                "forward: scenes {:?}, items of scenes {scene_of:?} with {} embeddings",
+                scenes.dims(),
+                embeddings.len()
+            );
+        }
+        if rayon::current_num_threads() < 2 {
+            let features = self.scene_features(scenes)?;
+            return self.forward_items(&features, scene_of, embeddings, opts);
+        }
+        if let Some(halves) = batch_halves::by_scene(scene_of, s) {
+            let run = |h: &batch_halves::Half| -> Result<Predictions> {
+                let idx: Vec<u32> = h.scenes.iter().map(|&i| i as u32).collect();
+                let idx = Tensor::from_vec(idx, h.scenes.len(), scenes.device())?;
+                let features = self.scene_features(&scenes.index_select(&idx, 0)?)?;
+                let embs: Vec<&PatchEmbedding> = h.items.iter().map(|&i| embeddings[i]).collect();
+                self.forward_items(&features, &h.scene_of, &embs, opts)
+            };
+            let (a, b) = rayon::join(|| run(&halves[0]), || run(&halves[1]));
+            return batch_halves::join(&halves, [a?, b?], scenes.device());
+        }
+        // One scene: its trunk once, then its items in two halves.
+        let features = self.scene_features(scenes)?;
+        let Some([first, second]) = batch_halves::by_item(b) else {
+            return self.forward_items(&features, scene_of, embeddings, opts);
         };
-        let run = |h: &batch_halves::Half| -> Result<Predictions> {
-            let idx: Vec<u32> = h.scenes.iter().map(|&i| i as u32).collect();
-            let idx = Tensor::from_vec(idx, h.scenes.len(), scenes.device())?;
-            let embs: Vec<&PatchEmbedding> = h.items.iter().map(|&i| embeddings[i]).collect();
-            self.forward_inner(&scenes.index_select(&idx, 0)?, &h.scene_of, &embs, opts)
+        let run = |r: std::ops::Range<usize>| {
+            self.forward_items(&features, &scene_of[r.clone()], &embeddings[r], opts)
         };
-        let (a, b) = rayon::join(|| run(&halves[0]), || run(&halves[1]));
-        batch_halves::join(&halves, [a?, b?], scenes.device())
+        let (a, b) = rayon::join(|| run(first), || run(second));
+        Predictions::cat(&[&a?, &b?])
+    }
+
+    /// What is computed once per scene, whichever SKUs are asked: the pyramid maps, the pixels the
+    /// refinement head reads and the mean colours colour match compares (pooled beside the trunk).
+    fn scene_features(&self, scenes: &Tensor) -> Result<SceneFeatures> {
+        let match_strides: &[usize] = match self.colour_match {
+            Some(_) => &self.level_strides,
+            None => &[],
+        };
+        let (pyramid, means) = rayon::join(
+            || self.pyramid(scenes),
+            || ColourMatch::scene_means(scenes, match_strides),
+        );
+        let ((maps, pixels), means) = (pyramid?, means?);
+        Ok(SceneFeatures {
+            maps,
+            pixels,
+            colours: SceneColours { means },
+        })
     }
 
     /// Per level, the items' patch tokens `[B, T, d]`.
@@ -551,43 +587,29 @@ impl SkuPatchNet {
         }
     }
 
-    fn forward_inner(
+    /// The SKU-conditioned rest of the network for items of already computed scenes (item `i` looks
+    /// at scene `scene_of[i]` of `features`).
+    fn forward_items(
         &self,
-        scenes: &Tensor,
+        features: &SceneFeatures,
         scene_of: &[usize],
         embeddings: &[&PatchEmbedding],
         opts: &ForwardOptions,
     ) -> Result<Predictions> {
-        let (s, c, _, _) = scenes.dims4()?;
         let b = scene_of.len();
-        if c != 3 || b != embeddings.len() || b == 0 || scene_of.iter().any(|&i| i >= s) {
-            candle_core::bail!(
-                "forward: scenes {:?}, items of scenes {scene_of:?} with {} embeddings",
-                scenes.dims(),
-                embeddings.len()
-            );
-        }
-        let device = scenes.device();
+        let s = features.maps[0].dim(0)?;
+        let device = features.maps[0].device();
         let patch = self.patch_tokens(embeddings, device)?;
         let palettes = self.palettes(embeddings, device)?;
-        // The scene's colours for colour match, pooled beside the trunk.
-        let match_strides: &[usize] = match self.colour_match {
-            Some(_) => &self.level_strides,
-            None => &[],
-        };
-        let (pyramid, means) = rayon::join(
-            || self.pyramid(scenes),
-            || ColourMatch::scene_means(scenes, match_strides),
-        );
-        let ((maps, pixels), means) = (pyramid?, means?);
+        let pixels = &features.pixels;
         let items = Items {
             scene_of,
             patch: &patch,
             palettes: &palettes,
         };
         let image = crate::stage!("image tokens", {
-            let maps = per_item(&maps, scene_of, s)?;
-            self.image_levels(&maps, &SceneColours { means }, &items)
+            let maps = per_item(&features.maps, scene_of, s)?;
+            self.image_levels(&maps, &features.colours, &items)
         })?;
         let k = self.cfg.num_queries;
         let d = self.cfg.d_model;
@@ -629,7 +651,7 @@ impl SkuPatchNet {
         let Some(last) = layers.pop() else {
             candle_core::bail!("decoder produced no output")
         };
-        let refined = match (&self.mask_refine, &pixels) {
+        let refined = match (&self.mask_refine, pixels) {
             (Some(head), Some(px)) if opts.refine_top > 0 => {
                 Some(crate::stage!("mask refinement", {
                     let scores = opts
@@ -663,6 +685,14 @@ impl SkuPatchNet {
             refined,
         })
     }
+}
+
+/// What every item of a scene shares ([`SkuPatchNet::scene_features`]).
+struct SceneFeatures {
+    /// Per level `[S, d, h, w]` pyramid maps.
+    maps: Vec<Tensor>,
+    pixels: Option<Pixels>,
+    colours: SceneColours,
 }
 
 /// Per scene, its mean colours at each pyramid level's stride (colour match).
