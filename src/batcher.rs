@@ -125,6 +125,9 @@ struct Shared<I, O> {
     queue: Mutex<Queue<I, O>>,
     ready: Condvar,
     cfg: BatcherConfig,
+    /// Items on their way (admitted, not yet submitted): the worker waits for a batch to fill only
+    /// while there are some ([`Batcher::wait_only_for_arrivals`]).
+    arrivals: std::sync::OnceLock<Box<dyn Fn() -> usize + Send + Sync>>,
 }
 
 pub struct Batcher<I, O> {
@@ -146,6 +149,7 @@ impl<I: Send + 'static, O: Send + 'static> Batcher<I, O> {
             }),
             ready: Condvar::new(),
             cfg,
+            arrivals: std::sync::OnceLock::new(),
         });
         let worker_shared = shared.clone();
         let worker = std::thread::Builder::new()
@@ -168,10 +172,28 @@ impl<I: Send + 'static, O: Send + 'static> Batcher<I, O> {
     }
 
     /// Queues all of `items` or none of them.
+    /// From now on the worker waits for a batch to fill only while `on_the_way()` (items admitted
+    /// upstream but not yet submitted) is positive: under load batches fill as before, an idle call
+    /// starts at once. Without it the worker always waits up to `max_wait`.
+    pub fn wait_only_for_arrivals(&self, on_the_way: impl Fn() -> usize + Send + Sync + 'static) {
+        let _ = self.shared.arrivals.set(Box::new(on_the_way));
+    }
+
     pub fn submit(
         &self,
         items: Vec<I>,
         deadline: Option<Instant>,
+    ) -> Result<Ticket<O>, SubmitError> {
+        self.submit_releasing(items, deadline, ())
+    }
+
+    /// [`Batcher::submit`] that drops `held` (e.g. the items' admission reservation) once they are in
+    /// the queue, under its lock: the worker never sees them both queued and still on their way.
+    pub fn submit_releasing<G>(
+        &self,
+        items: Vec<I>,
+        deadline: Option<Instant>,
+        held: G,
     ) -> Result<Ticket<O>, SubmitError> {
         if items.is_empty() {
             return Err(SubmitError::Empty);
@@ -209,6 +231,7 @@ impl<I: Send + 'static, O: Send + 'static> Batcher<I, O> {
                 });
             }
             metrics::gauge!("skupatch_queue_depth").set(q.items.len() as f64);
+            drop(held);
         }
         self.shared.ready.notify_one();
         Ok(rx)
@@ -248,8 +271,8 @@ impl<I, O> Drop for Batcher<I, O> {
     }
 }
 
-/// Takes the next batch: blocks for the first item, then waits up to `max_wait` for more.
-/// Returns None once closed and drained.
+/// Takes the next batch: blocks for the first item, then waits up to `max_wait` for more (only while
+/// more are on their way, when the batcher knows). Returns None once closed and drained.
 fn next_batch<I, O>(shared: &Shared<I, O>) -> Option<Vec<Queued<I, O>>> {
     let cfg = shared.cfg;
     let mut q = shared.queue.lock().unwrap_or_else(|p| p.into_inner());
@@ -260,7 +283,11 @@ fn next_batch<I, O>(shared: &Shared<I, O>) -> Option<Vec<Queued<I, O>>> {
         q = shared.ready.wait(q).unwrap_or_else(|p| p.into_inner());
     }
     let fill_by = Instant::now() + cfg.max_wait;
+    let arrivals = shared.arrivals.get();
     while q.items.len() < cfg.max_batch_size && !q.closed {
+        if arrivals.is_some_and(|on_the_way| on_the_way() == 0) {
+            break;
+        }
         let now = Instant::now();
         if now >= fill_by {
             break;
@@ -413,6 +440,57 @@ mod tests {
             batches,
             calls,
         )
+    }
+
+    #[tokio::test]
+    async fn the_worker_waits_for_a_batch_only_while_items_are_on_their_way() {
+        let (r, batches, _) = doubler(0);
+        let cfg = BatcherConfig {
+            max_batch_size: 8,
+            // Far longer than the test allows: a worker that waited for it would fail the test.
+            max_wait: Duration::from_secs(120),
+            max_queue: 64,
+        };
+        let b = Arc::new(Batcher::new(cfg, r));
+        let on_the_way = Arc::new(AtomicUsize::new(0));
+        let seen = on_the_way.clone();
+        b.wait_only_for_arrivals(move || seen.load(Ordering::SeqCst));
+        // Nothing else on its way: the lone item runs at once.
+        let alone = b.submit(vec![1], None).unwrap();
+        let got = tokio::time::timeout(Duration::from_secs(20), alone)
+            .await
+            .expect("an idle worker does not wait for a batch to fill")
+            .unwrap();
+        assert_eq!(*got[0].output.as_ref().unwrap(), 2);
+        // Two more announced: the worker holds the first until the second arrives, then runs both
+        // as one batch; the announcement ends as the items enter the queue.
+        on_the_way.store(2, Ordering::SeqCst);
+        struct Arrived(Arc<AtomicUsize>);
+        impl Drop for Arrived {
+            fn drop(&mut self) {
+                self.0.fetch_sub(1, Ordering::SeqCst);
+            }
+        }
+        let first = b
+            .submit_releasing(vec![10], None, Arrived(on_the_way.clone()))
+            .unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let second = b
+            .submit_releasing(vec![20], None, Arrived(on_the_way.clone()))
+            .unwrap();
+        let (a, c) = tokio::time::timeout(Duration::from_secs(20), async {
+            (first.await.unwrap(), second.await.unwrap())
+        })
+        .await
+        .expect("the batch runs once nothing more is on its way");
+        assert_eq!(
+            (
+                *a[0].output.as_ref().unwrap(),
+                *c[0].output.as_ref().unwrap()
+            ),
+            (20, 40)
+        );
+        assert_eq!(*batches.lock().unwrap(), vec![1, 2]);
     }
 
     #[tokio::test]

@@ -131,6 +131,16 @@ impl Admission {
     pub fn reserved(&self) -> usize {
         *self.reserved.lock().unwrap_or_else(|p| p.into_inner())
     }
+
+    /// A reader of [`Admission::reserved`] that does not keep the admission alive (for the batcher).
+    pub fn reserved_counter(&self) -> impl Fn() -> usize + Send + Sync + 'static {
+        let reserved = Arc::downgrade(&self.reserved);
+        move || {
+            reserved
+                .upgrade()
+                .map_or(0, |r| *r.lock().unwrap_or_else(|p| p.into_inner()))
+        }
+    }
 }
 
 /// Queue places held for one call; released on drop (after the items reach the batcher, or when the

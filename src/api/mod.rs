@@ -249,6 +249,7 @@ pub async fn start(
     let model_dir = config.model.clone();
     let refine_top = config.refine_top;
     let batcher_cfg = config.batcher();
+    let on_the_way = state.admission.reserved_counter();
     tokio::spawn(async move {
         let loaded = tokio::task::spawn_blocking(move || -> Result<Engine> {
             let t = Instant::now();
@@ -263,6 +264,8 @@ pub async fn start(
             }
             let pipeline = Arc::new(pipeline);
             let engine = Engine::new(pipeline, batcher_cfg, decode);
+            // Wait for a batch to fill only while admitted calls are still decoding.
+            engine.batcher.wait_only_for_arrivals(on_the_way);
             engine.warm_up()?;
             tracing::info!(
                 model_id = engine.model_id(),

@@ -80,9 +80,10 @@ impl SegmenterService {
         .map_err(ApiError::internal)??;
         let preprocess_ms = ms(started.elapsed());
         let letterbox = *job.letterbox();
-        let ticket = engine.batcher.submit(job.items(), deadline)?;
-        // The items are in the batcher's queue now and count there.
-        drop(reservation);
+        // The reservation ends as the items enter the batcher's queue, where they count from then on.
+        let ticket = engine
+            .batcher
+            .submit_releasing(job.items(), deadline, reservation)?;
         // Answer at the deadline even while queued; dropping the ticket makes the worker skip the items.
         let results = match deadline {
             Some(d) => tokio::time::timeout_at(d.into(), ticket)
