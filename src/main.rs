@@ -138,6 +138,10 @@ struct TrainArgs {
     /// Train only the variables under this prefix on their own loss (`mask_refine`).
     #[arg(long)]
     train_only: Option<String>,
+    /// Forward and backward the whole batch as one pass, as runs before split batches did (default:
+    /// two halves side by side, gradients averaged).
+    #[arg(long)]
+    single_pass: bool,
 }
 
 #[derive(clap::Args)]
@@ -291,6 +295,7 @@ fn train(a: TrainArgs) -> Result<()> {
         cfg.model = Some(m);
     }
     cfg.train_only = a.train_only;
+    cfg.split_batch = !a.single_pass;
     let summary = skupatch::train::train(&cfg)?;
     println!("{}", serde_json::to_string_pretty(&summary)?);
     Ok(())

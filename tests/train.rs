@@ -660,3 +660,43 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
     );
     Ok(())
 }
+
+/// A split batch's loss and gradients are the sample-weighted mean of its halves': with the same sample
+/// twice, exactly the whole batch's in one pass.
+#[test]
+fn a_split_batch_averages_its_halves() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    write_dataset(dir.path())?;
+    let mut whole = tiny_config(dir.path(), &dir.path().join("whole"));
+    whole.split_batch = false;
+    let one_pass = Trainer::new(whole)?;
+    one_pass.save()?;
+    let mut split = tiny_config(dir.path(), &dir.path().join("split"));
+    split.init_weights = Some(dir.path().join("whole").join("model.safetensors"));
+    let halves = Trainer::new(split)?;
+    let data = TrainData::open(dir.path(), one_pass.data_config())?;
+    let sample = sku2_batch(&data, 5)?;
+    let twice = Batch {
+        images: candle_core::Tensor::cat(&[&sample.images, &sample.images], 0)?,
+        patches: [sample.patches.clone(), sample.patches.clone()].concat(),
+        targets: [sample.targets.clone(), sample.targets.clone()].concat(),
+    };
+    let (pa, ga) = one_pass.loss_and_grads(&twice)?;
+    let (pb, gb) = halves.loss_and_grads(&twice)?;
+    let (la, lb): (f32, f32) = (pa.total.to_scalar()?, pb.total.to_scalar()?);
+    assert!((la - lb).abs() <= 1e-4 * la.abs().max(1.0), "{la} vs {lb}");
+    let vars_a = one_pass.trainable_vars();
+    let vars_b = halves.trainable_vars();
+    let mut compared = 0;
+    for ((name, va), (_, vb)) in vars_a.iter().zip(&vars_b) {
+        let (Some(x), Some(y)) = (ga.get(va.as_tensor()), gb.get(vb.as_tensor())) else {
+            continue;
+        };
+        let scale = x.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-3);
+        let d = (x - y)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d <= 1e-3 * scale, "{name}: {d} of {scale}");
+        compared += 1;
+    }
+    assert!(compared > 10, "{compared} gradients compared");
+    Ok(())
+}

@@ -108,6 +108,20 @@ pub struct Batch {
 }
 
 impl Batch {
+    /// The samples in `range`, as their own batch.
+    pub fn slice(&self, range: std::ops::Range<usize>) -> Result<Self> {
+        ensure!(
+            !range.is_empty() && range.end <= self.targets.len(),
+            "batch slice {range:?} of {} samples",
+            self.targets.len()
+        );
+        Ok(Self {
+            images: self.images.narrow(0, range.start, range.len())?,
+            patches: self.patches[range.clone()].to_vec(),
+            targets: self.targets[range].to_vec(),
+        })
+    }
+
     pub fn from_samples(samples: Vec<Sample>) -> Result<Self> {
         ensure!(!samples.is_empty(), "empty batch");
         let images: Vec<Tensor> = samples.iter().map(|s| s.image.clone()).collect();

@@ -139,6 +139,29 @@ pub struct LossParts {
     pub num_gt: usize,
 }
 
+impl LossParts {
+    /// `wa * a + wb * b`, part by part (the halves of a split batch, weighted by sample count).
+    pub fn weighted(
+        a: &LossParts,
+        wa: f64,
+        b: &LossParts,
+        wb: f64,
+    ) -> candle_core::Result<LossParts> {
+        let mix = |x: f32, y: f32| (wa * x as f64 + wb * y as f64) as f32;
+        Ok(LossParts {
+            total: ((&a.total * wa)? + (&b.total * wb)?)?,
+            class: mix(a.class, b.class),
+            bbox_l1: mix(a.bbox_l1, b.bbox_l1),
+            giou: mix(a.giou, b.giou),
+            mask: mix(a.mask, b.mask),
+            mask_dice: mix(a.mask_dice, b.mask_dice),
+            proposal: mix(a.proposal, b.proposal),
+            mask_refine: mix(a.mask_refine, b.mask_refine),
+            num_gt: a.num_gt + b.num_gt,
+        })
+    }
+}
+
 /// Sigmoid focal loss summed over all elements (Lin et al.): `alpha_t (1 - p_t)^gamma BCE(x, t)`.
 pub fn sigmoid_focal_loss(
     logits: &Tensor,

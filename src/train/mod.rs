@@ -94,6 +94,11 @@ pub struct TrainConfig {
     pub loss: LossConfig,
     /// Batches prepared ahead by the data thread.
     pub prefetch: usize,
+    /// A batch of two or more samples goes forward and backward as two halves side by side, their
+    /// gradients averaged by sample count: both cores busy where one pass keeps fewer. Absent in run
+    /// states from before it: off, so such runs resume as they started.
+    #[serde(default)]
+    pub split_batch: bool,
 }
 
 impl TrainConfig {
@@ -126,6 +131,7 @@ impl TrainConfig {
             augment: AugmentConfig::default(),
             loss: LossConfig::default(),
             prefetch: 2,
+            split_batch: true,
         }
     }
 
@@ -466,20 +472,58 @@ impl Trainer {
         Ok(parts)
     }
 
-    /// Loss and gradients of a batch, without updating anything.
+    /// Loss and gradients of a batch, without updating anything: in two halves side by side when the
+    /// config splits batches ([`TrainConfig::split_batch`]).
     pub fn loss_and_grads(&self, batch: &Batch) -> Result<(LossParts, GradStore)> {
-        let parts = self.loss(batch)?;
-        let grads = parts.total.backward()?;
-        Ok((parts, grads))
+        let n = batch.targets.len();
+        if !self.cfg.split_batch || n < 2 || rayon::current_num_threads() < 2 {
+            let parts = self.loss(batch)?;
+            let grads = parts.total.backward()?;
+            return Ok((parts, grads));
+        }
+        let mid = n.div_ceil(2);
+        let (first, second) = (batch.slice(0..mid)?, batch.slice(mid..n)?);
+        let run = |b: &Batch| -> Result<(LossParts, GradStore)> {
+            let parts = self.loss(b)?;
+            let grads = parts.total.backward()?;
+            Ok((parts, grads))
+        };
+        let (a, b) = rayon::join(|| run(&first), || run(&second));
+        let ((pa, mut ga), (pb, gb)) = (a?, b?);
+        let (wa, wb) = (mid as f64 / n as f64, (n - mid) as f64 / n as f64);
+        for (_, var) in self.opt.vars() {
+            let t = var.as_tensor();
+            let merged = match (ga.remove(t), gb.get(t)) {
+                (Some(x), Some(y)) => Some(((x * wa)? + (y * wb)?)?),
+                (Some(x), None) => Some((x * wa)?),
+                (None, Some(y)) => Some((y * wb)?),
+                (None, None) => None,
+            };
+            if let Some(g) = merged {
+                ga.insert(t, g);
+            }
+        }
+        Ok((LossParts::weighted(&pa, wa, &pb, wb)?, ga))
     }
 
     /// One optimisation step on `batch`.
     pub fn train_step(&mut self, batch: &Batch) -> Result<LossRecord> {
         let t0 = Instant::now();
-        let parts = self.loss(batch)?;
-        let forward_secs = t0.elapsed().as_secs_f32();
-        let grads = parts.total.backward()?;
-        let backward_secs = t0.elapsed().as_secs_f32() - forward_secs;
+        let (parts, grads, forward_secs, backward_secs) = if self.cfg.split_batch {
+            // Forward and backward overlap across the halves: only their sum is measured.
+            let (parts, grads) = self.loss_and_grads(batch)?;
+            (parts, grads, t0.elapsed().as_secs_f32(), 0.0)
+        } else {
+            let parts = self.loss(batch)?;
+            let forward_secs = t0.elapsed().as_secs_f32();
+            let grads = parts.total.backward()?;
+            (
+                parts,
+                grads,
+                forward_secs,
+                t0.elapsed().as_secs_f32() - forward_secs,
+            )
+        };
         let total: f32 = parts.total.to_scalar()?;
         if !total.is_finite() {
             bail!("loss is {total} at step {}", self.step);
