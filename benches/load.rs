@@ -243,11 +243,12 @@ fn main() {
     let rt = skupatch::api::runtime().unwrap();
     let results: Vec<RunResult> = rt.block_on(async { vec![run(&a, 8).await, run(&a, 1).await] });
     println!(
-        "\nload: {} clients x {:.0} s, {} SKU(s) per call, 640x480 PNG scene, model {}",
+        "\nload: {} clients x {:.0} s, {} SKU(s) per call, 640x480 PNG scene, model {}\nmachine: {}",
         a.clients,
         a.seconds,
         a.skus_per_call,
-        a.model.display()
+        a.model.display(),
+        skupatch::machine::describe()
     );
     println!(
         "| {:<16} | {:>6} | {:>8} | {:>8} | {:>8} | {:>8} | {:>10} | {:>13} | {:>10} | {:>11} | {:>14} |",

@@ -257,8 +257,10 @@ fn main() -> anyhow::Result<()> {
     });
 
     println!(
-        "\nmodel benchmark: preset {} ({source}), canvas {cw}x{ch}, d {d}, K {}",
-        cfg.preset, cfg.num_queries
+        "\nmodel benchmark: preset {} ({source}), canvas {cw}x{ch}, d {d}, K {}\nmachine: {}",
+        cfg.preset,
+        cfg.num_queries,
+        skupatch::machine::describe()
     );
     println!(
         "| {:<42} | {:>9} | {:>7} | {:>8} | {:>10} |",
