@@ -237,7 +237,7 @@ async fn run(a: &Args, max_batch: usize) -> RunResult {
 }
 
 fn main() {
-    skupatch::cpu_tuning::tune_process();
+    skupatch::cpu_tuning::tune_process(0);
     let a = args();
     // The server's runtime; the in-process clients share it, as before (2 workers on these machines).
     let rt = skupatch::api::runtime().unwrap();

@@ -40,7 +40,7 @@ struct Row {
 }
 
 fn main() -> anyhow::Result<()> {
-    skupatch::cpu_tuning::tune_process();
+    skupatch::cpu_tuning::tune_process(0);
     let argv: Vec<String> = std::env::args().collect();
     let arg = |k: &str| {
         argv.iter()

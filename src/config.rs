@@ -81,7 +81,11 @@ pub struct ServeConfig {
     /// Instances per request when a request leaves max_instances 0.
     #[arg(long, env = "SKUPATCH_DEFAULT_MAX_INSTANCES", default_value_t = 100)]
     pub default_max_instances: u32,
-    /// Threads for the model worker's compute (0: all cores).
+    /// Threads the model computes on (0: `RAYON_NUM_THREADS`, else one per physical core): rayon's
+    /// pool and the split of every matmul (Segment batches, patch embeddings).
+    /// Applied at process start (`cpu_tuning::tune_process`): a server started in-process (tests,
+    /// benches) keeps its process's setting. Decoding and post-processing are not counted: they run
+    /// on the tokio blocking pool.
     #[arg(long, env = "SKUPATCH_THREADS", default_value_t = 0)]
     pub threads: usize,
     /// Decode pool, connection and shutdown limits.

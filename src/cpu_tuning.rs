@@ -1,7 +1,7 @@
 //! Process tuning for the binaries on small CPU machines: mimalloc (their global allocator) keeps freed
 //! pages, candle's elementwise ops run on the calling thread, and candle's thread count is given once
-//! instead of being looked up on every matmul. Call [`tune_process`] first thing in `main`,
-//! before any tensor work.
+//! instead of being looked up on every matmul. Call [`tune_process`] at the start of `main`, before
+//! any tensor work and before any other thread starts.
 
 /// Spin iterations of candle's barrier-pool workers before they park (candle's default is 25,000), for
 /// when `CANDLE_NUM_THREADS` > 1 gives that pool workers.
@@ -21,38 +21,74 @@ pub const CANDLE_SPIN_LIMIT: &str = "2000";
 /// larger machines keep candle's pool, where splitting big ops can pay.
 pub const ELEMENTWISE_THREADS: &str = "1";
 
-/// Physical cores up to which [`ELEMENTWISE_THREADS`] applies (measured on 2).
+/// Compute threads (the physical cores, or `--threads`) up to which [`ELEMENTWISE_THREADS`] applies
+/// (measured on 2).
 pub const SMALL_MACHINE_CORES: usize = 4;
 
-/// Applies the settings; an explicit `MIMALLOC_PURGE_DELAY`, `CANDLE_NUM_THREADS`,
-/// `CANDLE_BARRIER_POOL_SPIN_LIMIT` or `RAYON_NUM_THREADS` in the environment wins (mimalloc reads
-/// its variable itself).
-pub fn tune_process() {
-    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        set_thread_count();
+/// What [`tune_process`] does: the environment variables it sets and whether mimalloc keeps freed
+/// pages. Worked out by [`plan`], apart from the process, so tests never touch the environment.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Tuning {
+    /// Variables to set, in this order, before any tensor work.
+    pub set: Vec<(&'static str, String)>,
+    pub retain_freed_memory: bool,
+}
+
+/// The settings for a process computing on `threads` threads (`serve --threads`; 0: not given), given
+/// the variables already in its environment (`env`) and the machine's physical core count.
+///
+/// - `RAYON_NUM_THREADS`: `threads` when given (it wins over the environment's), else the
+///   environment's, else the physical core count. It sizes rayon's global pool (the network's parallel
+///   branches and kernels) and every candle matmul's split (gemm), which otherwise counts the physical
+///   cores by parsing /proc/cpuinfo on every call.
+/// - `CANDLE_NUM_THREADS` [`ELEMENTWISE_THREADS`] up to [`SMALL_MACHINE_CORES`] compute threads, and
+///   `CANDLE_BARRIER_POOL_SPIN_LIMIT` [`CANDLE_SPIN_LIMIT`], unless the environment has them.
+/// - Freed pages kept ([`retain_freed_memory`]) unless `MIMALLOC_PURGE_DELAY` is given (mimalloc reads
+///   it itself).
+pub fn plan(threads: usize, env: impl Fn(&str) -> Option<String>, physical_cores: usize) -> Tuning {
+    let mut set = Vec::new();
+    let physical_cores = physical_cores.max(1);
+    let compute_threads = if threads > 0 {
+        set.push(("RAYON_NUM_THREADS", threads.to_string()));
+        threads
+    } else if let Some(v) = env("RAYON_NUM_THREADS") {
+        // What rayon and candle make of it: a positive count, anything else the default.
+        v.trim()
+            .parse()
+            .ok()
+            .filter(|n| *n > 0)
+            .unwrap_or(physical_cores)
+    } else {
+        set.push(("RAYON_NUM_THREADS", physical_cores.to_string()));
+        physical_cores
+    };
+    if env("CANDLE_NUM_THREADS").is_none() && compute_threads <= SMALL_MACHINE_CORES {
+        set.push(("CANDLE_NUM_THREADS", ELEMENTWISE_THREADS.to_string()));
     }
-    let cores = candle_core::utils::get_num_threads();
-    if std::env::var_os("CANDLE_NUM_THREADS").is_none() && cores <= SMALL_MACHINE_CORES {
-        std::env::set_var("CANDLE_NUM_THREADS", ELEMENTWISE_THREADS);
+    if env("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        // Read once, when candle creates its pool on the first parallel op.
+        set.push((
+            "CANDLE_BARRIER_POOL_SPIN_LIMIT",
+            CANDLE_SPIN_LIMIT.to_string(),
+        ));
     }
-    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
-        retain_freed_memory();
-    }
-    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
-        // Read once, when candle creates its pool on the first parallel op: still single-threaded here.
-        std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", CANDLE_SPIN_LIMIT);
+    Tuning {
+        set,
+        retain_freed_memory: env("MIMALLOC_PURGE_DELAY").is_none(),
     }
 }
 
-/// Sets `RAYON_NUM_THREADS` to the physical core count. candle sizes every matmul's parallelism with
-/// `get_num_threads()`, which without that variable counts the physical cores by opening and parsing
-/// /proc/cpuinfo, on every call. The same count, given once: a forward pass at batch 1 took ~20 ms
-/// less CPU (alternated runs, ~115 against ~138 ms per pass).
-pub fn set_thread_count() {
-    std::env::set_var(
-        "RAYON_NUM_THREADS",
-        num_cpus::get_physical().max(1).to_string(),
-    );
+/// Applies [`plan`] for `threads` (0: not given) to this process. Call it while the process is still
+/// single-threaded, before any tensor work: rayon sizes its pool and candle its elementwise pool once,
+/// on first use.
+pub fn tune_process(threads: usize) {
+    let tuning = plan(threads, |k| std::env::var(k).ok(), num_cpus::get_physical());
+    for (k, v) in &tuning.set {
+        std::env::set_var(k, v);
+    }
+    if tuning.retain_freed_memory {
+        retain_freed_memory();
+    }
 }
 
 /// `mi_option_purge_delay` in mimalloc's `mi_option_t` (stable since mimalloc 2.1; the sys crate does
@@ -77,15 +113,69 @@ pub fn purge_delay_ms() -> std::os::raw::c_long {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    /// An environment holding only `vars`.
+    fn env<'a>(vars: &'a [(&'a str, &'a str)]) -> impl Fn(&str) -> Option<String> + 'a {
+        move |k| {
+            vars.iter()
+                .find(|(name, _)| *name == k)
+                .map(|(_, v)| v.to_string())
+        }
+    }
+
+    fn value<'a>(t: &'a Tuning, k: &str) -> Option<&'a str> {
+        t.set
+            .iter()
+            .find(|(name, _)| *name == k)
+            .map(|(_, v)| v.as_str())
+    }
+
     #[test]
-    fn thread_count_is_given_to_candle_once() {
-        super::set_thread_count();
-        let n: usize = std::env::var("RAYON_NUM_THREADS")
-            .expect("tune_process sets RAYON_NUM_THREADS")
-            .parse()
-            .expect("a number");
-        assert!(n >= 1);
-        assert_eq!(candle_core::utils::get_num_threads(), n);
+    fn bare_environment_gets_the_physical_cores_and_the_small_machine_settings() {
+        let t = plan(0, env(&[]), 2);
+        assert_eq!(value(&t, "RAYON_NUM_THREADS"), Some("2"));
+        assert_eq!(value(&t, "CANDLE_NUM_THREADS"), Some(ELEMENTWISE_THREADS));
+        assert_eq!(
+            value(&t, "CANDLE_BARRIER_POOL_SPIN_LIMIT"),
+            Some(CANDLE_SPIN_LIMIT)
+        );
+        assert!(t.retain_freed_memory);
+        // A large machine keeps candle's elementwise pool.
+        let big = plan(0, env(&[]), 32);
+        assert_eq!(value(&big, "RAYON_NUM_THREADS"), Some("32"));
+        assert_eq!(value(&big, "CANDLE_NUM_THREADS"), None);
+    }
+
+    #[test]
+    fn threads_flag_wins_over_the_environment_and_decides_the_pool_settings() {
+        let t = plan(3, env(&[("RAYON_NUM_THREADS", "16")]), 32);
+        assert_eq!(value(&t, "RAYON_NUM_THREADS"), Some("3"));
+        // 3 compute threads on a 32-core machine: the small-machine elementwise setting applies.
+        assert_eq!(value(&t, "CANDLE_NUM_THREADS"), Some(ELEMENTWISE_THREADS));
+        let t = plan(8, env(&[]), 2);
+        assert_eq!(value(&t, "RAYON_NUM_THREADS"), Some("8"));
+        assert_eq!(value(&t, "CANDLE_NUM_THREADS"), None);
+    }
+
+    #[test]
+    fn explicit_variables_are_left_alone() {
+        let given = [
+            ("RAYON_NUM_THREADS", "16"),
+            ("CANDLE_NUM_THREADS", "4"),
+            ("CANDLE_BARRIER_POOL_SPIN_LIMIT", "100"),
+            ("MIMALLOC_PURGE_DELAY", "10"),
+        ];
+        let t = plan(0, env(&given), 2);
+        assert!(t.set.is_empty(), "{:?}", t.set);
+        assert!(!t.retain_freed_memory);
+        // An explicit count decides the elementwise setting as the physical count would.
+        let t = plan(0, env(&[("RAYON_NUM_THREADS", "2")]), 32);
+        assert_eq!(value(&t, "RAYON_NUM_THREADS"), None);
+        assert_eq!(value(&t, "CANDLE_NUM_THREADS"), Some(ELEMENTWISE_THREADS));
+        // One that rayon and candle ignore counts as the default.
+        let t = plan(0, env(&[("RAYON_NUM_THREADS", "many")]), 32);
+        assert_eq!(value(&t, "CANDLE_NUM_THREADS"), None);
     }
 
     #[test]

@@ -164,8 +164,13 @@ fn init_logging(format: LogFormat) {
 }
 
 fn main() -> Result<()> {
-    skupatch::cpu_tuning::tune_process();
     let cli = Cli::parse();
+    let threads = match &cli.command {
+        Command::Serve(cfg) => cfg.threads,
+        _ => 0,
+    };
+    // Still one thread and no tensor work yet: the thread counts are read once, on first use.
+    skupatch::cpu_tuning::tune_process(threads);
     match cli.command {
         Command::Serve(cfg) => {
             init_logging(cfg.log_format);

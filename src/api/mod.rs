@@ -267,6 +267,7 @@ pub async fn start(
             tracing::info!(
                 model_id = engine.model_id(),
                 ms = t.elapsed().as_millis() as u64,
+                compute_threads = rayon::current_num_threads(),
                 "model loaded and warmed up"
             );
             Ok(engine)
