@@ -22,12 +22,19 @@ pub struct BatcherConfig {
     pub max_queue: usize,
 }
 
+impl BatcherConfig {
+    /// `serve`'s `--max-batch-size`, `--max-wait-ms` and `--max-queue` take their defaults from these.
+    pub const DEFAULT_MAX_BATCH_SIZE: usize = 8;
+    pub const DEFAULT_MAX_WAIT_MS: u64 = 4;
+    pub const DEFAULT_MAX_QUEUE: usize = 128;
+}
+
 impl Default for BatcherConfig {
     fn default() -> Self {
         Self {
-            max_batch_size: 8,
-            max_wait: Duration::from_millis(4),
-            max_queue: 256,
+            max_batch_size: Self::DEFAULT_MAX_BATCH_SIZE,
+            max_wait: Duration::from_millis(Self::DEFAULT_MAX_WAIT_MS),
+            max_queue: Self::DEFAULT_MAX_QUEUE,
         }
     }
 }

@@ -8,6 +8,7 @@ use std::time::Duration;
 use clap::{Args, ValueEnum};
 
 use crate::batcher::BatcherConfig;
+use crate::inference::postprocess::DEFAULT_MAX_INSTANCES;
 
 /// The checkpoint the service loads when `--model` is not given.
 pub const DEFAULT_MODEL_DIR: &str = "models/cpu";
@@ -46,13 +47,25 @@ pub struct ServeConfig {
     #[arg(long, env = "SKUPATCH_METRICS_LISTEN")]
     pub metrics_listen: Option<SocketAddr>,
     /// Most (scene, SKU) items in one forward pass; 1 turns batching off.
-    #[arg(long, env = "SKUPATCH_MAX_BATCH_SIZE", default_value_t = 8)]
+    #[arg(
+        long,
+        env = "SKUPATCH_MAX_BATCH_SIZE",
+        default_value_t = BatcherConfig::DEFAULT_MAX_BATCH_SIZE
+    )]
     pub max_batch_size: usize,
     /// Longest wait for a batch to fill once its first item is queued.
-    #[arg(long, env = "SKUPATCH_MAX_WAIT_MS", default_value_t = 4)]
+    #[arg(
+        long,
+        env = "SKUPATCH_MAX_WAIT_MS",
+        default_value_t = BatcherConfig::DEFAULT_MAX_WAIT_MS
+    )]
     pub max_wait_ms: u64,
     /// Most items waiting for the model; more are refused with RESOURCE_EXHAUSTED.
-    #[arg(long, env = "SKUPATCH_MAX_QUEUE", default_value_t = 128)]
+    #[arg(
+        long,
+        env = "SKUPATCH_MAX_QUEUE",
+        default_value_t = BatcherConfig::DEFAULT_MAX_QUEUE
+    )]
     pub max_queue: usize,
     /// File holding the bearer token clients must send (`authorization: Bearer <token>`); auth is off when not set.
     #[arg(long, env = "SKUPATCH_AUTH_TOKEN_FILE")]
@@ -79,7 +92,11 @@ pub struct ServeConfig {
     #[arg(long, env = "SKUPATCH_REFINE_TOP")]
     pub refine_top: Option<usize>,
     /// Instances per request when a request leaves max_instances 0.
-    #[arg(long, env = "SKUPATCH_DEFAULT_MAX_INSTANCES", default_value_t = 100)]
+    #[arg(
+        long,
+        env = "SKUPATCH_DEFAULT_MAX_INSTANCES",
+        default_value_t = DEFAULT_MAX_INSTANCES as u32
+    )]
     pub default_max_instances: u32,
     /// Threads the model computes on (0: `RAYON_NUM_THREADS`, else one per physical core): rayon's
     /// pool and the split of every matmul (Segment batches, patch embeddings).
@@ -122,5 +139,24 @@ impl ServeConfig {
             inner: ServeConfig,
         }
         <Wrapper as clap::Parser>::parse_from(["skupatch"]).inner
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::inference::config::FALLBACK_SCORE_THRESHOLD;
+    use crate::inference::postprocess::PostprocessConfig;
+
+    #[test]
+    fn flag_defaults_are_the_library_defaults() {
+        let cfg = ServeConfig::defaults();
+        assert_eq!(cfg.batcher(), BatcherConfig::default());
+        let pp = PostprocessConfig::default();
+        assert_eq!(cfg.default_max_instances as usize, pp.max_instances);
+        // Unset, requests get the checkpoint's threshold, else the one PostprocessConfig falls back to.
+        assert_eq!(cfg.default_score_threshold, None);
+        assert_eq!(pp.score_threshold, FALLBACK_SCORE_THRESHOLD);
+        assert_eq!(cfg.threads, 0);
     }
 }

@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 
 use skupatch::config::{LogFormat, ServeConfig, DEFAULT_MODEL_DIR};
 use skupatch::inference::config::InferenceConfig;
+use skupatch::train::{self, TrainConfig};
 
 // Large activations are allocated and freed every step; glibc returns each >= 32 MiB block to the OS
 // and page-faults it back (a third of a training step in `perf`). mimalloc keeps and reuses them
@@ -95,14 +96,14 @@ struct TrainArgs {
     /// Run directory (checkpoints, optimiser state, loss history).
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, default_value_t = train::DEFAULT_STEPS)]
     steps: u64,
     /// Stop after this step (checkpoint saved) without changing the --steps schedule.
     #[arg(long)]
     stop_at: Option<u64>,
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = train::DEFAULT_BATCH_SIZE)]
     batch_size: usize,
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = train::DEFAULT_LR)]
     lr: f64,
     #[arg(long)]
     init_backbone: Option<PathBuf>,
@@ -114,13 +115,14 @@ struct TrainArgs {
     /// Continue the run in --out.
     #[arg(long)]
     resume: bool,
-    #[arg(long, default_value_t = 200)]
+    /// Save a checkpoint every this many steps (0: only at the end).
+    #[arg(long, default_value_t = train::DEFAULT_CHECKPOINT_EVERY)]
     checkpoint_every: u64,
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = train::DEFAULT_LOG_EVERY)]
     log_every: u64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = train::DEFAULT_MAX_PATCHES)]
     max_patches: usize,
     /// Warm-up steps of the learning rate.
     #[arg(long)]
@@ -261,7 +263,13 @@ fn synth(a: SynthArgs) -> Result<()> {
 }
 
 fn train(a: TrainArgs) -> Result<()> {
-    let mut cfg = skupatch::train::TrainConfig::new(&a.preset, &a.data, &a.out);
+    let summary = train::train(&train_config(a)?)?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
+}
+
+fn train_config(a: TrainArgs) -> Result<TrainConfig> {
+    let mut cfg = TrainConfig::new(&a.preset, &a.data, &a.out);
     cfg.steps = a.steps;
     cfg.stop_at = a.stop_at;
     cfg.batch_size = a.batch_size;
@@ -296,7 +304,22 @@ fn train(a: TrainArgs) -> Result<()> {
         cfg.model = Some(m);
     }
     cfg.train_only = a.train_only;
-    let summary = skupatch::train::train(&cfg)?;
-    println!("{}", serde_json::to_string_pretty(&summary)?);
-    Ok(())
+    Ok(cfg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn train_flag_defaults_are_train_config_defaults() {
+        let cli = Cli::parse_from(["skupatch", "train", "--data", "d", "--out", "o"]);
+        let Command::Train(args) = cli.command else {
+            panic!("not the train command");
+        };
+        let from_flags = serde_json::to_value(train_config(args).unwrap()).unwrap();
+        let library =
+            serde_json::to_value(TrainConfig::new("cpu", "d".as_ref(), "o".as_ref())).unwrap();
+        assert_eq!(from_flags, library);
+    }
 }

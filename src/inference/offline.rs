@@ -31,7 +31,7 @@ pub struct SegmentArgs {
     /// Keep instances scoring at least this (default: the checkpoint's operating threshold, else 0.3).
     #[arg(long, value_parser = crate::inference::config::parse_unit_interval)]
     pub score_threshold: Option<f32>,
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = crate::inference::postprocess::DEFAULT_MAX_INSTANCES)]
     pub max_instances: usize,
     /// Also look at the image mirrored left-right and merge both views (`SegmentRequest.mirror`)
     #[arg(long)]

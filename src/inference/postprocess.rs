@@ -3,7 +3,7 @@
 //! area rotated box per mask for grasping.
 
 use crate::inference::arbitration::CrossSkuConfig;
-use crate::inference::config::FALLBACK_MASK_THRESHOLD;
+use crate::inference::config::{FALLBACK_MASK_THRESHOLD, FALLBACK_SCORE_THRESHOLD};
 use crate::inference::instance::{Instance, RotatedBox};
 use crate::model::dct::MaskCodec;
 use crate::rle::{self, Rle, RleBuilder};
@@ -103,6 +103,10 @@ pub struct SoftMask {
 /// rarely share half their pixels; two queries on one item often do (docs/ARCHITECTURE.md).
 pub const DEFAULT_NMS_IOU: f32 = 0.5;
 
+/// Instances per item when a caller sets no limit of its own (`serve --default-max-instances`,
+/// `segment --max-instances`).
+pub const DEFAULT_MAX_INSTANCES: usize = 100;
+
 #[derive(Debug, Clone, Copy)]
 pub struct PostprocessConfig {
     /// Keep detections with score >= this.
@@ -121,9 +125,9 @@ pub struct PostprocessConfig {
 impl Default for PostprocessConfig {
     fn default() -> Self {
         PostprocessConfig {
-            score_threshold: 0.5,
-            max_instances: 100,
-            // A checkpoint carries its own: `Pipeline::postprocess_defaults`.
+            // A checkpoint carries its own thresholds: `Pipeline::postprocess_defaults`.
+            score_threshold: FALLBACK_SCORE_THRESHOLD,
+            max_instances: DEFAULT_MAX_INSTANCES,
             mask_threshold: FALLBACK_MASK_THRESHOLD,
             nms_iou: Some(DEFAULT_NMS_IOU),
             cross_sku: Some(CrossSkuConfig::default()),

@@ -39,6 +39,14 @@ pub const BACKBONE_PREFIX: &str = "backbone.";
 pub const STATE_FILE: &str = "train_state.json";
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 
+/// Defaults of [`TrainConfig::new`] that `skupatch train`'s flags share.
+pub const DEFAULT_STEPS: u64 = 1000;
+pub const DEFAULT_BATCH_SIZE: usize = 4;
+pub const DEFAULT_LR: f64 = 1e-4;
+pub const DEFAULT_CHECKPOINT_EVERY: u64 = 200;
+pub const DEFAULT_LOG_EVERY: u64 = 10;
+pub const DEFAULT_MAX_PATCHES: usize = 5;
+
 /// Everything a run needs; serialised into `train_state.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -105,10 +113,10 @@ impl TrainConfig {
             inference: None,
             data_dir: data_dir.into(),
             out_dir: out_dir.into(),
-            steps: 1000,
+            steps: DEFAULT_STEPS,
             stop_at: None,
-            batch_size: 4,
-            lr: 1e-4,
+            batch_size: DEFAULT_BATCH_SIZE,
+            lr: DEFAULT_LR,
             backbone_lr_mult: 0.1,
             weight_decay: 1e-4,
             grad_clip: 0.1,
@@ -118,10 +126,10 @@ impl TrainConfig {
             init_weights: None,
             train_only: None,
             resume: false,
-            checkpoint_every: 500,
-            log_every: 10,
+            checkpoint_every: DEFAULT_CHECKPOINT_EVERY,
+            log_every: DEFAULT_LOG_EVERY,
             seed: 0,
-            max_patches: 5,
+            max_patches: DEFAULT_MAX_PATCHES,
             negative_fraction: 0.1,
             augment: AugmentConfig::default(),
             loss: LossConfig::default(),
