@@ -282,7 +282,8 @@ fn n_to_1_with_one_patch_is_the_first_patch() {
     let vm = VarMap::new();
     let net = tiny_net(&vm, &cfg);
     let p = cfg.patch_size as usize;
-    let each = net.embed_each(&rand_images(3, p, p, 30.0)).unwrap();
+    let patches = rand_images(3, p, p, 30.0);
+    let each = net.embed_each(&patches).unwrap();
     assert_eq!(each.len(), 3);
     let one = net.fuse(&each[..1]).unwrap();
     for (a, b) in one.levels.iter().zip(&each[0].levels) {
@@ -296,9 +297,19 @@ fn n_to_1_with_one_patch_is_the_first_patch() {
         .map(|(a, b)| max_abs_diff(a, b))
         .fold(0.0, f32::max);
     assert!(moved > 1e-4, "other patches change the fused tokens");
-    // embed_patches is embed_each + fuse.
-    let direct = net.embed_patches(&rand_images(3, p, p, 30.0));
-    assert!(direct.is_ok());
+    // embed_patches is embed_each + fuse, levels and palette.
+    let direct = net.embed_patches(&patches).unwrap();
+    assert_eq!(direct.levels.len(), three.levels.len());
+    for (a, b) in direct.levels.iter().zip(&three.levels) {
+        assert_eq!(a.dims(), b.dims());
+        assert_eq!(max_abs_diff(a, b), 0.0);
+    }
+    assert_eq!(direct.palette.is_some(), cfg.colour_match);
+    if let (Some(a), Some(b)) = (&direct.palette, &three.palette) {
+        assert_eq!(a.dims(), b.dims());
+        assert_eq!(max_abs_diff(a, b), 0.0);
+    }
+    assert_eq!(direct.palette.is_some(), three.palette.is_some());
 }
 
 /// Naive per-point bilinear sampling (grid_sample, zeros padding, align_corners=False).
