@@ -1,8 +1,6 @@
 //! The SKU-Patch network: shapes, batching exactness (the mask refinement head included), checkpoint and
 //! embedding round trips, bilinear
-//! sampling against a naive loop (values and gradients), N-to-1, and CPU latency.
-
-use std::time::Instant;
+//! sampling against a naive loop (values and gradients), N-to-1, and the CPU preset's inference path.
 
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
@@ -692,13 +690,14 @@ fn swin_t_preset_small_canvas() {
     assert_eq!(out.masks.dims(), &[2, 20, cfg.mask.coefficients]);
 }
 
+/// The `cpu` preset on the inference path (plain tensors after `checkpoint::load`, the fast kernels)
+/// at batch 1 and 4. Its latency: `cargo bench --bench model`.
 #[test]
-fn cpu_preset_latency() {
+fn cpu_preset_inference_path_shapes() {
     let cfg = ModelConfig::cpu();
     let vm = VarMap::new();
     let net =
         SkuPatchNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
-    // Inference path: plain tensors (no Vars), so fast kernels are used, as after checkpoint::load.
     let dir = tempfile::tempdir().unwrap();
     checkpoint::save(dir.path(), &vm, &cfg, DType::F32).unwrap();
     let net_inf = checkpoint::load(dir.path(), &Device::Cpu).unwrap().net;
@@ -709,21 +708,9 @@ fn cpu_preset_latency() {
     for batch in [1usize, 4] {
         let images = rand_images(batch, h as usize, w as usize, 0.0);
         let embs: Vec<&PatchEmbedding> = (0..batch).map(|_| &emb).collect();
-        let out = net_inf.forward(&images, &embs, &opts()).unwrap(); // warm-up
+        let out = net_inf.forward(&images, &embs, &opts()).unwrap();
         assert_eq!(out.logits.dims(), &[batch, cfg.num_queries]);
-        let runs = 3;
-        let t = Instant::now();
-        for _ in 0..runs {
-            net_inf.forward(&images, &embs, &opts()).unwrap();
-        }
-        let ms = t.elapsed().as_secs_f64() * 1000.0 / runs as f64;
-        let trunk = Instant::now();
-        for _ in 0..runs {
-            let x = net_inf.backbone().normalize(&images).unwrap();
-            net_inf.backbone().forward(&x).unwrap();
-        }
-        let trunk_ms = trunk.elapsed().as_secs_f64() * 1000.0 / runs as f64;
-        println!("cpu preset forward, batch {batch}: {ms:.1} ms ({trunk_ms:.1} ms trunk)");
+        assert_eq!(out.boxes.dims(), &[batch, cfg.num_queries, 4]);
     }
 }
 

@@ -1,7 +1,5 @@
 //! Swin window block and Swin-T backbone: shapes, equivalence with plain global attention, the shifted
-//! window mask, and one training step. Latency figures: `cargo test --test swin -- --ignored --nocapture`.
-
-use std::time::Instant;
+//! window mask, and one training step. Latency figures: `cargo bench --bench kernels`.
 
 use candle_core::Var;
 use candle_core::{DType, Device, Tensor};
@@ -453,55 +451,10 @@ fn training_step_reaches_every_variable() {
     );
 }
 
-fn median_ms(mut f: impl FnMut(), runs: usize) -> f64 {
-    f(); // warm-up: allocations, mask cache
-    let mut t: Vec<f64> = (0..runs)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    t.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    t[runs / 2]
-}
-
 #[test]
-#[ignore = "timing figures; run alone with --ignored --nocapture"]
-fn latency() {
-    let dev = Device::Cpu;
-    // GELU forms: both agree to ~1e-3; print their cost next to an add.
-    let g = Tensor::randn(0f32, 2.0, (1, 48 * 48, 512), &dev).unwrap();
+fn tanh_gelu_is_close_to_erf_gelu() {
+    // swin::gelu is the tanh form (tested above); it stays this close to the exact, erf form.
+    let g = Tensor::randn(0f32, 2.0, (1, 48 * 48, 512), &Device::Cpu).unwrap();
     let d = max_abs_diff(&g.gelu().unwrap(), &g.gelu_erf().unwrap());
     assert!(d < 2e-3, "tanh vs erf gelu differ by {d}");
-    let add = median_ms(|| drop((&g + &g).unwrap()), 9);
-    let tanh = median_ms(|| drop(g.gelu().unwrap()), 9);
-    let erf = median_ms(|| drop(g.gelu_erf().unwrap()), 9);
-    let fast = median_ms(|| drop(gelu(&g).unwrap()), 9);
-    println!(
-        "1.18M elems: add {add:.2} ms, candle gelu(tanh) {tanh:.2} ms, gelu_erf {erf:.2} ms, swin::gelu {fast:.2} ms (tanh vs erf max diff {d:.1e})"
-    );
-
-    for shift in [false, true] {
-        let (_vm, b) = block(WindowBlockConfig {
-            dim: 128,
-            heads: 4,
-            window: 8,
-            shift,
-            mlp_ratio: 4.0,
-        });
-        let x = Tensor::randn(0f32, 1.0, (1, 48, 48, 128), &dev).unwrap();
-        let ms = median_ms(|| drop(b.forward(&x).unwrap()), 9);
-        println!("WindowBlock dim 128, 48x48, window 8, heads 4, shift {shift}: {ms:.2} ms");
-    }
-    let vm = VarMap::new();
-    SwinT::new(
-        VarBuilder::from_varmap(&vm, DType::F32, &dev),
-        &SwinConfig::tiny(),
-    )
-    .unwrap();
-    let net = SwinT::new(freeze(&vm), &SwinConfig::tiny()).unwrap();
-    let x = Tensor::randn(0f32, 1.0, (1, 3, 224, 224), &dev).unwrap();
-    let ms = median_ms(|| drop(net.forward(&x).unwrap()), 5);
-    println!("SwinT tiny 224x224 batch 1: {ms:.1} ms");
 }

@@ -342,9 +342,8 @@ fn preview() {
         seed: 11,
         ..SynthConfig::default()
     };
-    let t = std::time::Instant::now();
     let s = generate(&cfg).unwrap();
-    eprintln!("{s:?} in {:?}", t.elapsed());
+    eprintln!("{s:?}");
     // Contact sheets: 4 scenes at half size per sheet, and all patches of the first SKUs.
     let ds = DatasetDir::open(out).unwrap();
     for (sheet, chunk) in ds.coco.images.chunks(4).enumerate() {

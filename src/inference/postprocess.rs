@@ -442,7 +442,6 @@ fn convex_hull(mut pts: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
 mod tests {
     use super::*;
     use crate::model::dct::{crop_to_box, MaskCodecConfig};
-    use std::time::Instant;
 
     /// Ellipse inscribed in `xyxy`, rasterised by pixel centres on a w x h image (row-major).
     fn ellipse_mask(w: usize, h: usize, xyxy: [f32; 4]) -> Vec<u8> {
@@ -797,12 +796,12 @@ mod tests {
         );
     }
 
+    /// Their cost: `cargo bench --bench postprocess`.
     #[test]
-    fn timing_ten_instances_full_hd() {
+    fn ten_separate_instances_on_full_hd_are_all_kept() {
         let lb = Letterbox::fit(1920, 1080, 1024, 1024);
         let codec = codec();
         let mut raw = RawDetections::default();
-        let mut total_area = 0.0;
         for i in 0..10 {
             let x0 = 60.0 + 170.0 * i as f32;
             let y0 = 100.0 + 40.0 * i as f32;
@@ -812,7 +811,6 @@ mod tests {
                 x0 + 160.0 + 10.0 * i as f32,
                 y0 + 300.0 + 20.0 * i as f32,
             ];
-            total_area += (xyxy[2] - xyxy[0]) * (xyxy[3] - xyxy[1]);
             let r = codec.config().resolution;
             // Ellipse target directly in box coordinates (cheap to build).
             let target: Vec<f32> = (0..r * r)
@@ -833,24 +831,6 @@ mod tests {
             nms_iou: Some(0.7),
             cross_sku: None,
         };
-        let _ = instances(&raw, &lb, &codec, &cfg);
-        // Best of several runs: the machine is shared, the minimum is the figure that reproduces.
-        let mut n = 0;
-        let mut best = f64::MAX;
-        let mut sum = 0.0;
-        let runs = 10;
-        for _ in 0..runs {
-            let t = Instant::now();
-            n = instances(&raw, &lb, &codec, &cfg).len();
-            let ms = t.elapsed().as_secs_f64() * 1000.0;
-            best = best.min(ms);
-            sum += ms;
-        }
-        println!(
-            "postprocess: {n} instances on 1920x1080 (boxes {total_area:.0} px total): best {best:.2} ms, \
-             mean {:.2} ms per call",
-            sum / runs as f64
-        );
-        assert_eq!(n, 10);
+        assert_eq!(instances(&raw, &lb, &codec, &cfg).len(), 10);
     }
 }

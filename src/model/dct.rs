@@ -13,7 +13,7 @@ pub struct MaskCodecConfig {
 }
 
 impl Default for MaskCodecConfig {
-    /// Chosen from the IoU table in this module's tests (see `codec_iou_table`).
+    /// Chosen from the reconstruction IoU table of `cargo bench --bench postprocess`.
     fn default() -> Self {
         MaskCodecConfig {
             resolution: 64,
@@ -258,6 +258,11 @@ fn span(w: &[Vec<(usize, f64)>]) -> (usize, usize) {
     (lo, hi)
 }
 
+// Bin mask shapes, shared with the codec sweep in benches/postprocess.rs.
+#[cfg(test)]
+#[path = "../../tests/support/mask_shapes.rs"]
+mod mask_shapes;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -428,172 +433,32 @@ mod tests {
         assert!(v.iter().all(|x| (0.0..=1.0).contains(x)));
     }
 
-    /// Shape families seen in bins: each is a point-membership test in a local frame.
-    #[derive(Clone, Copy, Debug)]
-    enum Kind {
-        RotatedRect,
-        Ellipse,
-        Occluded,
-        LShape,
-        Bottle,
-    }
-
-    const KINDS: [Kind; 5] = [
-        Kind::RotatedRect,
-        Kind::Ellipse,
-        Kind::Occluded,
-        Kind::LShape,
-        Kind::Bottle,
-    ];
-
-    /// Rasterises one random shape of `kind` (pixel centres) on a w x h image.
-    fn shape(rng: &mut SmallRng, kind: Kind, w: usize, h: usize) -> Vec<u8> {
-        let theta = rng.random_range(0.0..std::f32::consts::PI);
-        let (s, c) = theta.sin_cos();
-        let (cx, cy) = (w as f32 / 2.0, h as f32 / 2.0);
-        let a = rng.random_range(30.0..150.0f32);
-        let b = rng.random_range(15.0..110.0f32);
-        // Occluder: a rectangle or disc centred near the shape's rim.
-        let occ = (
-            rng.random_range(-a..a),
-            rng.random_range(-b..b),
-            rng.random_range(0.3..0.8f32) * a,
-            rng.random_range(0.3..0.8f32) * b,
-            rng.random::<bool>(),
-        );
-        let (arm_a, arm_b) = (rng.random_range(0.3..0.6f32), rng.random_range(0.3..0.6f32));
-        let body_w = rng.random_range(10.0..30.0f32);
-        let body_l = rng.random_range(70.0..150.0f32);
-        let inside = |x: f32, y: f32| -> bool {
-            let (u, v) = (x * c + y * s, -x * s + y * c);
-            match kind {
-                Kind::RotatedRect => u.abs() <= a && v.abs() <= b,
-                Kind::Ellipse => (u / a).powi(2) + (v / b).powi(2) <= 1.0,
-                Kind::Occluded => {
-                    let base = (u / a).powi(2) + (v / b).powi(2) <= 1.0;
-                    let (ox, oy, ow, oh, disc) = occ;
-                    let hit = if disc {
-                        ((u - ox) / ow).powi(2) + ((v - oy) / oh).powi(2) <= 1.0
-                    } else {
-                        (u - ox).abs() <= ow && (v - oy).abs() <= oh
-                    };
-                    base && !hit
-                }
-                Kind::LShape => {
-                    let in_box = u.abs() <= a && v.abs() <= b;
-                    // Remove the top-right quadrant block: an L.
-                    let notch = u > a * (1.0 - 2.0 * arm_a) && v < -b * (1.0 - 2.0 * arm_b);
-                    in_box && !notch
-                }
-                Kind::Bottle => {
-                    // Body along u, a narrower neck, a round shoulder.
-                    let body = u.abs() <= body_l * 0.5 && v.abs() <= body_w;
-                    let shoulder =
-                        ((u - body_l * 0.5) / (0.3 * body_w)).powi(2) + (v / body_w).powi(2) <= 1.0;
-                    let neck = u >= body_l * 0.5
-                        && u <= body_l * 0.5 + 0.5 * body_l
-                        && v.abs() <= 0.4 * body_w;
-                    body || shoulder || neck
-                }
-            }
-        };
-        let mut m = vec![0u8; w * h];
-        for y in 0..h {
-            for x in 0..w {
-                m[y * w + x] = inside(x as f32 + 0.5 - cx, y as f32 + 0.5 - cy) as u8;
-            }
-        }
-        m
-    }
-
-    fn tight_box(m: &[u8], w: usize) -> [f32; 4] {
-        let mut b = [f32::MAX, f32::MAX, 0.0f32, 0.0f32];
-        for (k, _) in m.iter().enumerate().filter(|(_, v)| **v != 0) {
-            let (x, y) = ((k % w) as f32, (k / w) as f32);
-            b = [
-                b[0].min(x),
-                b[1].min(y),
-                b[2].max(x + 1.0),
-                b[3].max(y + 1.0),
-            ];
-        }
-        b
-    }
-
-    fn binary_iou(a: &[f32], b: &[f32]) -> f64 {
-        let (mut i, mut u) = (0usize, 0usize);
-        for (x, y) in a.iter().zip(b) {
-            let (p, q) = (*x >= 0.5, *y >= 0.5);
-            i += (p && q) as usize;
-            u += (p || q) as usize;
-        }
-        if u == 0 {
-            1.0
-        } else {
-            i as f64 / u as f64
-        }
-    }
-
-    /// crop -> encode -> decode -> threshold 0.5, IoU against the thresholded crop at R x R.
-    /// Prints the table used to choose `MaskCodecConfig::default()` and asserts the default's ceiling.
+    /// crop -> encode -> decode -> threshold 0.5, IoU against the thresholded crop at R x R, on the bin
+    /// shape families: the default codec's ceiling. The sweep over (R, M) it was chosen from:
+    /// `cargo bench --bench postprocess`.
     #[test]
-    fn codec_iou_table() {
+    fn default_codec_reconstructs_bin_shapes() {
         let (w, h) = (400usize, 400usize);
-        let per_kind = 24;
-        let mut rng = SmallRng::seed_from_u64(2024);
-        let shapes: Vec<(usize, Vec<u8>)> = KINDS
-            .iter()
-            .enumerate()
-            .flat_map(|(k, &kind)| (0..per_kind).map(move |_| (k, kind)))
-            .map(|(k, kind)| (k, shape(&mut rng, kind, w, h)))
-            .filter(|(_, m)| m.iter().filter(|v| **v != 0).count() > 50)
-            .collect();
-        let default = MaskCodecConfig::default();
-        let mut default_checked = false;
-        println!(
-            "R    M    mean    min   worst-kind-mean  (per kind: rect ellipse occluded L bottle)"
-        );
-        for r in [64usize, 128] {
-            let crops: Vec<(usize, Vec<f32>)> = shapes
-                .iter()
-                .map(|(k, m)| (*k, crop_to_box(m, h, w, tight_box(m, w), r)))
-                .collect();
-            for m in [64usize, 128, 200, 256, 300] {
-                let cfg = MaskCodecConfig {
-                    resolution: r,
-                    coefficients: m,
-                };
-                let codec = MaskCodec::new(cfg);
-                let mut sums = [0f64; 5];
-                let mut counts = [0usize; 5];
-                let mut min = f64::MAX;
-                for (k, crop) in &crops {
-                    let iou = binary_iou(crop, &codec.decode(&codec.encode(crop)));
-                    sums[*k] += iou;
-                    counts[*k] += 1;
-                    min = min.min(iou);
-                }
-                let means: Vec<f64> = (0..5).map(|k| sums[k] / counts[k].max(1) as f64).collect();
-                let mean = sums.iter().sum::<f64>() / counts.iter().sum::<usize>() as f64;
-                let worst = means.iter().cloned().fold(f64::MAX, f64::min);
-                println!(
-                    "{r:<4} {m:<4} {mean:.4}  {min:.4}  {worst:.4}           {}",
-                    means
-                        .iter()
-                        .map(|v| format!("{v:.3}"))
-                        .collect::<Vec<_>>()
-                        .join(" ")
-                );
-                if cfg == default {
-                    default_checked = true;
-                    // Every family's mean clears 0.95; the single worst shape (an ellipse cut down to a
-                    // 2-3 cell sliver by an occluder) sits near 0.86.
-                    assert!(worst >= 0.95, "default codec: worst kind mean IoU {worst}");
-                    assert!(mean >= 0.97, "default codec: mean IoU {mean}");
-                    assert!(min >= 0.85, "default codec: worst shape IoU {min}");
-                }
-            }
+        let shapes = mask_shapes::bin_shapes(2024, 24, w, h);
+        let codec = MaskCodec::new(MaskCodecConfig::default());
+        let r = codec.config().resolution;
+        let mut iou = mask_shapes::IouByKind::default();
+        for (k, m) in &shapes {
+            let crop = crop_to_box(m, h, w, mask_shapes::tight_box(m, w), r);
+            iou.add(
+                *k,
+                mask_shapes::binary_iou(&crop, &codec.decode(&codec.encode(&crop))),
+            );
         }
-        assert!(default_checked, "default config must be in the table");
+        // Every family's mean clears 0.95; the single worst shape (an ellipse cut down to a 2-3 cell
+        // sliver by an occluder) sits near 0.86.
+        let worst = iou.worst_kind_mean();
+        assert!(worst >= 0.95, "default codec: worst kind mean IoU {worst}");
+        assert!(iou.mean() >= 0.97, "default codec: mean IoU {}", iou.mean());
+        assert!(
+            iou.min >= 0.85,
+            "default codec: worst shape IoU {}",
+            iou.min
+        );
     }
 }

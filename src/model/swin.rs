@@ -27,7 +27,7 @@ const IMAGENET_STD: [f32; 3] = [0.229 * 255.0, 0.224 * 255.0, 0.225 * 255.0];
 /// The tanh-form GELU (`Activation::GeluPytorchTanh`, what Swin checkpoints are used with) computed as
 /// `x * sigmoid(2u)`, `u = sqrt(2/pi) (x + 0.044715 x^3)`: the same function, but one `expf` per element
 /// instead of candle's scalar `tanhf`, and split over the cores. On this 2-core CPU candle's `gelu` costs
-/// ~35x an add (47 ms for 1.2 M values), this one a few ms (`tests/swin.rs::latency` prints both).
+/// ~35x an add (47 ms for 1.2 M values), this one a few ms (`cargo bench --bench kernels` prints both).
 /// Non-f32 or non-CPU tensors fall back to candle's `gelu`.
 pub fn gelu(xs: &Tensor) -> Result<Tensor> {
     if xs.dtype() == DType::F32 && xs.device().is_cpu() {

@@ -1,0 +1,160 @@
+//! Instances out: the time `postprocess::instances` takes for ten detections at three scene sizes, and
+//! the mask codec's reconstruction IoU over (resolution R, coefficients M), the table
+//! `MaskCodecConfig::default()` was chosen from.
+//!
+//! `cargo bench --bench postprocess -- [--iters 20]`
+
+// The same allocator as the `skupatch` binary, so the figures are the server's.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[path = "../tests/support/mask_shapes.rs"]
+mod mask_shapes;
+
+use std::time::Instant;
+
+use skupatch::inference::postprocess::{
+    instances, Letterbox, PostprocessConfig, RawDetections, DEFAULT_NMS_IOU,
+};
+use skupatch::model::dct::{crop_to_box, MaskCodec, MaskCodecConfig};
+
+/// Ten ellipse detections of one SKU, side by side across the image and not overlapping, with
+/// scores above any threshold.
+fn ten_detections(lb: &Letterbox, codec: &MaskCodec) -> RawDetections {
+    let r = codec.config().resolution;
+    // An ellipse filling its box, directly in box coordinates.
+    let target: Vec<f32> = (0..r * r)
+        .map(|k| {
+            let (u, v) = ((k % r) as f32 + 0.5, (k / r) as f32 + 0.5);
+            let (du, dv) = (u / r as f32 - 0.5, v / r as f32 - 0.5);
+            (du * du + dv * dv <= 0.25) as u8 as f32
+        })
+        .collect();
+    let coeffs = codec.encode(&target);
+    let (w, h) = (lb.orig_width as f32, lb.orig_height as f32);
+    let mut raw = RawDetections::default();
+    for i in 0..10 {
+        let x0 = w * (0.03 + 0.095 * i as f32);
+        let y0 = h * (0.1 + 0.03 * i as f32);
+        let xyxy = [x0, y0, x0 + w * 0.085, y0 + h * (0.25 + 0.02 * i as f32)];
+        raw.scores.push(0.9 - 0.01 * i as f32);
+        raw.boxes.push(lb.orig_to_normalized(xyxy));
+        raw.mask_coeffs.push(coeffs.clone());
+    }
+    raw
+}
+
+/// (median, best) wall time in ms of `iters` runs after one warm-up run.
+fn time_ms(iters: usize, mut f: impl FnMut()) -> (f64, f64) {
+    f();
+    let mut t: Vec<f64> = (0..iters.max(1))
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(f64::total_cmp);
+    (t[t.len() / 2], t[0])
+}
+
+fn postprocess_table(iters: usize) {
+    let codec = MaskCodec::new(MaskCodecConfig::default());
+    let cfg = PostprocessConfig {
+        score_threshold: 0.5,
+        nms_iou: Some(DEFAULT_NMS_IOU),
+        cross_sku: None,
+        ..PostprocessConfig::default()
+    };
+    println!("\npostprocess::instances, 10 detections, mask NMS {DEFAULT_NMS_IOU}, {iters} runs");
+    println!(
+        "| {:<11} | {:<9} | {:>9} | {:>9} | {:>7} | {:>9} |",
+        "scene", "canvas", "median ms", "best ms", "kept", "mask px"
+    );
+    println!("|{}|", ["-"; 6].map(|_| "-----------").join("|"));
+    for (w, h, cw, ch) in [
+        (640, 480, 512, 384),
+        (1920, 1080, 1024, 1024),
+        (4032, 3024, 512, 384),
+    ] {
+        let lb = Letterbox::fit(w, h, cw, ch);
+        let raw = ten_detections(&lb, &codec);
+        let out = instances(&raw, &lb, &codec, &cfg);
+        let area: u64 = out.iter().map(|i| i.mask.area()).sum();
+        let (median, best) = time_ms(iters, || {
+            instances(&raw, &lb, &codec, &cfg);
+        });
+        println!(
+            "| {:<11} | {:<9} | {median:>9.2} | {best:>9.2} | {:>7} | {area:>9} |",
+            format!("{w}x{h}"),
+            format!("{cw}x{ch}"),
+            out.len()
+        );
+    }
+}
+
+/// crop -> encode -> decode -> threshold 0.5, IoU against the thresholded crop at R x R, over the bin
+/// shape families of `tests/support/mask_shapes.rs` (the test of the default codec uses the same).
+fn codec_table() {
+    let (w, h) = (400usize, 400usize);
+    let shapes = mask_shapes::bin_shapes(2024, 24, w, h);
+    let default = MaskCodecConfig::default();
+    println!(
+        "\nmask codec reconstruction IoU, {} shapes on {w}x{h} (* the default)",
+        shapes.len()
+    );
+    println!(
+        "| {:<5} | {:>4} | {:>6} | {:>6} | {:>15} | {} |",
+        "R",
+        "M",
+        "mean",
+        "min",
+        "worst kind mean",
+        mask_shapes::KIND_NAMES.join(" / ")
+    );
+    println!("|{}|", ["-"; 6].map(|_| "--------").join("|"));
+    for r in [64usize, 128] {
+        let crops: Vec<(usize, Vec<f32>)> = shapes
+            .iter()
+            .map(|(k, m)| (*k, crop_to_box(m, h, w, mask_shapes::tight_box(m, w), r)))
+            .collect();
+        for m in [64usize, 128, 200, 256, 300] {
+            let cfg = MaskCodecConfig {
+                resolution: r,
+                coefficients: m,
+            };
+            let codec = MaskCodec::new(cfg);
+            let mut iou = mask_shapes::IouByKind::default();
+            for (k, crop) in &crops {
+                iou.add(
+                    *k,
+                    mask_shapes::binary_iou(crop, &codec.decode(&codec.encode(crop))),
+                );
+            }
+            let mark = if cfg == default { "*" } else { " " };
+            println!(
+                "| {r:<4}{mark} | {m:>4} | {:>6.4} | {:>6.4} | {:>15.4} | {} |",
+                iou.mean(),
+                iou.min,
+                iou.worst_kind_mean(),
+                iou.kind_means()
+                    .iter()
+                    .map(|v| format!("{v:.3}"))
+                    .collect::<Vec<_>>()
+                    .join(" / ")
+            );
+        }
+    }
+}
+
+fn main() {
+    let argv: Vec<String> = std::env::args().collect();
+    let iters = argv
+        .iter()
+        .position(|a| a == "--iters")
+        .and_then(|i| argv.get(i + 1))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(20);
+    postprocess_table(iters);
+    codec_table();
+}
