@@ -20,13 +20,6 @@ pub enum RleError {
     NegativeCount { index: usize, value: i64 },
     #[error("RLE counts sum to {got} but the mask has {expected} pixels")]
     SizeMismatch { expected: u64, got: u64 },
-    #[error("mask buffer has {got} values, expected {expected} ({height}x{width})")]
-    MaskLength {
-        expected: usize,
-        got: usize,
-        height: u32,
-        width: u32,
-    },
 }
 
 /// An uncompressed COCO RLE: alternating zero/one run lengths in column-major order, zeros first.
@@ -53,20 +46,6 @@ impl Rle {
             }
         }
         b.finish()
-    }
-
-    /// Like [`Rle::from_mask`] but rejects a buffer whose length is not `height * width`.
-    pub fn try_from_mask(mask: &[u8], height: u32, width: u32) -> Result<Rle, RleError> {
-        let expected = height as usize * width as usize;
-        if mask.len() != expected {
-            return Err(RleError::MaskLength {
-                expected,
-                got: mask.len(),
-                height,
-                width,
-            });
-        }
-        Ok(Rle::from_mask(mask, height, width))
     }
 
     /// An all-zero mask, encoded as pycocotools does (one zero run covering everything).
@@ -575,7 +554,6 @@ mod tests {
                 .collect();
             let _ = Rle::from_compressed(&s, 10, 10);
         }
-        assert!(Rle::try_from_mask(&[0; 5], 2, 3).is_err());
     }
 
     #[test]

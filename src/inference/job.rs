@@ -49,11 +49,6 @@ impl SegmentJob {
             .collect()
     }
 
-    /// How many network items the job is ([`SegmentJob::items`]).
-    pub fn item_count(&self) -> usize {
-        self.views.len() * self.embeddings.len()
-    }
-
     pub fn letterbox(&self) -> &Letterbox {
         &self.views[0].letterbox
     }

@@ -192,24 +192,14 @@ impl Decoder {
         self.levels - 1 - i / per
     }
 
-    /// Head outputs after every layer, the last one being the final prediction.
-    pub fn forward(&self, x: &DecoderInput) -> Result<Vec<LayerOutput>> {
-        let fused = self.fuse(x.image)?;
-        self.forward_fused(x, fused)
-    }
-
     /// Step 1 alone: the top-down fused pyramid.
     pub fn fuse(&self, image: &[ImageLevel]) -> Result<Vec<Tensor>> {
         self.fusion.forward(image)
     }
 
-    /// Step 2 on an already fused pyramid.
-    pub fn forward_fused(&self, x: &DecoderInput, fused: Vec<Tensor>) -> Result<Vec<LayerOutput>> {
-        Ok(self.forward_full(x, fused)?.layers)
-    }
-
-    /// [`Decoder::forward_fused`] that also returns the pyramid as the last layers left it and the
-    /// final object tokens (the mask refinement head reads both).
+    /// Step 2 on an already fused pyramid: head outputs after every layer (the last one being the
+    /// final prediction), the pyramid as the last layers left it and the final object tokens (the mask
+    /// refinement head reads both).
     pub fn forward_full(&self, x: &DecoderInput, mut fused: Vec<Tensor>) -> Result<DecoderOutput> {
         if x.image.len() != self.levels
             || x.patch.len() != self.levels

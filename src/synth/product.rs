@@ -30,7 +30,7 @@ pub struct Sku {
     /// Height above the floor in the same pixels (perspective lean and shadow length).
     pub height: f32,
     pub face: Texture,
-    /// `face` at halved resolutions (see [`Texture::mip_chain`]).
+    /// `face` at halved resolutions, finest first; nothing fills it, so [`Sku::face_for`] gives `face`.
     pub face_mips: Vec<Texture>,
     /// Material colour of what is not printed: metal rims, bottle plastic, box board.
     pub material: Rgb,

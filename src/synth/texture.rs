@@ -116,27 +116,6 @@ impl Texture {
         ]
     }
 
-    /// Half-size copies (2x2 box filter) down to ~16 texels: sampling a level near one texel per pixel
-    /// keeps fine print from aliasing into sparkle when an item is drawn small.
-    pub fn mip_chain(&self) -> Vec<Texture> {
-        let mut out = Vec::new();
-        let mut cur = self.clone();
-        while cur.w >= 32 && cur.h >= 32 {
-            let (w, h) = (cur.w / 2, cur.h / 2);
-            let mut t = Texture::filled(w, h, [0.0; 3]);
-            for y in 0..h {
-                for x in 0..w {
-                    let (a, b) = (cur.get(2 * x, 2 * y), cur.get(2 * x + 1, 2 * y));
-                    let (c, d) = (cur.get(2 * x, 2 * y + 1), cur.get(2 * x + 1, 2 * y + 1));
-                    t.data[y * w + x] = [0, 1, 2].map(|k| (a[k] + b[k] + c[k] + d[k]) * 0.25);
-                }
-            }
-            out.push(t.clone());
-            cur = t;
-        }
-        out
-    }
-
     /// The same artwork in other colours: the hard negative of a look-alike SKU.
     pub fn hue_shifted(&self, dh: f32) -> Self {
         Self {

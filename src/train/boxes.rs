@@ -9,12 +9,6 @@ pub fn cxcywh_to_xyxy(b: [f64; 4]) -> [f64; 4] {
     [cx - 0.5 * w, cy - 0.5 * h, cx + 0.5 * w, cy + 0.5 * h]
 }
 
-/// `xyxy` to `cxcywh`.
-pub fn xyxy_to_cxcywh(b: [f64; 4]) -> [f64; 4] {
-    let [x0, y0, x1, y1] = b;
-    [0.5 * (x0 + x1), 0.5 * (y0 + y1), x1 - x0, y1 - y0]
-}
-
 /// Intersection and union areas of two `xyxy` boxes.
 fn overlap(a: [f64; 4], b: [f64; 4]) -> (f64, f64) {
     let area = |r: [f64; 4]| (r[2] - r[0]).max(0.0) * (r[3] - r[1]).max(0.0);
@@ -82,10 +76,9 @@ mod tests {
         assert!((giou_xyxy(a, [0.5, 0.0, 1.5, 1.0]) - 1.0 / 3.0).abs() < 1e-6);
         // Disjoint, gap of 1: IoU 0, union 2, enclosure 3 -> -1/3.
         assert!((giou_xyxy(a, [2.0, 0.0, 3.0, 1.0]) + 1.0 / 3.0).abs() < 1e-6);
-        let c = [0.3, 0.4, 0.2, 0.1];
-        let back = xyxy_to_cxcywh(cxcywh_to_xyxy(c));
-        for i in 0..4 {
-            assert!((back[i] - c[i]).abs() < 1e-12);
+        let xyxy = cxcywh_to_xyxy([0.3, 0.4, 0.2, 0.1]);
+        for (got, want) in xyxy.iter().zip([0.2, 0.35, 0.4, 0.45]) {
+            assert!((got - want).abs() < 1e-12, "{xyxy:?}");
         }
     }
 

@@ -90,10 +90,6 @@ impl AdamW {
         })
     }
 
-    pub fn steps_taken(&self) -> u64 {
-        self.step_t
-    }
-
     pub fn num_params(&self) -> usize {
         self.groups
             .iter()
@@ -285,7 +281,7 @@ mod tests {
         };
         let mut opt2 = AdamW::new(vec![group], cfg)?;
         opt2.load_state(&state)?;
-        assert_eq!(opt2.steps_taken(), 300);
+        assert_eq!(opt2.step_t, 300);
         assert!(opt2.load_state(&HashMap::new()).is_err());
         Ok(())
     }
