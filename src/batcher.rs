@@ -6,6 +6,10 @@
 //! there. Items whose deadline passed while queued, or whose caller went away (cancelled gRPC call:
 //! the ticket was dropped), are answered or skipped before compute. A request's items are admitted
 //! all-or-none, and its answer arrives once, when its last item is done.
+//!
+//! Other model work (a SKU's patch embedding) runs on the same thread between batches
+//! ([`Batcher::run_between_batches`]), so it never computes beside a batch on the same cores; when
+//! both wait, they take turns.
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Condvar, Mutex};
@@ -123,8 +127,12 @@ struct Queued<I, O> {
     deadline: Option<Instant>,
 }
 
+/// Work for the worker thread besides batches.
+type Job = Box<dyn FnOnce() + Send>;
+
 struct Queue<I, O> {
     items: VecDeque<Queued<I, O>>,
+    jobs: VecDeque<Job>,
     closed: bool,
 }
 
@@ -149,6 +157,7 @@ impl<I: Send + 'static, O: Send + 'static> Batcher<I, O> {
         let shared = Arc::new(Shared {
             queue: Mutex::new(Queue {
                 items: VecDeque::new(),
+                jobs: VecDeque::new(),
                 closed: false,
             }),
             ready: Condvar::new(),
@@ -221,6 +230,31 @@ impl<I: Send + 'static, O: Send + 'static> Batcher<I, O> {
         Ok(rx)
     }
 
+    /// Runs `f` on the worker thread, between batches: it waits for the batch being computed, and
+    /// when batches and jobs both wait, they alternate. Skipped when the receiver is dropped first
+    /// (the caller went away). Callers bound how many jobs wait; the queue itself does not.
+    pub fn run_between_batches<T: Send + 'static>(
+        &self,
+        f: impl FnOnce() -> T + Send + 'static,
+    ) -> Result<oneshot::Receiver<T>, SubmitError> {
+        let (tx, rx) = oneshot::channel();
+        let job: Job = Box::new(move || {
+            if !tx.is_closed() {
+                // The caller may go away meanwhile; nothing to do then.
+                let _ = tx.send(f());
+            }
+        });
+        {
+            let mut q = self.lock();
+            if q.closed {
+                return Err(SubmitError::ShuttingDown);
+            }
+            q.jobs.push_back(job);
+        }
+        self.shared.ready.notify_one();
+        Ok(rx)
+    }
+
     /// Stops accepting work, lets the worker finish what is queued, and waits for it.
     pub fn shutdown(&self) {
         self.lock().closed = true;
@@ -255,16 +289,28 @@ impl<I, O> Drop for Batcher<I, O> {
     }
 }
 
-/// Takes the next batch: blocks for the first item, then waits up to `max_wait` for more.
+/// What the worker does next.
+enum Work<I, O> {
+    Batch(Vec<Queued<I, O>>),
+    Job(Job),
+}
+
+/// Takes the next batch or job: blocks until there is one; a batch waits up to `max_wait` for more
+/// items once its first is there. A job waiting goes first when no item does or when a batch ran last.
 /// Returns None once closed and drained.
-fn next_batch<I, O>(shared: &Shared<I, O>) -> Option<Vec<Queued<I, O>>> {
+fn next_work<I, O>(shared: &Shared<I, O>, batch_ran_last: bool) -> Option<Work<I, O>> {
     let cfg = shared.cfg;
     let mut q = shared.queue.lock().unwrap_or_else(|p| p.into_inner());
-    while q.items.is_empty() {
+    while q.items.is_empty() && q.jobs.is_empty() {
         if q.closed {
             return None;
         }
         q = shared.ready.wait(q).unwrap_or_else(|p| p.into_inner());
+    }
+    if q.items.is_empty() || batch_ran_last {
+        if let Some(job) = q.jobs.pop_front() {
+            return Some(Work::Job(job));
+        }
     }
     let fill_by = Instant::now() + cfg.max_wait;
     while q.items.len() < cfg.max_batch_size && !q.closed {
@@ -281,11 +327,25 @@ fn next_batch<I, O>(shared: &Shared<I, O>) -> Option<Vec<Queued<I, O>>> {
     let take = q.items.len().min(cfg.max_batch_size);
     let batch: Vec<_> = q.items.drain(..take).collect();
     metrics::gauge!("skupatch_queue_depth").set(q.items.len() as f64);
-    Some(batch)
+    Some(Work::Batch(batch))
 }
 
 fn worker_loop<R: BatchRunner>(shared: Arc<Shared<R::Item, R::Output>>, mut runner: R) {
-    while let Some(batch) = next_batch(&shared) {
+    let mut batch_ran_last = false;
+    while let Some(work) = next_work(&shared, batch_ran_last) {
+        let batch = match work {
+            Work::Batch(batch) => batch,
+            Work::Job(job) => {
+                batch_ran_last = false;
+                let started = Instant::now();
+                // A panicking job drops its sender: its caller gets an error, the worker goes on.
+                let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(job));
+                metrics::histogram!("skupatch_worker_job_seconds")
+                    .record(started.elapsed().as_secs_f64());
+                continue;
+            }
+        };
+        batch_ran_last = true;
         let started = Instant::now();
         let mut live = Vec::with_capacity(batch.len());
         for q in batch {
@@ -557,6 +617,95 @@ mod tests {
         }
         assert_eq!(
             b.submit(vec![1], None).unwrap_err(),
+            SubmitError::ShuttingDown
+        );
+    }
+
+    /// Logs batches and jobs in the order the worker runs them.
+    struct Recorder {
+        log: Arc<Mutex<Vec<String>>>,
+        delay: Duration,
+    }
+
+    impl BatchRunner for Recorder {
+        type Item = i64;
+        type Output = i64;
+        fn run(&mut self, items: Vec<i64>) -> Vec<anyhow::Result<i64>> {
+            self.log.lock().unwrap().push(format!("batch {items:?}"));
+            std::thread::sleep(self.delay);
+            items.into_iter().map(Ok).collect()
+        }
+    }
+
+    fn job(log: &Arc<Mutex<Vec<String>>>, name: &'static str) -> impl FnOnce() -> String {
+        let log = log.clone();
+        move || {
+            log.lock().unwrap().push(format!("job {name}"));
+            std::thread::current()
+                .name()
+                .unwrap_or_default()
+                .to_string()
+        }
+    }
+
+    #[tokio::test]
+    async fn jobs_run_on_the_worker_between_batches_taking_turns() {
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let cfg = BatcherConfig {
+            max_batch_size: 1,
+            max_wait: Duration::ZERO,
+            max_queue: 8,
+        };
+        let r = Recorder {
+            log: log.clone(),
+            delay: Duration::from_millis(60),
+        };
+        let b = Batcher::new(cfg, r);
+        let first = b.submit(vec![1], None).unwrap();
+        // Let the worker take the first item, so everything below waits behind it.
+        std::thread::sleep(Duration::from_millis(20));
+        let second = b.submit(vec![2], None).unwrap();
+        let third = b.submit(vec![3], None).unwrap();
+        let a = b.run_between_batches(job(&log, "a")).unwrap();
+        let c = b.run_between_batches(job(&log, "b")).unwrap();
+        assert_eq!(a.await.unwrap(), "skupatch-model");
+        assert_eq!(c.await.unwrap(), "skupatch-model");
+        for t in [first, second, third] {
+            assert!(t.await.unwrap()[0].output.is_ok());
+        }
+        assert_eq!(
+            *log.lock().unwrap(),
+            ["batch [1]", "job a", "batch [2]", "job b", "batch [3]"]
+        );
+    }
+
+    #[tokio::test]
+    async fn abandoned_and_panicking_jobs_leave_the_worker_serving() {
+        let (r, _, _) = doubler(60);
+        let b = Batcher::new(BatcherConfig::default(), r);
+        let busy = b.submit(vec![1], None).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+        let ran = Arc::new(AtomicUsize::new(0));
+        let counter = ran.clone();
+        // Dropped while the batch runs: never started.
+        drop(
+            b.run_between_batches(move || counter.fetch_add(1, Ordering::SeqCst))
+                .unwrap(),
+        );
+        let panicked = b
+            .run_between_batches(|| -> i64 { panic!("a job failed") })
+            .unwrap();
+        assert!(panicked.await.is_err(), "a panicked job has no answer");
+        assert_eq!(busy.await.unwrap()[0].output, Ok(2));
+        assert_eq!(
+            b.submit(vec![4], None).unwrap().await.unwrap()[0].output,
+            Ok(8)
+        );
+        assert_eq!(b.run_between_batches(|| 7).unwrap().await.unwrap(), 7);
+        assert_eq!(ran.load(Ordering::SeqCst), 0, "the abandoned job ran");
+        b.shutdown();
+        assert_eq!(
+            b.run_between_batches(|| 0).unwrap_err(),
             SubmitError::ShuttingDown
         );
     }

@@ -5,6 +5,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use image::RgbImage;
+use tokio::sync::Semaphore;
 
 use super::admission::DecodePool;
 use super::error::ApiError;
@@ -32,6 +33,9 @@ pub struct Engine {
     pub batcher: Batcher<SegmentItem, RawDetections>,
     /// Patch photos decode in the same bounded pool as scenes.
     decode: Arc<DecodePool>,
+    /// One patch embedding at a time (RegisterSku, AddPatches, backfill): the others wait here,
+    /// before decoding, holding no memory.
+    embedding: Semaphore,
 }
 
 impl Engine {
@@ -46,6 +50,7 @@ impl Engine {
             pipeline,
             batcher,
             decode,
+            embedding: Semaphore::new(1),
         }
     }
 
@@ -67,18 +72,21 @@ impl Engine {
         Ok(())
     }
 
-    /// Decodes patch bytes (field names for messages start at `first_index`) and embeds them, off the
-    /// async threads, holding a decode slot: 32 full-size photos decoded at once are the largest
-    /// allocation a client can cause.
+    /// Decodes patch bytes (field names for messages start at `first_index`) and embeds them, one
+    /// SKU at a time. Decoding runs on the blocking pool holding a decode slot (32 full-size photos
+    /// decoded at once are the largest allocation a client can cause); the network runs on the model
+    /// worker between Segment batches, so an embedding never competes with a batch for the cores.
     pub async fn embed_encoded(
         self: &Arc<Self>,
         field: &'static str,
         patches: Vec<Vec<u8>>,
         first_index: usize,
     ) -> Result<(Vec<Vec<u8>>, Vec<u8>), ApiError> {
+        // The semaphore is never closed.
+        let _turn = self.embedding.acquire().await.map_err(ApiError::internal)?;
         let engine = self.clone();
         let permit = self.decode.acquire(None).await?;
-        tokio::task::spawn_blocking(move || {
+        let (patches, tensors) = tokio::task::spawn_blocking(move || {
             let _permit = permit;
             // One full-size photo decoded at a time: peak memory is the largest photo, not all 32.
             let mut tensors = Vec::with_capacity(patches.len());
@@ -87,14 +95,21 @@ impl Engine {
                     .map_err(|e| ApiError::invalid(format!("{field}[{}] {e}", i + first_index)))?;
                 tensors.push(engine.pipeline.patch_tensor(&img));
             }
-            let emb = engine
-                .pipeline
-                .embed_patch_tensors(&tensors)
-                .map_err(ApiError::internal)?;
-            Ok((patches, emb.to_bytes()))
+            Ok::<_, ApiError>((patches, tensors))
         })
         .await
-        .map_err(ApiError::internal)?
+        .map_err(ApiError::internal)??;
+        let pipeline = self.pipeline.clone();
+        let embedded = self
+            .batcher
+            .run_between_batches(move || {
+                pipeline
+                    .embed_patch_tensors(&tensors)
+                    .map(|emb| emb.to_bytes())
+            })?
+            .await
+            .map_err(|_| ApiError::internal("the model worker dropped a patch embedding"))?;
+        Ok((patches, embedded.map_err(ApiError::internal)?))
     }
 
     /// Embeddings of `sku_ids` for this model, computing (and caching) any that are missing.
