@@ -105,12 +105,6 @@ pub fn retain_freed_memory() {
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
 }
 
-/// The current purge delay in milliseconds (-1: never), for tests and diagnostics.
-pub fn purge_delay_ms() -> std::os::raw::c_long {
-    // SAFETY: reads a process-wide integer option.
-    unsafe { libmimalloc_sys::mi_option_get(MI_OPTION_PURGE_DELAY) }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -178,11 +172,17 @@ mod tests {
         assert_eq!(value(&t, "CANDLE_NUM_THREADS"), None);
     }
 
+    /// The current purge delay in milliseconds (-1: never).
+    fn purge_delay_ms() -> std::os::raw::c_long {
+        // SAFETY: reads a process-wide integer option.
+        unsafe { libmimalloc_sys::mi_option_get(MI_OPTION_PURGE_DELAY) }
+    }
+
     #[test]
     fn purge_delay_option_is_the_one_set() {
         // mimalloc's default is a positive delay (10 ms in v2, 1000 ms in v3): index 15 is that option.
-        assert!(super::purge_delay_ms() > 0);
+        assert!(purge_delay_ms() > 0);
         super::retain_freed_memory();
-        assert_eq!(super::purge_delay_ms(), -1);
+        assert_eq!(purge_delay_ms(), -1);
     }
 }

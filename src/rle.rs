@@ -244,11 +244,6 @@ impl RleBuilder {
         }
     }
 
-    /// Pixels pushed so far (the next column-major index).
-    pub fn position(&self) -> u64 {
-        self.total
-    }
-
     /// Appends `len` pixels of value `one` (clipped at the end of the mask).
     pub fn push(&mut self, one: bool, len: u64) {
         let room = (self.height as u64 * self.width as u64).saturating_sub(self.total);

@@ -139,17 +139,7 @@ pub struct LossParts {
     pub num_gt: usize,
 }
 
-/// Sigmoid focal loss summed over all elements (Lin et al.): `alpha_t (1 - p_t)^gamma BCE(x, t)`.
-pub fn sigmoid_focal_loss(
-    logits: &Tensor,
-    targets: &Tensor,
-    alpha: f64,
-    gamma: f64,
-) -> Result<Tensor> {
-    Ok(sigmoid_focal_elems(logits, targets, alpha, gamma)?.sum_all()?)
-}
-
-/// Elementwise sigmoid focal loss.
+/// Elementwise sigmoid focal loss (Lin et al.): `alpha_t (1 - p_t)^gamma BCE(x, t)`.
 pub fn sigmoid_focal_elems(
     logits: &Tensor,
     targets: &Tensor,
@@ -491,6 +481,16 @@ mod tests {
 
     fn t1(v: &[f32]) -> Tensor {
         Tensor::from_slice(v, v.len(), &Device::Cpu).unwrap()
+    }
+
+    /// Sigmoid focal loss summed over all elements.
+    fn sigmoid_focal_loss(
+        logits: &Tensor,
+        targets: &Tensor,
+        alpha: f64,
+        gamma: f64,
+    ) -> Result<Tensor> {
+        Ok(sigmoid_focal_elems(logits, targets, alpha, gamma)?.sum_all()?)
     }
 
     #[test]
