@@ -1,8 +1,6 @@
 //! The SKU-Patch network: shapes, batching exactness (the mask refinement head included), checkpoint and
 //! embedding round trips, bilinear
-//! sampling against a naive loop (values and gradients), N-to-1, and CPU latency.
-
-use std::time::Instant;
+//! sampling against a naive loop (values and gradients), N-to-1, and the CPU preset's inference path.
 
 use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
@@ -282,7 +280,8 @@ fn n_to_1_with_one_patch_is_the_first_patch() {
     let vm = VarMap::new();
     let net = tiny_net(&vm, &cfg);
     let p = cfg.patch_size as usize;
-    let each = net.embed_each(&rand_images(3, p, p, 30.0)).unwrap();
+    let patches = rand_images(3, p, p, 30.0);
+    let each = net.embed_each(&patches).unwrap();
     assert_eq!(each.len(), 3);
     let one = net.fuse(&each[..1]).unwrap();
     for (a, b) in one.levels.iter().zip(&each[0].levels) {
@@ -296,9 +295,19 @@ fn n_to_1_with_one_patch_is_the_first_patch() {
         .map(|(a, b)| max_abs_diff(a, b))
         .fold(0.0, f32::max);
     assert!(moved > 1e-4, "other patches change the fused tokens");
-    // embed_patches is embed_each + fuse.
-    let direct = net.embed_patches(&rand_images(3, p, p, 30.0));
-    assert!(direct.is_ok());
+    // embed_patches is embed_each + fuse, levels and palette.
+    let direct = net.embed_patches(&patches).unwrap();
+    assert_eq!(direct.levels.len(), three.levels.len());
+    for (a, b) in direct.levels.iter().zip(&three.levels) {
+        assert_eq!(a.dims(), b.dims());
+        assert_eq!(max_abs_diff(a, b), 0.0);
+    }
+    assert_eq!(direct.palette.is_some(), cfg.colour_match);
+    if let (Some(a), Some(b)) = (&direct.palette, &three.palette) {
+        assert_eq!(a.dims(), b.dims());
+        assert_eq!(max_abs_diff(a, b), 0.0);
+    }
+    assert_eq!(direct.palette.is_some(), three.palette.is_some());
 }
 
 /// Naive per-point bilinear sampling (grid_sample, zeros padding, align_corners=False).
@@ -681,13 +690,14 @@ fn swin_t_preset_small_canvas() {
     assert_eq!(out.masks.dims(), &[2, 20, cfg.mask.coefficients]);
 }
 
+/// The `cpu` preset on the inference path (plain tensors after `checkpoint::load`, the fast kernels)
+/// at batch 1 and 4. Its latency: `cargo bench --bench model`.
 #[test]
-fn cpu_preset_latency() {
+fn cpu_preset_inference_path_shapes() {
     let cfg = ModelConfig::cpu();
     let vm = VarMap::new();
     let net =
         SkuPatchNet::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
-    // Inference path: plain tensors (no Vars), so fast kernels are used, as after checkpoint::load.
     let dir = tempfile::tempdir().unwrap();
     checkpoint::save(dir.path(), &vm, &cfg, DType::F32).unwrap();
     let net_inf = checkpoint::load(dir.path(), &Device::Cpu).unwrap().net;
@@ -698,21 +708,9 @@ fn cpu_preset_latency() {
     for batch in [1usize, 4] {
         let images = rand_images(batch, h as usize, w as usize, 0.0);
         let embs: Vec<&PatchEmbedding> = (0..batch).map(|_| &emb).collect();
-        let out = net_inf.forward(&images, &embs, &opts()).unwrap(); // warm-up
+        let out = net_inf.forward(&images, &embs, &opts()).unwrap();
         assert_eq!(out.logits.dims(), &[batch, cfg.num_queries]);
-        let runs = 3;
-        let t = Instant::now();
-        for _ in 0..runs {
-            net_inf.forward(&images, &embs, &opts()).unwrap();
-        }
-        let ms = t.elapsed().as_secs_f64() * 1000.0 / runs as f64;
-        let trunk = Instant::now();
-        for _ in 0..runs {
-            let x = net_inf.backbone().normalize(&images).unwrap();
-            net_inf.backbone().forward(&x).unwrap();
-        }
-        let trunk_ms = trunk.elapsed().as_secs_f64() * 1000.0 / runs as f64;
-        println!("cpu preset forward, batch {batch}: {ms:.1} ms ({trunk_ms:.1} ms trunk)");
+        assert_eq!(out.boxes.dims(), &[batch, cfg.num_queries, 4]);
     }
 }
 

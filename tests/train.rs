@@ -685,10 +685,13 @@ fn a_split_batch_averages_its_halves() -> Result<()> {
     let (pb, gb) = halves.loss_and_grads(&twice)?;
     let (la, lb): (f32, f32) = (pa.total.to_scalar()?, pb.total.to_scalar()?);
     assert!((la - lb).abs() <= 1e-4 * la.abs().max(1.0), "{la} vs {lb}");
-    let vars_a = one_pass.trainable_vars();
-    let vars_b = halves.trainable_vars();
+    let vars_b: std::collections::HashMap<String, candle_core::Var> =
+        halves.trainable_vars().into_iter().collect();
     let mut compared = 0;
-    for ((name, va), (_, vb)) in vars_a.iter().zip(&vars_b) {
+    for (name, va) in one_pass.trainable_vars() {
+        let Some(vb) = vars_b.get(&name) else {
+            panic!("{name} is trained in one pass only");
+        };
         let (Some(x), Some(y)) = (ga.get(va.as_tensor()), gb.get(vb.as_tensor())) else {
             continue;
         };
