@@ -11,8 +11,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use skupatch::store::{
-    AddPatches, BackendKind, Claim, Embedding, RegisterSku, SkuRecord, Store, StoreConfig,
-    StoreError,
+    AddPatches, BackendKind, Claim, Embedding, OnExisting, RegisterSku, RestoreSku, Restored,
+    SkuRecord, Store, StoreConfig, StoreError,
 };
 use sqlx::Connection;
 use tempfile::TempDir;
@@ -1008,6 +1008,88 @@ async fn embedding_claims_go_to_one_caller_until_they_expire(db: &TestDb) {
     );
 }
 
+/// A backup's SKU restored as it was (timestamps kept, fresh version, no embedding); an existing
+/// id refused, skipped or replaced, the replaced one's embeddings gone from database and cache.
+async fn restore_keeps_timestamps_takes_fresh_versions_and_honours_on_existing(db: &TestDb) {
+    let store = db.open().await;
+    let old = register(&store, "a", &patches("old", 2), Some(emb("m1", b"EMB"))).await;
+    let new = patches("new", 3);
+    let restore = |sku_id, on_existing| RestoreSku {
+        sku_id,
+        display_name: "restored",
+        patches: &new,
+        created_at_ms: 1_600_000_000_000,
+        updated_at_ms: 1_600_000_000_500,
+        on_existing,
+    };
+
+    let Restored::Created(b) = store
+        .restore_sku(restore("b", OnExisting::Refuse))
+        .await
+        .unwrap()
+    else {
+        panic!("b is new")
+    };
+    assert_eq!(
+        (
+            b.display_name.as_str(),
+            b.patch_count,
+            b.model_id.as_deref()
+        ),
+        ("restored", 3, None)
+    );
+    assert_eq!(
+        (b.created_at_ms, b.updated_at_ms),
+        (1_600_000_000_000, 1_600_000_000_500)
+    );
+    assert!(b.patches_version > old.patches_version, "a fresh version");
+    assert_eq!(
+        store.get_patches("b").await.unwrap(),
+        Some((b.patches_version, patches("new", 3)))
+    );
+
+    let err = store
+        .restore_sku(restore("a", OnExisting::Refuse))
+        .await
+        .unwrap_err();
+    assert!(matches!(err, StoreError::Conflict(_)), "{err}");
+    assert_eq!(
+        store
+            .restore_sku(restore("a", OnExisting::Skip))
+            .await
+            .unwrap(),
+        Restored::Skipped
+    );
+    assert_eq!(store.get_sku("a").await.unwrap(), Some(old.clone()));
+
+    let Restored::Replaced(a) = store
+        .restore_sku(restore("a", OnExisting::Replace))
+        .await
+        .unwrap()
+    else {
+        panic!("a exists")
+    };
+    assert!(a.patches_version > b.patches_version);
+    assert_eq!(
+        (a.display_name.as_str(), a.created_at_ms),
+        ("restored", 1_600_000_000_000)
+    );
+    assert_eq!(
+        store.get_patches("a").await.unwrap().unwrap().1,
+        patches("new", 3)
+    );
+    assert_eq!(
+        bytes(store.get_embeddings(&ids(&["a"]), "m1").await.unwrap()),
+        vec![None],
+        "the replaced patch set's embedding is gone, cache included"
+    );
+    assert_eq!(
+        db.count("SELECT COUNT(*) FROM embeddings WHERE sku_id = $1", "a")
+            .await,
+        0
+    );
+}
+
 on_both_backends!(
     lifecycle_register_get_list_delete,
     register_again_replaces_patches_keeps_created_at_and_drops_embeddings,
@@ -1022,4 +1104,5 @@ on_both_backends!(
     concurrent_appends_from_two_instances_one_wins_the_other_conflicts,
     instances_opening_at_once_migrate_once,
     embedding_claims_go_to_one_caller_until_they_expire,
+    restore_keeps_timestamps_takes_fresh_versions_and_honours_on_existing,
 );

@@ -156,6 +156,40 @@ pub struct AddPatches<'a> {
     pub embedding: Option<Embedding>,
 }
 
+/// What [`Store::restore_sku`] does when the SKU id already exists in this database.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum OnExisting {
+    /// Fail with Conflict and change nothing.
+    #[default]
+    Refuse,
+    /// Keep the existing SKU as it is.
+    Skip,
+    /// Overwrite it (name, patches, timestamps) and drop its embeddings.
+    Replace,
+}
+
+/// A SKU brought back from a backup: its name, patches and timestamps as they were. The
+/// patches_version is always drawn fresh here: versions are per database, and one taken over from
+/// elsewhere could equal a version this database already used.
+#[derive(Debug, Clone)]
+pub struct RestoreSku<'a> {
+    pub sku_id: &'a str,
+    pub display_name: &'a str,
+    pub patches: &'a [Vec<u8>],
+    pub created_at_ms: i64,
+    pub updated_at_ms: i64,
+    pub on_existing: OnExisting,
+}
+
+/// What [`Store::restore_sku`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Restored {
+    Created(SkuRecord),
+    Replaced(SkuRecord),
+    /// The id existed and [`OnExisting::Skip`] kept it.
+    Skipped,
+}
+
 /// A claim on computing one embedding (see [`Store::claim_embedding`]).
 #[derive(Debug, Clone, Copy)]
 pub struct Claim<'a> {
@@ -182,6 +216,12 @@ pub(crate) trait Backend {
         req: &AddPatches<'_>,
         now: i64,
     ) -> impl Future<Output = Result<SkuRecord, StoreError>> + Send;
+    /// Writes a SKU from a backup in one transaction, without embeddings; Conflict if it exists
+    /// under [`OnExisting::Refuse`].
+    fn restore_sku(
+        &self,
+        req: &RestoreSku<'_>,
+    ) -> impl Future<Output = Result<Restored, StoreError>> + Send;
     fn get_sku(
         &self,
         sku_id: &str,
@@ -432,6 +472,18 @@ impl Store {
         Ok(record)
     }
 
+    /// Writes one SKU from a backup, atomically: its name, patches in order and timestamps as given,
+    /// a fresh patches_version, no embedding (the server computes those from the patches). An
+    /// existing id is refused (Conflict), skipped or replaced, as `req.on_existing` says.
+    pub async fn restore_sku(&self, req: RestoreSku<'_>) -> Result<Restored, StoreError> {
+        self.gate()?;
+        let restored = on_backend!(self, b => b.restore_sku(&req).await)?;
+        if let Restored::Created(r) | Restored::Replaced(r) = &restored {
+            self.after_write(r, None);
+        }
+        Ok(restored)
+    }
+
     /// Only after the commit: a rolled-back transaction leaves the cache as it was.
     fn after_write(&self, record: &SkuRecord, embedding: Option<Embedding>) {
         self.inner.cache.invalidate(&record.sku_id);
@@ -621,6 +673,11 @@ fn now_ms() -> i64 {
 /// Milliseconds of a claim timeout, for the SQL cut-off.
 pub(crate) fn claim_cutoff(claim: &Claim<'_>, now: i64) -> i64 {
     now.saturating_sub(i64::try_from(claim.timeout.as_millis()).unwrap_or(i64::MAX))
+}
+
+/// The Conflict [`OnExisting::Refuse`] fails with.
+pub(crate) fn exists_conflict(sku_id: &str) -> StoreError {
+    StoreError::Conflict(format!("SKU {sku_id} already exists in this registry"))
 }
 
 /// Row count to u32, saturating.

@@ -16,8 +16,9 @@ use sqlx::postgres::{PgConnectOptions, PgConnection, PgPoolOptions, PgRow};
 use sqlx::{PgPool, Row};
 
 use super::{
-    check_append, claim_cutoff, count_u32, sql, AddPatches, Backend, Claim, Embedding, RegisterSku,
-    SkuRecord, StoreConfig, StoreError, VersionedPatches, ACQUIRE_TIMEOUT,
+    check_append, claim_cutoff, count_u32, exists_conflict, sql, AddPatches, Backend, Claim,
+    Embedding, OnExisting, RegisterSku, RestoreSku, Restored, SkuRecord, StoreConfig, StoreError,
+    VersionedPatches, ACQUIRE_TIMEOUT,
 };
 
 pub(crate) struct PgBackend {
@@ -32,6 +33,16 @@ const REGISTER_SKU: &str =
      ON CONFLICT (sku_id) DO UPDATE SET display_name = excluded.display_name,
        patches_version = nextval('patches_version_seq'), updated_at_ms = excluded.updated_at_ms
      RETURNING patches_version";
+/// A SKU from a backup, with the timestamps it had there; no row if the id exists (a concurrent
+/// insert of it is waited for first).
+const RESTORE_INSERT: &str =
+    "INSERT INTO skus (sku_id, display_name, patches_version, created_at_ms, updated_at_ms)
+     VALUES ($1, $2, nextval('patches_version_seq'), $3, $4)
+     ON CONFLICT (sku_id) DO NOTHING RETURNING patches_version";
+/// Overwrites an existing SKU; the version is drawn once the row lock is held, as in REGISTER_SKU.
+const RESTORE_UPDATE: &str = "UPDATE skus SET display_name = $2,
+       patches_version = nextval('patches_version_seq'), created_at_ms = $3, updated_at_ms = $4
+     WHERE sku_id = $1 RETURNING patches_version";
 const LOCK_FOR_UPDATE: &str = "SELECT patches_version FROM skus WHERE sku_id = $1 FOR UPDATE";
 const LOCK_FOR_SHARE: &str = "SELECT patches_version FROM skus WHERE sku_id = $1 FOR SHARE";
 
@@ -122,6 +133,49 @@ impl Backend for PgBackend {
             version
         };
         Self::finish_write(tx, req.sku_id, version, req.embedding.as_ref(), now).await
+    }
+
+    async fn restore_sku(&self, req: &RestoreSku<'_>) -> Result<Restored, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let inserted: Option<i64> = sqlx::query_scalar(RESTORE_INSERT)
+            .bind(req.sku_id)
+            .bind(req.display_name)
+            .bind(req.created_at_ms)
+            .bind(req.updated_at_ms)
+            .fetch_optional(&mut *tx)
+            .await?;
+        let version = match (inserted, req.on_existing) {
+            (Some(version), _) => version,
+            (None, OnExisting::Refuse) => return Err(exists_conflict(req.sku_id)),
+            (None, OnExisting::Skip) => return Ok(Restored::Skipped),
+            (None, OnExisting::Replace) => {
+                let version: Option<i64> = sqlx::query_scalar(RESTORE_UPDATE)
+                    .bind(req.sku_id)
+                    .bind(req.display_name)
+                    .bind(req.created_at_ms)
+                    .bind(req.updated_at_ms)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+                version.ok_or_else(|| {
+                    StoreError::Conflict(format!(
+                        "SKU {} was deleted while it was being replaced; run the import again",
+                        req.sku_id
+                    ))
+                })?
+            }
+        };
+        if inserted.is_none() {
+            for stmt in [sql::DELETE_PATCHES, sql::DELETE_EMBEDDINGS] {
+                sqlx::query(stmt).bind(req.sku_id).execute(&mut *tx).await?;
+            }
+        }
+        insert_patches(&mut tx, req.sku_id, 0, req.patches).await?;
+        let record = Self::finish_write(tx, req.sku_id, version, None, req.updated_at_ms).await?;
+        Ok(if inserted.is_some() {
+            Restored::Created(record)
+        } else {
+            Restored::Replaced(record)
+        })
     }
 
     async fn get_sku(&self, sku_id: &str) -> Result<Option<SkuRecord>, StoreError> {

@@ -15,8 +15,9 @@ use sqlx::sqlite::{
 use sqlx::{Row, SqlitePool};
 
 use super::{
-    check_append, claim_cutoff, count_u32, sql, AddPatches, Backend, Claim, Embedding, RegisterSku,
-    SkuRecord, StoreConfig, StoreError, VersionedPatches, ACQUIRE_TIMEOUT,
+    check_append, claim_cutoff, count_u32, exists_conflict, sql, AddPatches, Backend, Claim,
+    Embedding, OnExisting, RegisterSku, RestoreSku, Restored, SkuRecord, StoreConfig, StoreError,
+    VersionedPatches, ACQUIRE_TIMEOUT,
 };
 
 /// Create, or (keeping created_at) rename and move to the new version. (PostgreSQL draws the
@@ -26,6 +27,13 @@ const UPSERT_SKU: &str =
      VALUES ($1, $2, $3, $4, $4)
      ON CONFLICT (sku_id) DO UPDATE SET display_name = excluded.display_name,
        patches_version = excluded.patches_version, updated_at_ms = excluded.updated_at_ms";
+
+/// A SKU from a backup, with the timestamps it had there.
+const RESTORE_INSERT: &str =
+    "INSERT INTO skus (sku_id, display_name, patches_version, created_at_ms, updated_at_ms)
+     VALUES ($1, $2, $3, $4, $5)";
+const RESTORE_UPDATE: &str = "UPDATE skus SET display_name = $2, patches_version = $3,
+       created_at_ms = $4, updated_at_ms = $5 WHERE sku_id = $1";
 
 /// How long a connection waits for another process's lock before failing with SQLITE_BUSY.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
@@ -140,6 +148,43 @@ impl Backend for SqliteBackend {
             version
         };
         Self::finish_write(tx, req.sku_id, version, req.embedding.as_ref(), now).await
+    }
+
+    async fn restore_sku(&self, req: &RestoreSku<'_>) -> Result<Restored, StoreError> {
+        // BEGIN IMMEDIATE holds the write lock from here: nothing can create the id in between.
+        let mut tx = self.write_tx().await?;
+        let exists = sqlx::query_scalar::<_, i64>(sql::VERSION_OF)
+            .bind(req.sku_id)
+            .fetch_optional(&mut *tx)
+            .await?
+            .is_some();
+        let stmt = match (exists, req.on_existing) {
+            (false, _) => RESTORE_INSERT,
+            (true, OnExisting::Refuse) => return Err(exists_conflict(req.sku_id)),
+            (true, OnExisting::Skip) => return Ok(Restored::Skipped),
+            (true, OnExisting::Replace) => RESTORE_UPDATE,
+        };
+        let version = next_version(&mut tx).await?;
+        sqlx::query(stmt)
+            .bind(req.sku_id)
+            .bind(req.display_name)
+            .bind(version)
+            .bind(req.created_at_ms)
+            .bind(req.updated_at_ms)
+            .execute(&mut *tx)
+            .await?;
+        if exists {
+            for stmt in [sql::DELETE_PATCHES, sql::DELETE_EMBEDDINGS] {
+                sqlx::query(stmt).bind(req.sku_id).execute(&mut *tx).await?;
+            }
+        }
+        insert_patches(&mut tx, req.sku_id, 0, req.patches).await?;
+        let record = Self::finish_write(tx, req.sku_id, version, None, req.updated_at_ms).await?;
+        Ok(if exists {
+            Restored::Replaced(record)
+        } else {
+            Restored::Created(record)
+        })
     }
 
     async fn get_sku(&self, sku_id: &str) -> Result<Option<SkuRecord>, StoreError> {
