@@ -33,7 +33,8 @@ pub struct DecodeLimits {
     pub min_side: u32,
 }
 
-fn sniff(bytes: &[u8]) -> Option<ImageFormat> {
+/// PNG or JPEG, by the leading bytes: the formats `decode_rgb` accepts.
+pub fn sniff(bytes: &[u8]) -> Option<ImageFormat> {
     if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
         Some(ImageFormat::Png)
     } else if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {

@@ -1,4 +1,4 @@
-//! `skupatch`: serve | segment | synth | train | export | eval.
+//! `skupatch`: serve | segment | synth | train | export | eval | registry.
 
 use std::path::PathBuf;
 
@@ -39,6 +39,8 @@ enum Command {
     Export(ExportArgs),
     /// COCO-style evaluation of a checkpoint on a dataset directory.
     Eval(skupatch::eval::command::EvalArgs),
+    /// Back up and restore the SKU registry: export, import, verify, backup (docs/RELIABILITY.md).
+    Registry(skupatch::store::backup::RegistryArgs),
 }
 
 #[derive(clap::Args)]
@@ -208,6 +210,7 @@ fn main() -> Result<()> {
             println!("{}", report.to_json_pretty()?);
             Ok(())
         }
+        Command::Registry(a) => skupatch::store::backup::run(a),
     }
 }
 

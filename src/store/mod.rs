@@ -13,6 +13,7 @@
 //! invalidation message reaching this replica in time: a write on another replica is seen by the
 //! very next read here.
 
+pub mod backup;
 mod cache;
 mod postgres;
 mod sqlite;
