@@ -129,14 +129,20 @@ pub fn free_port() -> u16 {
         .port()
 }
 
-/// `skupatch serve` as a child process on a SQLite file, its log in `log`.
+/// `skupatch serve` as a child process on a registry database, its log in `log`.
 pub struct ServerProcess {
     pub child: Child,
     pub addr: String,
 }
 
 impl ServerProcess {
+    /// On the SQLite file `db`.
     pub fn spawn(db: &Path, log: &Path, extra: &[&str]) -> Self {
+        Self::spawn_on(&format!("sqlite://{}?mode=rwc", db.display()), log, extra)
+    }
+
+    /// On any registry URL, SQLite or PostgreSQL.
+    pub fn spawn_on(database: &str, log: &Path, extra: &[&str]) -> Self {
         let addr = format!("127.0.0.1:{}", free_port());
         let log = std::fs::OpenOptions::new()
             .create(true)
@@ -146,7 +152,7 @@ impl ServerProcess {
         let child = Command::new(env!("CARGO_BIN_EXE_skupatch"))
             .arg("serve")
             .args(["--listen", &addr])
-            .args(["--database", &format!("sqlite://{}?mode=rwc", db.display())])
+            .args(["--database", database])
             .arg("--model")
             .arg(model_dir())
             .args(extra)

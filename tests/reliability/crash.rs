@@ -1,13 +1,15 @@
-//! Crash consistency on SQLite: writers from several clients, `kill -9` of the real server at random
-//! moments, restart, and a check of every SKU against what was acknowledged. The short form runs
-//! 3 kills; `scripts/crash.sh` sets CRASH_KILLS (>= 50) for the long form.
+//! Crash consistency: writers from several clients, `kill -9` of the real server at random moments,
+//! restart, and a check of every SKU against what was acknowledged. On SQLite by default;
+//! CRASH_DATABASE=postgres runs it on a fresh database of SKUPATCH_TEST_POSTGRES_URL's server (there
+//! the kill cuts the server's connections mid-transaction). The short form runs 3 kills;
+//! `scripts/crash.sh` sets CRASH_KILLS (>= 50) for the long form.
 //!
 //! Each writer owns its SKUs, so the expected state of a SKU is exactly its acknowledged writes. A
 //! write cut off by the kill is ambiguous: after restart the SKU must be in the state before it or
 //! the state after it, nothing in between.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use rand::rngs::SmallRng;
@@ -15,7 +17,7 @@ use rand::{Rng, SeedableRng};
 use sha2::{Digest, Sha256};
 use skupatch::proto::{AddPatchesRequest, DeleteSkuRequest};
 use sqlx::sqlite::{SqliteConnectOptions, SqlitePoolOptions};
-use sqlx::Row;
+use sqlx::Connection;
 use tonic::Code;
 
 use crate::common::*;
@@ -122,8 +124,90 @@ async fn writer(
     }
 }
 
+/// Every SKU's patch hashes in order, as stored.
+type Stored = BTreeMap<String, Vec<[u8; 32]>>;
+
+/// The same text on both backends.
+const EMPTY_SKUS: &str = "SELECT COUNT(*) FROM skus s
+     WHERE NOT EXISTS (SELECT 1 FROM patches p WHERE p.sku_id = s.sku_id)";
+const ALL_IDS: &str = "SELECT sku_id FROM skus";
+const ALL_PATCHES: &str = "SELECT sku_id, data FROM patches ORDER BY sku_id, seq";
+
+/// The registry under test.
+enum Registry {
+    Sqlite(PathBuf),
+    /// A fresh database on SKUPATCH_TEST_POSTGRES_URL's server.
+    Postgres(String),
+}
+
+impl Registry {
+    async fn from_env(dir: &Path) -> Self {
+        match std::env::var("CRASH_DATABASE").as_deref() {
+            Err(_) | Ok("sqlite") => Self::Sqlite(dir.join("crash.db")),
+            Ok("postgres") => {
+                let admin = crate::support::postgres_admin_url("crash on PostgreSQL")
+                    .expect("CRASH_DATABASE=postgres needs SKUPATCH_TEST_POSTGRES_URL");
+                Self::Postgres(crate::support::fresh_database(&admin).await)
+            }
+            Ok(other) => panic!("CRASH_DATABASE={other}: give sqlite or postgres"),
+        }
+    }
+
+    fn url(&self) -> String {
+        match self {
+            Self::Sqlite(db) => format!("sqlite://{}?mode=rwc", db.display()),
+            Self::Postgres(url) => url.clone(),
+        }
+    }
+
+    fn name(&self) -> &'static str {
+        match self {
+            Self::Sqlite(_) => "SQLite",
+            Self::Postgres(_) => "PostgreSQL",
+        }
+    }
+
+    async fn read(&self) -> Stored {
+        match self {
+            Self::Sqlite(db) => read_sqlite(db).await,
+            Self::Postgres(url) => read_pg(url).await,
+        }
+    }
+}
+
+fn assemble(ids: Vec<String>, patches: Vec<(String, Vec<u8>)>) -> Stored {
+    let mut out: Stored = ids.into_iter().map(|id| (id, Vec::new())).collect();
+    for (id, data) in patches {
+        out.get_mut(&id)
+            .expect("patches of an unknown SKU")
+            .push(hash(&data));
+    }
+    out
+}
+
+/// Every SKU as PostgreSQL holds it. Its foreign keys and page checksums are its own business; what
+/// is checked here is what the service must keep: no SKU without patches, every write as acked.
+async fn read_pg(url: &str) -> Stored {
+    let mut conn = sqlx::PgConnection::connect(url).await.unwrap();
+    let empty: i64 = sqlx::query_scalar(EMPTY_SKUS)
+        .fetch_one(&mut conn)
+        .await
+        .unwrap();
+    assert_eq!(empty, 0, "SKUs without patches");
+    let ids = sqlx::query_scalar(ALL_IDS)
+        .fetch_all(&mut conn)
+        .await
+        .unwrap();
+    let patches = sqlx::query_as(ALL_PATCHES)
+        .fetch_all(&mut conn)
+        .await
+        .unwrap();
+    conn.close().await.ok();
+    assemble(ids, patches)
+}
+
 /// Every SKU as the database holds it, after checking the file itself.
-async fn read_db(db: &Path) -> BTreeMap<String, Vec<[u8; 32]>> {
+async fn read_sqlite(db: &Path) -> Stored {
     let opts = SqliteConnectOptions::new().filename(db).read_only(true);
     let pool = SqlitePoolOptions::new()
         .max_connections(1)
@@ -140,42 +224,19 @@ async fn read_db(db: &Path) -> BTreeMap<String, Vec<[u8; 32]>> {
         .await
         .unwrap();
     assert!(fk.is_empty(), "{} foreign key violations", fk.len());
-    let empty: i64 = sqlx::query_scalar(
-        "SELECT COUNT(*) FROM skus s WHERE NOT EXISTS (SELECT 1 FROM patches p WHERE p.sku_id = s.sku_id)",
-    )
-    .fetch_one(&pool)
-    .await
-    .unwrap();
+    let empty: i64 = sqlx::query_scalar(EMPTY_SKUS)
+        .fetch_one(&pool)
+        .await
+        .unwrap();
     assert_eq!(empty, 0, "SKUs without patches");
-    let mut out: BTreeMap<String, Vec<[u8; 32]>> = BTreeMap::new();
-    for id in sqlx::query_scalar::<_, String>("SELECT sku_id FROM skus")
-        .fetch_all(&pool)
-        .await
-        .unwrap()
-    {
-        out.insert(id, Vec::new());
-    }
-    for row in sqlx::query("SELECT sku_id, data FROM patches ORDER BY sku_id, seq")
-        .fetch_all(&pool)
-        .await
-        .unwrap()
-    {
-        let id: String = row.get(0);
-        let data: Vec<u8> = row.get(1);
-        out.get_mut(&id)
-            .expect("patches of an unknown SKU")
-            .push(hash(&data));
-    }
+    let ids = sqlx::query_scalar(ALL_IDS).fetch_all(&pool).await.unwrap();
+    let patches = sqlx::query_as(ALL_PATCHES).fetch_all(&pool).await.unwrap();
     pool.close().await;
-    out
+    assemble(ids, patches)
 }
 
 /// Compares the database with the expectations, resolving the writes cut off by the kill.
-fn check(
-    db: &BTreeMap<String, Vec<[u8; 32]>>,
-    all: &mut BTreeMap<String, Expected>,
-    t: &mut Tally,
-) {
+fn check(db: &Stored, all: &mut BTreeMap<String, Expected>, t: &mut Tally) {
     for (id, exp) in all.iter_mut() {
         let got: SkuState = db.get(id).cloned();
         let pending = exp.pending.take();
@@ -218,10 +279,10 @@ async fn kill_9_loses_no_acknowledged_write() {
                 .unwrap()
                 .as_nanos() as u64
         });
-    println!("crash: {kills} kills, CRASH_SEED={seed}");
     let mut rng = SmallRng::seed_from_u64(seed);
     let dir = tempfile::tempdir().unwrap();
-    let db = dir.path().join("crash.db");
+    let db = Registry::from_env(dir.path()).await;
+    println!("crash: {kills} kills on {}, CRASH_SEED={seed}", db.name());
     let log = dir.path().join("server.log");
     let mut all: BTreeMap<String, Expected> = (0..WRITERS * SKUS_PER_WRITER)
         .map(|i| {
@@ -234,7 +295,7 @@ async fn kill_9_loses_no_acknowledged_write() {
     let mut t = Tally::default();
     let started = Instant::now();
     for round in 0..kills {
-        let mut server = ServerProcess::spawn(&db, &log, &[]);
+        let mut server = ServerProcess::spawn_on(&db.url(), &log, &[]);
         server.ready().await;
         let writers: Vec<_> = (0..WRITERS)
             .map(|w| {
@@ -256,12 +317,12 @@ async fn kill_9_loses_no_acknowledged_write() {
             t.acknowledged += acked;
             all.extend(mine);
         }
-        let state = read_db(&db).await;
+        let state = db.read().await;
         check(&state, &mut all, &mut t);
     }
 
     // After the last restart every registered SKU segments (embeddings rebuilt where needed).
-    let mut server = ServerProcess::spawn(&db, &log, &[]);
+    let mut server = ServerProcess::spawn_on(&db.url(), &log, &[]);
     let ch = server.ready().await;
     let registered: Vec<String> = all
         .iter()
@@ -276,11 +337,12 @@ async fn kill_9_loses_no_acknowledged_write() {
     }
     server.signal("TERM");
     server.wait_exit(Duration::from_secs(60)).await;
-    let state = read_db(&db).await;
+    let state = db.read().await;
     check(&state, &mut all, &mut t);
     println!(
-        "crash: {} kills, {} writes acknowledged, {} cut off by a kill ({} of them applied), \
+        "crash ({}): {} kills, {} writes acknowledged, {} cut off by a kill ({} of them applied), \
          {} writes lost, {} SKUs segmented after the last restart, {:.0} s",
+        db.name(),
         t.kills,
         t.acknowledged,
         t.cut_off,

@@ -7,3 +7,5 @@ mod crash;
 mod fuzz;
 mod overload;
 mod restart;
+#[path = "../support/mod.rs"]
+mod support;
