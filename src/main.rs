@@ -1,4 +1,4 @@
-//! `skupatch`: serve | segment | synth | train | export | eval.
+//! `skupatch`: serve | segment | synth | train | export | eval | registry.
 
 use std::path::PathBuf;
 
@@ -40,6 +40,8 @@ enum Command {
     Export(ExportArgs),
     /// COCO-style evaluation of a checkpoint on a dataset directory.
     Eval(skupatch::eval::command::EvalArgs),
+    /// Back up and restore the SKU registry: export, import, verify, backup (docs/RELIABILITY.md).
+    Registry(skupatch::store::backup::RegistryArgs),
 }
 
 #[derive(clap::Args)]
@@ -215,6 +217,7 @@ fn main() -> Result<()> {
             println!("{}", report.to_json_pretty()?);
             Ok(())
         }
+        Command::Registry(a) => skupatch::store::backup::run(a),
     }
 }
 
