@@ -10,6 +10,7 @@
 //! (specular spots) for `--art-dir` and `--realism`.
 
 pub mod art;
+pub mod artwork;
 pub mod bin;
 pub mod camera;
 pub mod color;
@@ -263,7 +264,7 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthSummary> {
     if let Some(lib) = &library {
         tracing::info!(?lib, split = %cfg.split, "artwork library");
     }
-    let art = texture::ArtSources {
+    let art = artwork::ArtSources {
         photos: &photos,
         library: library.as_ref(),
         library_share: cfg.art_share,

@@ -3,8 +3,9 @@
 
 use rand::Rng;
 
+use super::artwork::{self, ArtSources};
 use super::color::{self, Rgb};
-use super::texture::{self, ArtSources, Texture};
+use super::texture::Texture;
 
 /// How a product looks from a top-down bin camera.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -135,7 +136,7 @@ fn new_sku<R: Rng>(name: String, rng: &mut R, art: &ArtSources) -> Sku {
         ),
         _ => (256, ((256.0 * half[1] / half[0]) as usize).clamp(48, 256)),
     };
-    let face = texture::packaging(rng, tw, th, art);
+    let face = artwork::face(rng, tw, th, art);
     let material = match shape {
         Shape::Lying { bottle: true } => color::hsv(
             rng.random_range(0.2..0.6),

@@ -171,37 +171,14 @@ impl Texture {
     }
 }
 
-/// What the artwork may borrow from: real photos of this split (may be empty), and the artwork
-/// library that composes a share `library_share` of the faces.
-pub struct ArtSources<'a> {
-    pub photos: &'a [Texture],
-    pub library: Option<&'a super::art::ArtLibrary>,
-    pub library_share: f32,
-}
-
-impl<'a> ArtSources<'a> {
-    /// Procedural artwork and `photos` only.
-    pub fn photos(photos: &'a [Texture]) -> Self {
-        Self {
-            photos,
-            library: None,
-            library_share: 0.0,
-        }
-    }
-}
-
-/// Draws one packaging face of `w`x`h` texels.
-pub fn packaging<R: Rng>(rng: &mut R, w: usize, h: usize, src: &ArtSources) -> Texture {
-    if let Some(lib) = src.library {
-        if rng.random_bool(src.library_share as f64) {
-            return super::layout::compose(rng, w, h, lib);
-        }
-    }
+/// Draws one procedural packaging face of `w`x`h` texels, now and then on a crop of one of `photos`
+/// (real photos of this split; may be empty).
+pub fn packaging<R: Rng>(rng: &mut R, w: usize, h: usize, photos: &[Texture]) -> Texture {
     let (wf, hf) = (w as f32, h as f32);
     let base = color::packaging(rng);
-    let use_photo = !src.photos.is_empty() && rng.random_bool(0.3);
+    let use_photo = !photos.is_empty() && rng.random_bool(0.3);
     let mut t = if use_photo {
-        let p = &src.photos[rng.random_range(0..src.photos.len())];
+        let p = &photos[rng.random_range(0..photos.len())];
         Texture::crop_of(p, w, h, rng)
     } else {
         background(rng, w, h, base)
@@ -234,8 +211,8 @@ pub fn packaging<R: Rng>(rng: &mut R, w: usize, h: usize, src: &ArtSources) -> T
             rng.random_range(0.3..0.7) * hf,
         );
         let r = rng.random_range(0.15..0.35) * wf.min(hf);
-        let window = if !src.photos.is_empty() && rng.random_bool(0.6) {
-            let p = &src.photos[rng.random_range(0..src.photos.len())];
+        let window = if !photos.is_empty() && rng.random_bool(0.6) {
+            let p = &photos[rng.random_range(0..photos.len())];
             Texture::crop_of(p, (2.0 * r) as usize + 1, (2.0 * r) as usize + 1, rng)
         } else {
             let c = color::packaging(rng);
@@ -554,9 +531,8 @@ mod tests {
 
     #[test]
     fn packaging_is_deterministic_and_not_flat() {
-        let src = ArtSources::photos(&[]);
-        let a = packaging(&mut SmallRng::seed_from_u64(5), 128, 96, &src);
-        let b = packaging(&mut SmallRng::seed_from_u64(5), 128, 96, &src);
+        let a = packaging(&mut SmallRng::seed_from_u64(5), 128, 96, &[]);
+        let b = packaging(&mut SmallRng::seed_from_u64(5), 128, 96, &[]);
         assert_eq!(a.data, b.data);
         assert_eq!((a.w, a.h), (128, 96));
         let m = a.mean();
