@@ -23,7 +23,10 @@ use skupatch::model::kernels::depthwise::{
 };
 use skupatch::model::swin::{gelu, SwinConfig, SwinT, WindowBlock, WindowBlockConfig};
 
-/// (best, median) wall time in ms of `reps` runs after a warm-up.
+#[path = "support/timing.rs"]
+mod timing;
+
+/// (best, median) wall time in ms of `reps` runs after a warm-up, of a fallible step.
 fn time_ms(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<(f64, f64)> {
     f()?;
     let mut runs = Vec::with_capacity(reps);
@@ -231,13 +234,7 @@ fn swin(iters: usize) -> Result<()> {
 
 fn main() -> Result<()> {
     skupatch::cpu_tuning::tune_process(0);
-    let argv: Vec<String> = std::env::args().collect();
-    let iters = argv
-        .iter()
-        .position(|a| a == "--iters")
-        .and_then(|i| argv.get(i + 1))
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(9);
+    let iters = timing::flag("--iters", 9);
     trunk(iters)?;
     layer_breakdown(iters.min(5))?;
     swin(iters)

@@ -11,7 +11,6 @@
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use std::path::PathBuf;
-use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -20,18 +19,9 @@ use skupatch::model::net::SkuPatchNet;
 use skupatch::model::sampling::bilinear_sample;
 use skupatch::model::swin::{WindowBlock, WindowBlockConfig};
 
-fn median_ms(iters: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut t: Vec<f64> = (0..iters)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
-}
+#[path = "support/timing.rs"]
+mod timing;
+use timing::median_ms;
 
 struct Row {
     name: String,

@@ -11,8 +11,6 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[path = "../tests/support/mask_shapes.rs"]
 mod mask_shapes;
 
-use std::time::Instant;
-
 use skupatch::inference::postprocess::{
     instances, Letterbox, PostprocessConfig, RawDetections, DEFAULT_NMS_IOU,
 };
@@ -44,19 +42,9 @@ fn ten_detections(lb: &Letterbox, codec: &MaskCodec) -> RawDetections {
     raw
 }
 
-/// (median, best) wall time in ms of `iters` runs after one warm-up run.
-fn time_ms(iters: usize, mut f: impl FnMut()) -> (f64, f64) {
-    f();
-    let mut t: Vec<f64> = (0..iters.max(1))
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64() * 1e3
-        })
-        .collect();
-    t.sort_by(f64::total_cmp);
-    (t[t.len() / 2], t[0])
-}
+#[path = "support/timing.rs"]
+mod timing;
+use timing::time_ms;
 
 fn postprocess_table(iters: usize) {
     let codec = MaskCodec::new(MaskCodecConfig::default());
@@ -148,13 +136,7 @@ fn codec_table() {
 }
 
 fn main() {
-    let argv: Vec<String> = std::env::args().collect();
-    let iters = argv
-        .iter()
-        .position(|a| a == "--iters")
-        .and_then(|i| argv.get(i + 1))
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(20);
+    let iters = timing::flag("--iters", 20);
     postprocess_table(iters);
     codec_table();
 }

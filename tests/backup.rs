@@ -5,14 +5,16 @@
 
 mod support;
 
-use std::io::Cursor;
+#[path = "support/images.rs"]
+mod images;
+use images::png;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use image::{ImageFormat, Rgb, RgbImage};
+use image::{Rgb, RgbImage};
 use skupatch::api::{self, RunningServer};
 use skupatch::config::ServeConfig;
 use skupatch::proto::segmenter_client::SegmenterClient;
@@ -41,13 +43,6 @@ async fn open(url: &str) -> Store {
     })
     .await
     .unwrap_or_else(|e| panic!("opening {url}: {e}"))
-}
-
-fn png(img: &RgbImage) -> Vec<u8> {
-    let mut out = Vec::new();
-    img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png)
-        .unwrap();
-    out
 }
 
 /// A boxed product, checkered in two colours that `hue` shifts; its bytes differ for every

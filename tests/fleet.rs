@@ -8,13 +8,15 @@
 
 mod support;
 
-use std::io::Cursor;
+#[path = "support/images.rs"]
+mod images;
+use images::png;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use base64::Engine as _;
-use image::{ImageFormat, Rgb, RgbImage};
+use image::{Rgb, RgbImage};
 use skupatch::proto::segmenter_client::SegmenterClient;
 use skupatch::proto::sku_registry_client::SkuRegistryClient;
 use skupatch::proto::*;
@@ -148,13 +150,6 @@ async fn channel(url: &str) -> Channel {
         .unwrap()
         .connect_timeout(Duration::from_secs(2))
         .connect_lazy()
-}
-
-fn png(img: &RgbImage) -> Vec<u8> {
-    let mut out = Vec::new();
-    img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png)
-        .unwrap();
-    out
 }
 
 /// A product: a striped rectangle with a dot, on grey (as in tests/service.rs).

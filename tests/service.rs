@@ -16,6 +16,10 @@ use skupatch::rle::Rle;
 use tonic::transport::Channel;
 use tonic::Code;
 
+#[path = "support/images.rs"]
+mod images;
+use images::png;
+
 fn model_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("models/cpu")
 }
@@ -50,13 +54,6 @@ async fn clients(server: &RunningServer) -> (SkuRegistryClient<Channel>, Segment
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20),
     )
-}
-
-fn png(img: &RgbImage) -> Vec<u8> {
-    let mut out = Vec::new();
-    img.write_to(&mut Cursor::new(&mut out), ImageFormat::Png)
-        .unwrap();
-    out
 }
 
 /// A product: a striped rectangle with a dot, on grey.
