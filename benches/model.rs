@@ -29,6 +29,70 @@ struct Row {
     gflop: Option<f64>,
 }
 
+/// On up to five hard bins of a dataset whose images carry `query_skus` (the shared dev set's
+/// format): median ms of a forward pass for the first asked SKU and for all of them, and the mean
+/// number asked. None when the directory is not there.
+fn real_bins(
+    net: &SkuPatchNet,
+    cfg: &ModelConfig,
+    opts: &skupatch::model::forward_options::ForwardOptions,
+    dir: &std::path::Path,
+    iters: usize,
+) -> anyhow::Result<Option<(f64, f64, f64)>> {
+    use skupatch::model::preprocess::{image_to_canvas, patch_to_tensor};
+    let Ok(text) = std::fs::read(dir.join("annotations.json")) else {
+        return Ok(None);
+    };
+    let coco: serde_json::Value = serde_json::from_slice(&text)?;
+    let images = coco["images"].as_array().cloned().unwrap_or_default();
+    let hard: Vec<&serde_json::Value> = images
+        .iter()
+        .filter(|i| {
+            i["difficulty"] == "hard" && i["query_skus"].as_array().is_some_and(|q| q.len() >= 2)
+        })
+        .take(5)
+        .collect();
+    if hard.is_empty() {
+        return Ok(None);
+    }
+    let (mut one, mut all, mut asked) = (Vec::new(), Vec::new(), 0usize);
+    for image in hard {
+        let file = image["file_name"].as_str().unwrap_or_default();
+        let rgb = image::open(dir.join("images").join(file))?.to_rgb8();
+        let (scene, _) = image_to_canvas(&rgb, cfg.canvas);
+        let scene = scene.unsqueeze(0)?;
+        let mut embs = Vec::new();
+        for sku in image["query_skus"].as_array().into_iter().flatten() {
+            let sku_dir = dir.join("patches").join(sku.as_str().unwrap_or_default());
+            let mut files: Vec<PathBuf> = std::fs::read_dir(&sku_dir)?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .collect();
+            files.sort();
+            let patches = files
+                .iter()
+                .take(5)
+                .map(|p| Ok(patch_to_tensor(&image::open(p)?.to_rgb8(), cfg.patch_size)))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            embs.push(net.embed_patches(&Tensor::stack(&patches, 0)?)?);
+        }
+        let refs: Vec<_> = embs.iter().collect();
+        asked += refs.len();
+        one.push(median_ms(iters, || {
+            net.forward_scenes(&scene, &[0], &refs[..1], opts).unwrap();
+        }));
+        let scene_of = vec![0; refs.len()];
+        all.push(median_ms(iters, || {
+            net.forward_scenes(&scene, &scene_of, &refs, opts).unwrap();
+        }));
+    }
+    let med = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let n = one.len() as f64;
+    Ok(Some((med(one), med(all), asked as f64 / n)))
+}
+
 fn main() -> anyhow::Result<()> {
     skupatch::cpu_tuning::tune_process(0);
     let argv: Vec<String> = std::env::args().collect();
@@ -144,6 +208,24 @@ fn main() -> anyhow::Result<()> {
         rows.push(Row {
             name: "forward 4 SKUs of one scene (shared trunk)".into(),
             ms,
+            gflop: None,
+        });
+    }
+
+    // Real bins: hard dev-set scenes with the SKUs their query asks for (`--real DIR`, default the
+    // shared dev set when it is there), one SKU against all of them.
+    let real_dir = arg("--real")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("../shared/devset/skupatch_dev_v1"));
+    if let Some((one, all, skus)) = real_bins(&net, &cfg, &opts, &real_dir, iters.min(5))? {
+        rows.push(Row {
+            name: "real hard bin, 1 SKU (median of 5 bins)".into(),
+            ms: one,
+            gflop: None,
+        });
+        rows.push(Row {
+            name: format!("real hard bin, all {skus:.1} asked SKUs (median)"),
+            ms: all,
             gflop: None,
         });
     }
