@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Fuzzing, long form: the property tests of tests/reliability/fuzz.rs (image decoding, RLE against a
 # naive reference, validation, protobuf and the gRPC boundary) with a large PROPTEST_CASES, repeated
-# with fresh random seeds until DURATION (default 1h) is spent. A round that panics, fails or runs past
+# with fresh random seeds (proptest's own, and FUZZ_SEED for the gRPC boundary's messages) until
+# DURATION (default 1h) is spent. A round that panics, fails or runs past
 # 30 minutes (a hang) stops the run.
 # Usage: scripts/fuzz.sh [duration=1h] [cases per property per round=20000]
 set -euo pipefail
@@ -15,7 +16,7 @@ start=$(date +%s)
 rounds=0
 while [ $(( $(date +%s) - start )) -lt "$secs" ]; do
   log=$(mktemp)
-  if ! PROPTEST_CASES=$cases timeout 30m nice -n 15 cargo test -q --test reliability fuzz:: -- --nocapture >"$log" 2>&1; then
+  if ! FUZZ_SEED=$(( (RANDOM << 15) | RANDOM )) PROPTEST_CASES=$cases timeout 30m nice -n 15 cargo test -q --test reliability fuzz:: -- --nocapture >"$log" 2>&1; then
     tail -n 60 "$log"
     echo "FUZZ FAILED in round $((rounds + 1)) (exit above; timeout = hang)"
     exit 1

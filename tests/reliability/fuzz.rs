@@ -462,7 +462,12 @@ async fn random_bytes_at_the_grpc_boundary_get_a_status() {
     let (send, conn) = h2::client::handshake(tcp).await.unwrap();
     tokio::spawn(conn);
     let mut send = send.ready().await.unwrap();
-    let mut rng = SmallRng::seed_from_u64(cases as u64);
+    // `scripts/fuzz.sh` gives every round its own seed; a plain test run repeats one.
+    let seed = std::env::var("FUZZ_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(cases as u64);
+    let mut rng = SmallRng::seed_from_u64(seed);
     let mut codes = std::collections::BTreeMap::new();
     for i in 0..cases {
         let method = methods[i % methods.len()];
@@ -510,7 +515,7 @@ async fn random_bytes_at_the_grpc_boundary_get_a_status() {
             .or_insert(0) += 1;
         send = send.ready().await.unwrap();
     }
-    println!("grpc boundary: {cases} random messages, grpc-status counts {codes:?}");
+    println!("grpc boundary: {cases} random messages (seed {seed}), grpc-status counts {codes:?}");
     segmenter(&ch)
         .segment(segment_req(scene(), &["f-0".to_string()]))
         .await
