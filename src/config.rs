@@ -88,7 +88,7 @@ pub struct ServeConfig {
     #[arg(long, env = "SKUPATCH_DEFAULT_SCORE_THRESHOLD", value_parser = crate::inference::config::parse_unit_interval)]
     pub default_score_threshold: Option<f32>,
     /// Queries per item the checkpoint's mask refinement head refines (unset: the checkpoint's, 10;
-    /// 0: off, DCT masks only, ~15-20 ms less per forward pass at batch 1 on 2 cores, coarser masks).
+    /// 0: off, DCT masks only, a faster forward pass, coarser masks).
     #[arg(long, env = "SKUPATCH_REFINE_TOP")]
     pub refine_top: Option<usize>,
     /// Instances per request when a request leaves max_instances 0.

@@ -6,18 +6,15 @@
 /// Spin iterations of candle's barrier-pool workers before they park (candle's default is 25,000), for
 /// when `CANDLE_NUM_THREADS` > 1 gives that pool workers.
 /// On 2 cores an idle worker that spins takes the core from the rayon/gemm threads doing the next
-/// matmul. 60 forward passes (`benches/model.rs --loop-forward 60`, runs alternated) used 7.5, 7.4,
-/// 8.2 and 7.2 s of CPU with the default, 6.2, 5.9, 7.6 and 6.7 s at 2,000; wall time on this shared
-/// machine was too noisy to rank them.
+/// matmul; fewer spins used less CPU (docs/ARCHITECTURE.md, "Measured choices").
 pub const CANDLE_SPIN_LIMIT: &str = "2000";
 
 /// Threads of candle's elementwise pool (`CANDLE_NUM_THREADS`; 1 = the calling thread alone, no
 /// workers). candle hands every elementwise op over 64K elements (a 576 x 128 token map already) to
 /// that pool: it wakes a parked worker and takes one process-wide lock, so the network's own parallel
 /// branches (`rayon::join`) queue behind each other, and on 2 cores the wake costs more than the split
-/// saves. Matmuls keep both cores (they size themselves from `RAYON_NUM_THREADS`). Alternated runs,
-/// training paused: batch-1 forward ~95 -> ~80 ms wall (~126 -> ~106 ms CPU), batch 8 ~550 -> ~530 ms,
-/// a training step unchanged within the noise. Applied up to [`SMALL_MACHINE_CORES`] physical cores;
+/// saves (docs/ARCHITECTURE.md). Matmuls keep both cores (they size themselves from
+/// `RAYON_NUM_THREADS`). Applied up to [`SMALL_MACHINE_CORES`] physical cores;
 /// larger machines keep candle's pool, where splitting big ops can pay.
 pub const ELEMENTWISE_THREADS: &str = "1";
 

@@ -53,7 +53,7 @@ impl SegmenterService {
             cfg.default_score_threshold
                 .unwrap_or_else(|| engine.pipeline.inference().default_score_threshold())
         });
-        // Capacity first: a refusal must not cost a decode (it took ~150 ms when it did).
+        // Capacity first: a refusal must not cost a decode.
         let n_items = req.sku_ids.len() * if req.mirror { 2 } else { 1 };
         let reservation = self
             .state

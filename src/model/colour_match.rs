@@ -2,9 +2,8 @@
 //! comparison of each scene cell's mean colour with a palette of the patches' colours, embedded by a
 //! small MLP and added to the image tokens before the encoder.
 //!
-//! Why: after the colour tokens (`model::colour`) the shipped checkpoint's largest error was still
-//! another SKU (42 % of detections at its operating threshold on held-out easy scenes, 44 % on hard
-//! ones), mostly recoloured look-alikes: same artwork and shape, another hue. Colour tokens give the
+//! Why: after the colour tokens (`model::colour`) the largest error was still another SKU, mostly
+//! recoloured look-alikes: same artwork and shape, another hue (docs/ARCHITECTURE.md). Colour tokens give the
 //! network each token's colour, but it must *learn* to compare it with the patch's through attention
 //! over d-dim mixtures. Here the comparison is computed: nearest palette distance in RGB and in
 //! chromaticity (r, g, b over their sum: a hue shift moves it, a darker light does not) and soft
