@@ -10,13 +10,12 @@ mod support;
 
 #[path = "support/images.rs"]
 mod images;
-use images::png;
+use images::{patches, png, scene};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use base64::Engine as _;
-use image::{Rgb, RgbImage};
 use skupatch::proto::segmenter_client::SegmenterClient;
 use skupatch::proto::sku_registry_client::SkuRegistryClient;
 use skupatch::proto::*;
@@ -152,34 +151,9 @@ async fn channel(url: &str) -> Channel {
         .connect_lazy()
 }
 
-/// A product: a striped rectangle with a dot, on grey (as in tests/service.rs).
-fn product(w: u32, h: u32, hue: u8) -> RgbImage {
-    RgbImage::from_fn(w, h, |x, y| {
-        let (cx, cy) = (w as i32 / 2, h as i32 / 2);
-        let d = (x as i32 - cx).pow(2) + (y as i32 - cy).pow(2);
-        if d < (w.min(h) as i32 / 5).pow(2) {
-            Rgb([250, 250, 250])
-        } else if (y / 6) % 2 == 0 {
-            Rgb([hue, 40, 255 - hue])
-        } else {
-            Rgb([255 - hue / 2, hue, 60])
-        }
-    })
-}
-
-fn patches(n: usize, hue: u8) -> Vec<Vec<u8>> {
-    (0..n)
-        .map(|i| png(&product(96 + 8 * i as u32, 96, hue)))
-        .collect()
-}
-
-fn scene() -> Vec<u8> {
-    let mut img = RgbImage::from_pixel(640, 480, Rgb([70, 80, 95]));
-    let item = product(120, 90, 200);
-    for (x0, y0) in [(40, 50), (300, 80), (150, 300), (420, 320)] {
-        image::imageops::overlay(&mut img, &item, x0, y0);
-    }
-    png(&img)
+/// The bin image, as PNG.
+fn scene_png() -> Vec<u8> {
+    png(&scene(200))
 }
 
 fn segment_req(image: &[u8], sku: &str) -> SegmentRequest {
@@ -263,7 +237,7 @@ async fn two_replicas_share_one_postgres_registry() {
         .wait_health(ServingStatus::Serving, Duration::from_secs(240))
         .await;
     println!("both replicas SERVING (a after {ready_a:?}, b {ready_b:?} later)");
-    let image = scene();
+    let image = scene_png();
 
     // Register on A, segment on B (B never saw the SKU before: it reads it from PostgreSQL).
     let sku = a

@@ -18,7 +18,7 @@ use tonic::Code;
 
 #[path = "support/images.rs"]
 mod images;
-use images::png;
+use images::{patches, png, scene};
 
 fn model_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("models/cpu")
@@ -54,38 +54,6 @@ async fn clients(server: &RunningServer) -> (SkuRegistryClient<Channel>, Segment
             .max_decoding_message_size(64 << 20)
             .max_encoding_message_size(64 << 20),
     )
-}
-
-/// A product: a striped rectangle with a dot, on grey.
-fn product(w: u32, h: u32, hue: u8) -> RgbImage {
-    RgbImage::from_fn(w, h, |x, y| {
-        let stripe = (y / 6) % 2 == 0;
-        let (cx, cy) = (w as i32 / 2, h as i32 / 2);
-        let d = (x as i32 - cx).pow(2) + (y as i32 - cy).pow(2);
-        if d < (w.min(h) as i32 / 5).pow(2) {
-            Rgb([250, 250, 250])
-        } else if stripe {
-            Rgb([hue, 40, 255 - hue])
-        } else {
-            Rgb([255 - hue / 2, hue, 60])
-        }
-    })
-}
-
-fn patches(n: usize, hue: u8) -> Vec<Vec<u8>> {
-    (0..n)
-        .map(|i| png(&product(96 + 8 * i as u32, 96, hue)))
-        .collect()
-}
-
-/// A bin with a few copies of the product.
-fn scene(hue: u8) -> RgbImage {
-    let mut img = RgbImage::from_pixel(640, 480, Rgb([70, 80, 95]));
-    let item = product(120, 90, hue);
-    for (x0, y0) in [(40, 50), (300, 80), (150, 300), (420, 320)] {
-        image::imageops::overlay(&mut img, &item, x0, y0);
-    }
-    img
 }
 
 fn register(sku: &str, n: usize) -> RegisterSkuRequest {
