@@ -7,7 +7,8 @@
 //! Prints one line: calls, accepted/s, accepted and refusal latency p50/p99, other errors.
 //! Hostile sizes: `--image-megapixels 40` (a scene at the pixel limit), `--skus 16` (registered with
 //! `--register`, all asked in every call), `--mode register --patches 32 --patch-megapixels 16`
-//! (closed-loop RegisterSku calls with full-size photos).
+//! (closed-loop RegisterSku calls with full-size photos). `--pushback`: closed-loop clients wait the
+//! server's `grpc-retry-pushback-ms` (with +-25 % jitter) after a refusal, as gRPC's retry policy does.
 
 use std::io::Cursor;
 use std::sync::{Arc, Mutex};
@@ -33,6 +34,7 @@ struct Args {
     patch_megapixels: f64,
     image_megapixels: f64,
     score_threshold: f32,
+    pushback: bool,
 }
 
 fn args() -> Args {
@@ -49,6 +51,7 @@ fn args() -> Args {
         patch_megapixels: 0.0,
         image_megapixels: 0.0,
         score_threshold: 0.0,
+        pushback: false,
     };
     let argv: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -68,6 +71,11 @@ fn args() -> Args {
             "--score-threshold" => a.score_threshold = next().parse().expect("T"),
             "--register" => {
                 a.register = true;
+                i += 1;
+                continue;
+            }
+            "--pushback" => {
+                a.pushback = true;
                 i += 1;
                 continue;
             }
@@ -170,7 +178,8 @@ enum Call {
     Register(RegisterSkuRequest),
 }
 
-async fn call(ch: Channel, what: Call) -> (Result<(), Code>, f64) {
+/// The call's outcome, its latency in ms, and the server's retry pushback if it sent one.
+async fn call(ch: Channel, what: Call) -> (Result<(), Code>, f64, Option<Duration>) {
     let t = Instant::now();
     let r = match what {
         Call::Segment(req) => SegmenterClient::new(ch)
@@ -185,7 +194,20 @@ async fn call(ch: Channel, what: Call) -> (Result<(), Code>, f64) {
             .await
             .map(|_| ()),
     };
-    (r.map_err(|e| e.code()), t.elapsed().as_secs_f64() * 1e3)
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    let pushback = r.as_ref().err().and_then(|e| {
+        let v = e.metadata().get("grpc-retry-pushback-ms")?;
+        Some(Duration::from_millis(v.to_str().ok()?.parse().ok()?))
+    });
+    (r.map(|_| ()).map_err(|e| e.code()), ms, pushback)
+}
+
+/// `d` scaled by a factor in [0.75, 1.25), so clients refused together do not come back together.
+fn jittered(d: Duration, state: &mut u64) -> Duration {
+    *state = state
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    d.mul_f64(0.75 + 0.5 * ((*state >> 11) as f64 / (1u64 << 53) as f64))
 }
 
 fn main() {
@@ -215,7 +237,7 @@ async fn run(a: Args) {
                 patches: patches(5, 0.0, i),
                 display_name: String::new(),
             };
-            let (r, _) = call(channels[0].clone(), Call::Register(req)).await;
+            let (r, _, _) = call(channels[0].clone(), Call::Register(req)).await;
             if let Err(c) = r {
                 eprintln!("RegisterSku: {c:?}");
                 std::process::exit(1);
@@ -247,10 +269,15 @@ async fn run(a: Args) {
             for i in 0..a.clients {
                 let c = channels[i % channels.len()].clone();
                 let (what, stats) = (what.clone(), stats.clone());
+                let pushback = a.pushback;
+                let mut rng = i as u64 + 1;
                 tasks.push(tokio::spawn(async move {
                     while Instant::now() < end {
-                        let (r, ms) = call(c.clone(), what.clone()).await;
+                        let (r, ms, wait) = call(c.clone(), what.clone()).await;
                         stats.lock().unwrap().record(r, ms);
+                        if let (true, Some(wait)) = (pushback, wait) {
+                            tokio::time::sleep(jittered(wait, &mut rng)).await;
+                        }
                     }
                 }));
             }
@@ -266,7 +293,7 @@ async fn run(a: Args) {
                 let c = channels[n as usize % channels.len()].clone();
                 let (what, stats) = (what.clone(), stats.clone());
                 tasks.push(tokio::spawn(async move {
-                    let (r, ms) = call(c, what).await;
+                    let (r, ms, _) = call(c, what).await;
                     stats.lock().unwrap().record(r, ms);
                 }));
                 n += 1;
@@ -282,6 +309,7 @@ async fn run(a: Args) {
     let (ok, refused) = (s.ok_ms.len(), s.refused_ms.len());
     let offered = match a.mode.as_str() {
         "open" => format!("rate {:.1}/s", a.rate),
+        _ if a.pushback => format!("{} clients pushback", a.clients),
         _ => format!("{} clients", a.clients),
     };
     println!(

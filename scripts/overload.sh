@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Overload, long form: the release server with a small queue, its unloaded capacity measured first,
-# then closed-loop (64 clients, back to back, no backoff) and open-loop (4x the measured capacity)
-# load for SECONDS each, then a check that it serves normally right after.
+# then closed-loop (64 clients, back to back, no backoff), the same 64 clients honouring the server's
+# retry pushback (grpc-retry-pushback-ms, as gRPC's retry policy does) and open-loop (4x the measured
+# capacity) load for SECONDS each, then a check that it serves normally right after.
 # Prints refusal latency p50/p99, accepted throughput vs unloaded, accepted p99 vs queue x service
 # time, the server's own admission counters and its peak RSS.
 # The load generator (examples/loadgen.rs, one tokio thread) runs on the same machine and shares the
@@ -42,6 +43,8 @@ bound_ms=$(python3 -c "print($queue * $service_ms)")
 
 closed=$("$gen" --addr "$addr" --mode closed --clients 64 --seconds "$seconds")
 echo "closed x64:  $closed"
+pushback=$("$gen" --addr "$addr" --mode closed --clients 64 --pushback --seconds "$seconds")
+echo "pushback x64: $pushback"
 rate=$(python3 -c "print(round(4 * $cap, 1))")
 open=$("$gen" --addr "$addr" --mode open --rate "$rate" --seconds "$seconds")
 echo "open 4x:     $open"
@@ -49,14 +52,14 @@ after=$("$gen" --addr "$addr" --mode closed --clients 1 --seconds 5)
 echo "right after: $after"
 hwm_kb=$(awk '/VmHWM/ {print $2}' /proc/$pid/status)
 
-for name in closed open; do
+for name in closed pushback open; do
   line=${!name}
   python3 - "$name" "$cap" "$bound_ms" "$service_ms" <<PY
 import sys
 name, cap, bound, service = sys.argv[1], float(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
 kv = dict(f.split("=", 1) for f in """$line""".split() if "=" in f)
 acc = float(kv["accepted_per_s"])
-print(f"{name:6}: refusal p50 {kv['refusal_p50_ms']} ms / p99 {kv['refusal_p99_ms']} ms; "
+print(f"{name:8}: refusal p50 {kv['refusal_p50_ms']} ms / p99 {kv['refusal_p99_ms']} ms; "
       f"accepted {acc:.2f}/s = {100 * acc / cap:.0f}% of unloaded {cap:.2f}/s; "
       f"accepted p99 {kv['accepted_p99_ms']} ms vs queue x service time {bound:.0f} ms "
       f"({service:.0f} ms per call at capacity); refused {kv['refused']}, other {kv['other']}")

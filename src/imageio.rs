@@ -1,9 +1,11 @@
 //! Decoding client images safely: PNG or JPEG only, dimensions checked against a pixel limit before any
 //! pixel is decoded (decompression bombs), allocation capped, every failure a message for an operator.
+//! An EXIF orientation is applied, so a phone photo comes out the way up it was taken.
 
 use std::io::Cursor;
 
-use image::{ImageFormat, ImageReader, RgbImage};
+use image::metadata::Orientation;
+use image::{DynamicImage, ImageDecoder, ImageFormat, ImageReader, RgbImage};
 
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ImageError {
@@ -44,7 +46,7 @@ pub fn sniff(bytes: &[u8]) -> Option<ImageFormat> {
     }
 }
 
-/// Decodes PNG/JPEG bytes to 8-bit RGB within `limits`.
+/// Decodes PNG/JPEG bytes to 8-bit RGB within `limits`, turned upright by its EXIF orientation.
 pub fn decode_rgb(bytes: &[u8], limits: &DecodeLimits) -> Result<RgbImage, ImageError> {
     if bytes.is_empty() {
         return Err(ImageError::Empty);
@@ -91,8 +93,15 @@ pub fn decode_rgb(bytes: &[u8], limits: &DecodeLimits) -> Result<RgbImage, Image
     lim.max_image_height = Some(height);
     // RGBA16 is the widest decode target: 8 bytes a pixel, plus slack for the decoder.
     lim.max_alloc = Some(pixels * 8 + (16 << 20));
-    reader.limits(lim);
-    let img = reader.decode().map_err(corrupt)?;
+    reader.limits(lim.clone());
+    let mut decoder = reader.into_decoder().map_err(corrupt)?;
+    // As `ImageReader::decode` does: the output buffer counts against the allocation cap.
+    lim.reserve(decoder.total_bytes()).map_err(corrupt)?;
+    decoder.set_limits(lim).map_err(corrupt)?;
+    // A damaged EXIF block must not cost the picture: it is read as upright.
+    let orientation = decoder.orientation().unwrap_or(Orientation::NoTransforms);
+    let mut img = DynamicImage::from_decoder(decoder).map_err(corrupt)?;
+    img.apply_orientation(orientation);
     Ok(img.into_rgb8())
 }
 

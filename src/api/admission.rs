@@ -12,7 +12,7 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
@@ -90,7 +90,14 @@ pub struct Admission {
     max_queue: usize,
     reserved: Arc<Mutex<usize>>,
     refused: AtomicU64,
+    /// Moving average of the model's time per item (microseconds), for the retry pushback.
+    item_us: AtomicU64,
 }
+
+/// Before any call has been served: the shipped checkpoint's order of magnitude on 2 cores.
+const FIRST_ITEM_ESTIMATE: Duration = Duration::from_millis(100);
+/// The pushback never asks a client to wait longer than this.
+const MAX_PUSHBACK: Duration = Duration::from_secs(10);
 
 impl Admission {
     pub fn new(max_queue: usize) -> Self {
@@ -98,7 +105,25 @@ impl Admission {
             max_queue: max_queue.max(1),
             reserved: Arc::new(Mutex::new(0)),
             refused: AtomicU64::new(0),
+            item_us: AtomicU64::new(FIRST_ITEM_ESTIMATE.as_micros() as u64),
         }
+    }
+
+    /// Feeds the pushback estimate: a batch of `batch_size` items took `compute`.
+    pub fn observe_service(&self, compute: Duration, batch_size: usize) {
+        let per_item = compute.as_micros() as u64 / batch_size.max(1) as u64;
+        // An eighth of each new figure: steady under noise, a few calls to follow a change.
+        let _ = self
+            .item_us
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |old| {
+                Some((old * 7 + per_item) / 8)
+            });
+    }
+
+    /// How long until `excess` more queue places have drained, at the measured service time.
+    pub fn pushback(&self, excess: usize) -> Duration {
+        let us = self.item_us.load(Ordering::Relaxed) * excess.max(1) as u64;
+        Duration::from_micros(us).min(MAX_PUSHBACK)
     }
 
     /// Reserves `items` queue places given the batcher's current `queued` depth, or refuses at once.
@@ -109,11 +134,24 @@ impl Admission {
             drop(reserved);
             self.refused.fetch_add(1, Ordering::Relaxed);
             metrics::counter!("skupatch_refused_before_decode_total").increment(1);
-            return Err(ApiError::ResourceExhausted(format!(
-                "the inference queue is full ({waiting} of {} items waiting or being decoded, \
-                 {items} more asked); retry with backoff",
-                self.max_queue
-            )));
+            if items > self.max_queue {
+                // Waiting would not help: no retry hint.
+                return Err(ApiError::ResourceExhausted(format!(
+                    "the call needs {items} queue places (SKUs x views), more than the whole \
+                     queue ({}); ask for fewer SKUs per call or raise --max-queue",
+                    self.max_queue
+                )));
+            }
+            let retry_after = self.pushback(waiting + items - self.max_queue);
+            return Err(ApiError::Overloaded {
+                message: format!(
+                    "the inference queue is full ({waiting} of {} items waiting or being decoded, \
+                     {items} more asked); retry in {} ms or on another replica",
+                    self.max_queue,
+                    retry_after.as_millis().max(1)
+                ),
+                retry_after,
+            });
         }
         *reserved += items;
         Ok(Reservation {
@@ -160,7 +198,6 @@ impl Drop for Reservation {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::time::Duration;
 
     #[test]
     fn reservations_count_against_the_queue_until_dropped() {
@@ -168,7 +205,7 @@ mod tests {
         let r1 = a.reserve(3, 0).unwrap();
         // 3 reserved + 1 queued = full.
         let err = a.reserve(1, 1).err().unwrap();
-        assert!(matches!(err, ApiError::ResourceExhausted(_)), "{err:?}");
+        assert!(matches!(err, ApiError::Overloaded { .. }), "{err:?}");
         assert!(a.reserve(2, 0).is_err());
         let r2 = a.reserve(1, 0).unwrap();
         assert_eq!(a.reserved(), 4);
@@ -179,6 +216,30 @@ mod tests {
         assert_eq!(a.refused(), 2);
         // A call larger than the whole queue can never fit.
         assert!(a.reserve(5, 0).is_err());
+    }
+
+    #[test]
+    fn the_pushback_follows_the_measured_service_time() {
+        let a = Admission::new(2);
+        assert_eq!(a.pushback(1), FIRST_ITEM_ESTIMATE);
+        for _ in 0..64 {
+            a.observe_service(Duration::from_millis(80), 4);
+        }
+        // Converged on 20 ms an item: three items over the queue wait for three items' service.
+        let p = a.pushback(3);
+        assert!((59..=61).contains(&p.as_millis()), "{p:?}");
+        let _held = a.reserve(2, 0).unwrap();
+        match a.reserve(3, 0) {
+            Err(ApiError::Overloaded {
+                retry_after,
+                message,
+            }) => {
+                assert_eq!(retry_after, a.pushback(3));
+                assert!(message.contains("retry in"), "{message}");
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(a.pushback(10_000), MAX_PUSHBACK);
     }
 
     #[tokio::test]

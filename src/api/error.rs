@@ -14,6 +14,13 @@ pub enum ApiError {
     NotFound(String),
     #[error("{0}")]
     ResourceExhausted(String),
+    /// The inference queue is full; `retry_after` is the server's estimate of when places free up,
+    /// sent as gRPC's `grpc-retry-pushback-ms` so clients back off instead of spinning.
+    #[error("{message}")]
+    Overloaded {
+        message: String,
+        retry_after: std::time::Duration,
+    },
     #[error("{0}")]
     DeadlineExceeded(String),
     #[error("{0}")]
@@ -37,7 +44,7 @@ impl ApiError {
         match self {
             Self::InvalidArgument(_) => Code::InvalidArgument,
             Self::NotFound(_) => Code::NotFound,
-            Self::ResourceExhausted(_) => Code::ResourceExhausted,
+            Self::ResourceExhausted(_) | Self::Overloaded { .. } => Code::ResourceExhausted,
             Self::DeadlineExceeded(_) => Code::DeadlineExceeded,
             Self::Unavailable(_) => Code::Unavailable,
             Self::Aborted(_) => Code::Aborted,
@@ -53,9 +60,19 @@ impl From<ApiError> for Status {
             tracing::error!(error = %msg, "internal error");
             return Status::internal("internal error; see the server log");
         }
-        Status::new(e.code(), e.to_string())
+        let mut status = Status::new(e.code(), e.to_string());
+        if let ApiError::Overloaded { retry_after, .. } = &e {
+            let ms = retry_after.as_millis().max(1).to_string();
+            if let Ok(v) = ms.parse() {
+                status.metadata_mut().insert(RETRY_PUSHBACK, v);
+            }
+        }
+        status
     }
 }
+
+/// The trailer of gRPC's retry design (A6) that tells a client how long to wait before retrying.
+pub const RETRY_PUSHBACK: &str = "grpc-retry-pushback-ms";
 
 impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {

@@ -108,6 +108,9 @@ impl SegmenterService {
             batch_size = batch_size.max(r.batch_size as u32);
             raws.push(r.output?);
         }
+        self.state
+            .admission
+            .observe_service(compute, batch_size as usize);
         let defaults = engine.pipeline.postprocess_defaults();
         let pp = PostprocessConfig {
             score_threshold,

@@ -245,6 +245,39 @@ fn crc32(data: &[u8]) -> u32 {
     !crc
 }
 
+/// A photo stored sideways with EXIF orientation 6 (turn 90 degrees clockwise) or 8 (counter-clockwise)
+/// comes back upright: the stored left half (red) ends up on top for 6 and at the bottom for 8.
+#[test]
+fn exif_orientation_turns_the_picture_upright() {
+    let stored = DynamicImage::ImageRgb8(ImageBuffer::from_fn(64, 32, |x, _| {
+        if x < 32 {
+            image::Rgb([220, 20, 20])
+        } else {
+            image::Rgb([20, 20, 220])
+        }
+    }));
+    let jpeg = encode(stored, ImageFormat::Jpeg);
+    let red = |p: &image::Rgb<u8>| p[0] > 150 && p[2] < 90;
+    let blue = |p: &image::Rgb<u8>| p[2] > 150 && p[0] < 90;
+    for (orientation, red_on_top) in [(6u16, true), (8, false)] {
+        let img = decode_rgb(&with_exif(&jpeg, orientation), &LIMITS).unwrap();
+        assert_eq!(img.dimensions(), (32, 64), "orientation {orientation}");
+        let (top, bottom) = (img.get_pixel(16, 8), img.get_pixel(16, 56));
+        assert_eq!(
+            (red(top), blue(bottom)),
+            (red_on_top, red_on_top),
+            "orientation {orientation}: {top:?} {bottom:?}"
+        );
+        assert_eq!(
+            (blue(top), red(bottom)),
+            (!red_on_top, !red_on_top),
+            "orientation {orientation}"
+        );
+    }
+    let upright = decode_rgb(&with_exif(&jpeg, 1), &LIMITS).unwrap();
+    assert_eq!(upright.dimensions(), (64, 32));
+}
+
 proptest! {
     #![proptest_config(cases(256))]
 
@@ -252,8 +285,9 @@ proptest! {
     fn every_colour_type_and_depth_decodes(k in kind(), w in 1u32..48, h in 1u32..48, seed: u8) {
         let bytes = make(k, w, h, seed);
         let img = decode_rgb(&bytes, &LIMITS).map_err(|e| TestCaseError::fail(format!("{k:?}: {e}")))?;
-        // EXIF orientation is not applied: pixels come back as stored.
-        prop_assert_eq!(img.dimensions(), (w, h));
+        // Orientations 5-8 turn the picture a quarter: width and height swap.
+        let turned = matches!(k, Kind::JpegExif(5..=8));
+        prop_assert_eq!(img.dimensions(), if turned { (h, w) } else { (w, h) });
     }
 
     #[test]

@@ -53,6 +53,13 @@ async fn refusals_and_expired_calls_never_decode() {
     let refusal = t.elapsed();
     assert_eq!(err.code(), Code::ResourceExhausted, "{err:?}");
     assert!(err.message().contains("queue is full"), "{err:?}");
+    // It tells the client how long to back off (gRPC's retry pushback trailer).
+    let pushback: u64 = err
+        .metadata()
+        .get(skupatch::api::error::RETRY_PUSHBACK)
+        .and_then(|v| v.to_str().ok()?.parse().ok())
+        .unwrap_or_else(|| panic!("no retry pushback on {err:?}"));
+    assert!((1..=10_000).contains(&pushback), "pushback {pushback} ms");
     assert_eq!(state.admission.refused(), 1);
     assert_eq!(
         state.decode.decodes(),
