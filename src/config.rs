@@ -91,6 +91,11 @@ pub struct ServeConfig {
     /// 0: off, DCT masks only, a faster forward pass, coarser masks).
     #[arg(long, env = "SKUPATCH_REFINE_TOP")]
     pub refine_top: Option<usize>,
+    /// Local-feature verification of every instance against its SKU's photos, at this weight
+    /// (unset: the checkpoint's, off for the shipped one; 0.3 measured best; 0: off). More accurate on
+    /// hard bins, about a third fewer calls a second (README, Performance).
+    #[arg(long, env = "SKUPATCH_LOCAL_FEATURES_WEIGHT")]
+    pub local_features_weight: Option<f32>,
     /// Instances per request when a request leaves max_instances 0.
     #[arg(
         long,

@@ -12,6 +12,7 @@ pub mod dataset;
 pub mod eval;
 pub mod imageio;
 pub mod inference;
+pub mod local_features;
 pub mod machine;
 pub mod model;
 pub mod rle;

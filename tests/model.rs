@@ -6,6 +6,7 @@ use candle_core::{DType, Device, Module, Result, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use skupatch::inference::config::InferenceConfig;
 use skupatch::inference::scoring;
+use skupatch::local_features::Keypoints;
 use skupatch::model::backbone::Backbone;
 use skupatch::model::checkpoint;
 use skupatch::model::colour_match::ColourMatch;
@@ -198,9 +199,20 @@ fn embedding_bytes_round_trip_and_garbage() {
     let vm = VarMap::new();
     let net = tiny_net(&vm, &cfg);
     let p = cfg.patch_size as usize;
-    let emb = net.embed_patches(&rand_images(2, p, p, 5.0)).unwrap();
+    let mut emb = net.embed_patches(&rand_images(2, p, p, 5.0)).unwrap();
+    emb.local = vec![
+        Keypoints {
+            xy: vec![[1.0, 2.0], [3.5, 4.25]],
+            descriptors: vec![[7u8; 128], [9u8; 128]],
+        },
+        Keypoints::default(),
+    ];
     let bytes = emb.to_bytes();
     let back = PatchEmbedding::from_bytes(&bytes, &Device::Cpu).unwrap();
+    assert_eq!(back.local.len(), 2);
+    assert_eq!(back.local[0].xy, emb.local[0].xy);
+    assert_eq!(back.local[0].descriptors, emb.local[0].descriptors);
+    assert!(back.local[1].is_empty());
     assert_eq!(back.levels.len(), emb.levels.len());
     for (a, b) in emb.levels.iter().zip(&back.levels) {
         assert_eq!(a.dims(), b.dims());
@@ -230,14 +242,29 @@ fn embedding_bytes_round_trip_and_garbage() {
     assert_eq!(max_abs_diff(pa, pb), 0.0, "palette");
     assert_eq!(back.to_bytes(), bytes);
     let dev = Device::Cpu;
+    // Version-2 bytes (before local features) still load, without them.
+    let local_bytes = 4 + (4 + 2 * 8 + 2 * 128) + 4;
+    let before_local = bytes.len() - local_bytes;
+    let mut v2 = bytes[..before_local].to_vec();
+    v2[4..8].copy_from_slice(&2u32.to_le_bytes());
+    let old = PatchEmbedding::from_bytes(&v2, &dev).unwrap();
+    assert!(old.local.is_empty() && old.palette.is_some());
+    // A keypoint count past the cap is refused before allocating.
+    let mut many = bytes[..before_local].to_vec();
+    many.extend_from_slice(&1u32.to_le_bytes());
+    many.extend_from_slice(&u32::MAX.to_le_bytes());
+    assert!(
+        PatchEmbedding::from_bytes(&many, &dev).is_err(),
+        "absurd keypoints"
+    );
     // Version-1 bytes (before palettes) still load, without a palette.
     let rows = pa.dim(0).unwrap();
-    let mut v1 = bytes[..bytes.len() - 4 - rows * 12].to_vec();
+    let mut v1 = bytes[..before_local - 4 - rows * 12].to_vec();
     v1[4..8].copy_from_slice(&1u32.to_le_bytes());
     let old = PatchEmbedding::from_bytes(&v1, &dev).unwrap();
     assert!(old.palette.is_none() && old.levels.len() == emb.levels.len());
     // A palette row count past the cap is refused before allocating.
-    let mut big = bytes[..bytes.len() - 4 - rows * 12].to_vec();
+    let mut big = bytes[..before_local - 4 - rows * 12].to_vec();
     big.extend_from_slice(&u32::MAX.to_le_bytes());
     assert!(
         PatchEmbedding::from_bytes(&big, &dev).is_err(),

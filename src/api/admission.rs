@@ -237,7 +237,8 @@ mod tests {
                 assert_eq!(retry_after, a.pushback(3));
                 assert!(message.contains("retry in"), "{message}");
             }
-            other => panic!("{other:?}"),
+            Err(other) => panic!("{other:?}"),
+            Ok(_) => panic!("admitted past the queue"),
         }
         assert_eq!(a.pushback(10_000), MAX_PUSHBACK);
     }

@@ -86,16 +86,16 @@ impl Engine {
         let _turn = self.embedding.acquire().await.map_err(ApiError::internal)?;
         let engine = self.clone();
         let permit = self.decode.acquire(None).await?;
-        let (patches, tensors) = tokio::task::spawn_blocking(move || {
+        let (patches, prepared) = tokio::task::spawn_blocking(move || {
             let _permit = permit;
             // One full-size photo decoded at a time: peak memory is the largest photo, not all 32.
-            let mut tensors = Vec::with_capacity(patches.len());
+            let mut prepared = Vec::with_capacity(patches.len());
             for (i, p) in patches.iter().enumerate() {
                 let img = imageio::decode_rgb(p, &PATCH_LIMITS)
                     .map_err(|e| ApiError::invalid(format!("{field}[{}] {e}", i + first_index)))?;
-                tensors.push(engine.pipeline.patch_tensor(&img));
+                prepared.push(engine.pipeline.prepare_patch(&img));
             }
-            Ok::<_, ApiError>((patches, tensors))
+            Ok::<_, ApiError>((patches, prepared))
         })
         .await
         .map_err(ApiError::internal)??;
@@ -103,9 +103,7 @@ impl Engine {
         let embedded = self
             .batcher
             .run_between_batches(move || {
-                pipeline
-                    .embed_patch_tensors(&tensors)
-                    .map(|emb| emb.to_bytes())
+                pipeline.embed_prepared(prepared).map(|emb| emb.to_bytes())
             })?
             .await
             .map_err(|_| ApiError::internal("the model worker dropped a patch embedding"))?;

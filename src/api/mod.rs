@@ -247,21 +247,19 @@ pub async fn start(
     let loader_state = state.clone();
     let loader_readiness = readiness.clone();
     let model_dir = config.model.clone();
-    let refine_top = config.refine_top;
+    let overrides = InferenceOverrides {
+        refine_top: config.refine_top,
+        local_features_weight: config.local_features_weight,
+        ..Default::default()
+    };
     let batcher_cfg = config.batcher();
     let on_the_way = state.admission.reserved_counter();
     tokio::spawn(async move {
         let loaded = tokio::task::spawn_blocking(move || -> Result<Engine> {
             let t = Instant::now();
             let mut pipeline = Pipeline::load(&model_dir)?;
-            if let Some(top) = refine_top {
-                let overrides = InferenceOverrides {
-                    refine_top: Some(top),
-                    ..Default::default()
-                };
-                let cfg = overrides.apply(pipeline.inference())?;
-                pipeline.set_inference(cfg);
-            }
+            let cfg = overrides.apply(pipeline.inference())?;
+            pipeline.set_inference(cfg);
             let pipeline = Arc::new(pipeline);
             let engine = Engine::new(pipeline, batcher_cfg, decode);
             // Wait for a batch to fill only while admitted calls are still decoding.

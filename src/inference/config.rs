@@ -11,6 +11,7 @@ use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
 use crate::inference::scoring::ColourRescoreConfig;
+use crate::inference::verification::LocalFeatureConfig;
 use crate::model::checkpoint::CONFIG_FILE;
 use crate::model::config::ModelConfig;
 use crate::model::forward_options::{ForwardOptions, ScoreRule};
@@ -74,6 +75,9 @@ pub struct InferenceConfig {
     /// Soft-mask level at which a pixel is object (absent: 0.5).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mask_threshold: Option<f32>,
+    /// Local-feature verification of the instances (`inference::verification`; absent: off).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub local_features: Option<LocalFeatureConfig>,
 }
 
 fn plain_top_k() -> f32 {
@@ -120,6 +124,7 @@ impl InferenceConfig {
                 .map(|_| ColourRescoreConfig::default()),
             score_threshold: None,
             mask_threshold: None,
+            local_features: None,
         }
     }
 
@@ -134,6 +139,7 @@ impl InferenceConfig {
             colour_rescore: l.mask_refine.and_then(|r| r.colour_rescore),
             score_threshold: l.score_threshold,
             mask_threshold: l.mask_threshold,
+            local_features: None,
         })
     }
 
@@ -180,6 +186,9 @@ impl InferenceConfig {
             check_mask_threshold(t)?;
         }
         if let Some(c) = &self.colour_rescore {
+            c.validate()?;
+        }
+        if let Some(c) = &self.local_features {
             c.validate()?;
         }
         Ok(())
@@ -231,6 +240,13 @@ pub struct InferenceOverrides {
     /// Soft-mask level at which a pixel is object instead of the checkpoint's.
     #[arg(long)]
     pub mask_threshold: Option<f32>,
+    /// Local-feature verification's weight instead of the checkpoint's (0: off; turns it on with
+    /// the default inlier count otherwise).
+    #[arg(long)]
+    pub local_features_weight: Option<f32>,
+    /// Local-feature verification's inliers for full evidence instead of the checkpoint's.
+    #[arg(long)]
+    pub local_features_inliers: Option<usize>,
 }
 
 impl InferenceOverrides {
@@ -260,6 +276,12 @@ impl InferenceOverrides {
         if let Some(t) = self.mask_threshold {
             out.mask_threshold = Some(t);
         }
+        if self.local_features_weight.is_some() || self.local_features_inliers.is_some() {
+            let mut c = cfg.local_features.unwrap_or_default();
+            c.weight = self.local_features_weight.unwrap_or(c.weight);
+            c.full_inliers = self.local_features_inliers.unwrap_or(c.full_inliers);
+            out.local_features = (c.weight > 0.0).then_some(c);
+        }
         out.validate().map_err(anyhow::Error::msg)?;
         Ok(out)
     }
@@ -268,6 +290,32 @@ impl InferenceOverrides {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn local_feature_flags_turn_verification_on_and_off() {
+        let base = InferenceConfig::for_model(&ModelConfig::cpu());
+        assert!(base.local_features.is_none());
+        let on = InferenceOverrides {
+            local_features_weight: Some(0.3),
+            ..Default::default()
+        };
+        let c = on.apply(&base).unwrap().local_features.unwrap();
+        assert_eq!((c.weight, c.full_inliers), (0.3, 8));
+        let off = InferenceOverrides {
+            local_features_weight: Some(0.0),
+            ..Default::default()
+        };
+        assert!(off
+            .apply(&on.apply(&base).unwrap())
+            .unwrap()
+            .local_features
+            .is_none());
+        let bad = InferenceOverrides {
+            local_features_weight: Some(2.0),
+            ..Default::default()
+        };
+        assert!(bad.apply(&base).is_err());
+    }
 
     #[test]
     fn unit_interval_flags() {

@@ -10,6 +10,7 @@ use image::RgbImage;
 use crate::inference::instance::Instance;
 use crate::inference::pipeline::{Pipeline, Scene, SegmentItem};
 use crate::inference::postprocess::{Letterbox, PostprocessConfig, RawDetections};
+use crate::inference::verification::{self, ImageFeatures};
 use crate::inference::{arbitration, mirror};
 use crate::model::net::PatchEmbedding;
 
@@ -17,6 +18,8 @@ pub struct SegmentJob {
     /// The scene, then (mirroring) the scene mirrored left-right.
     views: Vec<Arc<Scene>>,
     embeddings: Vec<Arc<PatchEmbedding>>,
+    /// The scene's keypoints, when the operating point verifies instances and a SKU has photos' ones.
+    features: Option<ImageFeatures>,
 }
 
 impl SegmentJob {
@@ -32,7 +35,14 @@ impl SegmentJob {
             let flipped = image::imageops::flip_horizontal(image);
             views.push(Arc::new(pipeline.prepare_scene(&flipped)?));
         }
-        Ok(Self { views, embeddings })
+        let verifies = pipeline.inference().local_features.is_some()
+            && embeddings.iter().any(|e| !e.local.is_empty());
+        let features = verifies.then(|| ImageFeatures::of_scene(image));
+        Ok(Self {
+            views,
+            embeddings,
+            features,
+        })
     }
 
     /// Network items: every SKU on the scene, then every SKU on the mirror. Each is one item of work,
@@ -68,6 +78,11 @@ impl SegmentJob {
             .collect();
         if let Some(c) = &cfg.cross_sku {
             arbitration::arbitrate(&mut per_sku, c, cfg.score_threshold);
+        }
+        if let (Some(scene), Some(c)) = (&self.features, &pipeline.inference().local_features) {
+            for (instances, sku) in per_sku.iter_mut().zip(&self.embeddings) {
+                verification::verify(instances, sku, scene, c, cfg.score_threshold);
+            }
         }
         per_sku
     }

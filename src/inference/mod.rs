@@ -2,8 +2,9 @@
 //! instances a client gets. `config` (a checkpoint's operating point), `pipeline` (one loaded
 //! checkpoint: patches -> embedding, scenes -> canvas, batched forward), `job` (one Segment call's steps, shared by every caller), `scoring` (the network's
 //! outputs -> detection scores, colour re-scoring), `instance` (what a call returns per item), `postprocess` (raw detections -> instances at the
-//! image's size), `arbitration` (cross-SKU arbitration within a request), `mirror` (test-time
-//! mirroring), `offline` (the `segment` command).
+//! image's size), `arbitration` (cross-SKU arbitration within a request), `verification`
+//! (local-feature evidence for each instance), `mirror` (test-time mirroring), `offline` (the
+//! `segment` command).
 
 pub mod arbitration;
 pub mod config;
@@ -14,3 +15,4 @@ pub mod offline;
 pub mod pipeline;
 pub mod postprocess;
 pub mod scoring;
+pub mod verification;

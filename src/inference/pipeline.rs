@@ -13,6 +13,8 @@ use crate::inference::config::InferenceConfig;
 use crate::inference::instance::Instance;
 use crate::inference::postprocess::{self, Letterbox, PostprocessConfig, RawDetections, SoftMask};
 use crate::inference::scoring;
+use crate::inference::verification;
+use crate::local_features::sift::Keypoints;
 use crate::model::checkpoint;
 use crate::model::colour_match::ColourMatch;
 use crate::model::config::ModelConfig;
@@ -20,6 +22,12 @@ use crate::model::dct::MaskCodec;
 use crate::model::mask_refine::RefinedMasks;
 use crate::model::net::{PatchEmbedding, SkuPatchNet};
 use crate::model::preprocess;
+
+/// One patch photo ready to embed: the network's input tensor and the photo's local features.
+pub struct PreparedPatch {
+    tensor: Tensor,
+    keypoints: Keypoints,
+}
 
 /// A scene fitted onto the model canvas, ready to batch.
 #[derive(Debug, Clone)]
@@ -100,21 +108,29 @@ impl Pipeline {
 
     /// N-to-1 fused embedding of one SKU's patches.
     pub fn embed_patches(&self, patches: &[RgbImage]) -> Result<PatchEmbedding> {
-        let tensors: Vec<Tensor> = patches.iter().map(|p| self.patch_tensor(p)).collect();
-        self.embed_patch_tensors(&tensors)
+        let prepared: Vec<PreparedPatch> = patches.iter().map(|p| self.prepare_patch(p)).collect();
+        self.embed_prepared(prepared)
     }
 
-    /// One patch photo as the network's input: lets a caller drop each full-size photo as soon as it
-    /// is converted (32 photos at the 16 MP limit are 1.5 GB decoded at once).
-    pub fn patch_tensor(&self, patch: &RgbImage) -> Tensor {
-        preprocess::patch_to_tensor(patch, self.config().patch_size)
+    /// One patch photo as the network's input and its local features: lets a caller drop each
+    /// full-size photo as soon as it is converted (32 photos at the 16 MP limit are 1.5 GB decoded
+    /// at once).
+    pub fn prepare_patch(&self, patch: &RgbImage) -> PreparedPatch {
+        PreparedPatch {
+            tensor: preprocess::patch_to_tensor(patch, self.config().patch_size),
+            keypoints: verification::photo_keypoints(patch),
+        }
     }
 
-    /// [`Pipeline::embed_patches`] on tensors from [`Pipeline::patch_tensor`].
-    pub fn embed_patch_tensors(&self, tensors: &[Tensor]) -> Result<PatchEmbedding> {
-        anyhow::ensure!(!tensors.is_empty(), "no patches to embed");
-        let batch = Tensor::stack(tensors, 0)?;
-        Ok(self.net.embed_patches(&batch)?)
+    /// [`Pipeline::embed_patches`] on photos from [`Pipeline::prepare_patch`].
+    pub fn embed_prepared(&self, patches: Vec<PreparedPatch>) -> Result<PatchEmbedding> {
+        anyhow::ensure!(!patches.is_empty(), "no patches to embed");
+        let (tensors, local): (Vec<Tensor>, Vec<_>) =
+            patches.into_iter().map(|p| (p.tensor, p.keypoints)).unzip();
+        let batch = Tensor::stack(&tensors, 0)?;
+        let mut emb = self.net.embed_patches(&batch)?;
+        emb.local = local;
+        Ok(emb)
     }
 
     pub fn embedding_from_bytes(&self, bytes: &[u8]) -> Result<PatchEmbedding> {

@@ -12,6 +12,7 @@ use candle_nn::{VarBuilder, VarMap};
 use sha2::{Digest, Sha256};
 
 use crate::model::config::ModelConfig;
+use crate::model::embedding::EMBEDDING_VERSION;
 use crate::model::net::SkuPatchNet;
 
 pub const CONFIG_FILE: &str = "config.json";
@@ -37,13 +38,16 @@ pub fn frozen_tensors(vars: &VarMap) -> candle_core::Result<HashMap<String, Tens
         .collect())
 }
 
-/// `preset + "-" +` the first 12 hex digits of sha256(canonical architecture JSON || weight bytes).
-/// The architecture is re-serialised from the parsed config, so fields it does not hold (the
-/// operating point older files carry) and formatting leave the id alone.
+/// `preset + "-" +` the first 12 hex digits of sha256(canonical architecture JSON || weight bytes ||
+/// embedding format version). The architecture is re-serialised from the parsed config, so fields
+/// it does not hold (the operating point older files carry) and formatting leave the id alone. The
+/// id keys the registry's embedding cache, so a new format (version 3 added the patches' local
+/// features) re-embeds every SKU once.
 pub fn model_id(config: &ModelConfig, weights: &[u8]) -> anyhow::Result<String> {
     let mut h = Sha256::new();
     h.update(serde_json::to_vec(config)?);
     h.update(weights);
+    h.update(EMBEDDING_VERSION.to_le_bytes());
     let digest = hex::encode(h.finalize());
     Ok(format!("{}-{}", config.preset, &digest[..12]))
 }

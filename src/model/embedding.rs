@@ -1,27 +1,37 @@
-//! A SKU's stored embedding: the fused patch tokens (N-to-1 output) and the colour palette of its
-//! patches, with the byte format the registry caches (keyed by model id).
+//! A SKU's stored embedding: the fused patch tokens (N-to-1 output), the colour palette of its
+//! patches and their local features, with the byte format the registry caches (keyed by model id).
 
 use candle_core::{DType, Device, Result, Tensor};
 
+use crate::local_features::Keypoints;
 use crate::model::colour_match;
 
-/// Fused patch tokens of one SKU (N-to-1 output), per level `[T_l, d]`, and the union colour palette
-/// `[C, 3]` of its patches (models with colour match). The registry caches it as bytes.
+/// Fused patch tokens of one SKU (N-to-1 output), per level `[T_l, d]`, the union colour palette
+/// `[C, 3]` of its patches (models with colour match) and each patch photo's SIFT keypoints (for the
+/// verification after the network, `inference::verification`). The registry caches it as bytes.
 #[derive(Clone, Debug)]
 pub struct PatchEmbedding {
     pub levels: Vec<Tensor>,
     pub palette: Option<Tensor>,
+    /// One entry per patch photo; empty for embeddings stored before version 3.
+    pub local: Vec<Keypoints>,
 }
 
 const EMBEDDING_MAGIC: &[u8; 4] = b"SKPE";
-/// 2 added the palette; version 1 bytes (no palette) still load.
-const EMBEDDING_VERSION: u32 = 2;
+/// 2 added the palette, 3 the patches' local features; versions 1 and 2 still load.
+pub const EMBEDDING_VERSION: u32 = 3;
 /// Guards `from_bytes` against absurd headers before it allocates.
 const MAX_LEVELS: usize = 16;
+/// RegisterSku's patch limit.
+const MAX_LOCAL_PATCHES: usize = 32;
+/// More than `SiftConfig::max_keypoints` can give, for any setting a checkpoint may carry.
+const MAX_KEYPOINTS: usize = 1 << 16;
 
 impl PatchEmbedding {
     /// `"SKPE"`, version u32, level count u32, then per level `T u32, d u32` and `T*d` f32, then the
-    /// palette's row count u32 (0: none) and `rows*3` f32, all little-endian. Bit-exact round trip.
+    /// palette's row count u32 (0: none) and `rows*3` f32, then the patch count u32 and per patch
+    /// its keypoint count u32, `2*n` f32 positions and `128*n` descriptor bytes, all little-endian.
+    /// Bit-exact round trip.
     pub fn to_bytes(&self) -> Vec<u8> {
         let mut out = Vec::new();
         out.extend_from_slice(EMBEDDING_MAGIC);
@@ -42,6 +52,16 @@ impl PatchEmbedding {
         for v in &palette[..palette.len() / 3 * 3] {
             out.extend_from_slice(&v.to_le_bytes());
         }
+        out.extend_from_slice(&(self.local.len() as u32).to_le_bytes());
+        for k in &self.local {
+            out.extend_from_slice(&(k.xy.len() as u32).to_le_bytes());
+            for v in k.xy.iter().flatten() {
+                out.extend_from_slice(&v.to_le_bytes());
+            }
+            for d in &k.descriptors {
+                out.extend_from_slice(d);
+            }
+        }
         out
     }
 
@@ -51,7 +71,7 @@ impl PatchEmbedding {
             candle_core::bail!("patch embedding: bad magic");
         }
         let version = r.u32()?;
-        if version != 1 && version != EMBEDDING_VERSION {
+        if !(1..=EMBEDDING_VERSION).contains(&version) {
             candle_core::bail!("patch embedding: unsupported version {version}");
         }
         let n = r.u32()? as usize;
@@ -78,10 +98,23 @@ impl PatchEmbedding {
         } else {
             None
         };
+        let local = if version >= 3 {
+            let n = r.u32()? as usize;
+            if n > MAX_LOCAL_PATCHES {
+                candle_core::bail!("patch embedding: local features of {n} patches");
+            }
+            (0..n).map(|_| r.keypoints()).collect::<Result<_>>()?
+        } else {
+            Vec::new()
+        };
         if r.pos != bytes.len() {
             candle_core::bail!("patch embedding: {} trailing bytes", bytes.len() - r.pos);
         }
-        Ok(Self { levels, palette })
+        Ok(Self {
+            levels,
+            palette,
+            local,
+        })
     }
 }
 
@@ -114,6 +147,28 @@ impl<'a> ByteReader<'a> {
     fn u32(&mut self) -> Result<u32> {
         let b = self.take(4)?;
         Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+
+    fn keypoints(&mut self) -> Result<Keypoints> {
+        let n = self.u32()? as usize;
+        if n > MAX_KEYPOINTS {
+            candle_core::bail!("patch embedding: {n} keypoints in a patch");
+        }
+        let xy = self
+            .f32s(n, 2)?
+            .chunks_exact(2)
+            .map(|c| [c[0], c[1]])
+            .collect();
+        let descriptors = self
+            .take(n * 128)?
+            .chunks_exact(128)
+            .map(|c| {
+                let mut d = [0u8; 128];
+                d.copy_from_slice(c);
+                d
+            })
+            .collect();
+        Ok(Keypoints { xy, descriptors })
     }
 
     /// `rows * cols` finite f32s (the size is checked before anything is allocated).

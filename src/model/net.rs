@@ -375,6 +375,9 @@ impl SkuPatchNet {
                 Ok(PatchEmbedding {
                     levels: per_level.iter().map(|t| t.get(j)).collect::<Result<_>>()?,
                     palette: palettes.next().flatten(),
+                    // The network sees the photos at patch size; their local features are taken
+                    // from the full photos by the pipeline.
+                    local: Vec::new(),
                 })
             })
             .collect()
@@ -396,6 +399,7 @@ impl SkuPatchNet {
         Ok(PatchEmbedding {
             levels: self.n_to_1.forward(&sets)?,
             palette,
+            local: each.iter().flat_map(|e| e.local.clone()).collect(),
         })
     }
 
