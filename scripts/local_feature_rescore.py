@@ -26,10 +26,17 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "shared",
 import evaluate as devset_eval  # noqa: E402
 
 
-def features(detector, path):
+HALF = os.environ.get("HALF") == "1"
+
+
+def features(detector, path, scene=False):
     grey = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+    half = HALF or (scene and os.environ.get("HALF_SCENE") == "1") or (not scene and os.environ.get("HALF_PATCH") == "1")
+    if half:  # emulates SIFT without its initial 2x upsampling
+        grey = cv2.resize(grey, (grey.shape[1] // 2, grey.shape[0] // 2), interpolation=cv2.INTER_AREA)
     kps, desc = detector.detectAndCompute(grey, None)
-    return np.array([k.pt for k in kps], np.float32).reshape(-1, 2), desc
+    pts = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+    return (pts * 2 if half else pts), desc
 
 
 def inlier_counts(data, dets, feature, ratio=0.8):
@@ -52,7 +59,7 @@ def inlier_counts(data, dets, feature, ratio=0.8):
     counts = [0] * len(dets)
     for image_id, idx in by_image.items():
         im = images[image_id]
-        pts, desc = features(detector, f"{data}/images/{os.path.basename(im['file_name'])}")
+        pts, desc = features(detector, f"{data}/images/{os.path.basename(im['file_name'])}", scene=True)
         if desc is None:
             continue
         xi = np.clip(pts[:, 0].astype(int), 0, im["width"] - 1)
