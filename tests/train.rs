@@ -695,9 +695,11 @@ fn a_split_batch_averages_its_halves() -> Result<()> {
         let (Some(x), Some(y)) = (ga.get(va.as_tensor()), gb.get(vb.as_tensor())) else {
             continue;
         };
-        let scale = x.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-3);
+        let scale = x.abs()?.max_all()?.to_scalar::<f32>()?;
         let d = (x - y)?.abs()?.max_all()?.to_scalar::<f32>()?;
-        assert!(d <= 1e-3 * scale, "{name}: {d} of {scale}");
+        // Gradients that are zero in exact arithmetic (an attention key's bias: softmax ignores a
+        // shift) come out as f32 rounding noise of a few 1e-6, in either summation order.
+        assert!(d <= 1e-3 * scale + 1e-5, "{name}: {d} of {scale}");
         compared += 1;
     }
     assert!(compared > 10, "{compared} gradients compared");

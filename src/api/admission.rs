@@ -220,7 +220,7 @@ mod tests {
 
     #[test]
     fn the_pushback_follows_the_measured_service_time() {
-        let a = Admission::new(2);
+        let a = Admission::new(4);
         assert_eq!(a.pushback(1), FIRST_ITEM_ESTIMATE);
         for _ in 0..64 {
             a.observe_service(Duration::from_millis(80), 4);
@@ -228,19 +228,25 @@ mod tests {
         // Converged on 20 ms an item: three items over the queue wait for three items' service.
         let p = a.pushback(3);
         assert!((59..=61).contains(&p.as_millis()), "{p:?}");
+        // 2 held + 3 asked: one item over the queue of 4.
         let _held = a.reserve(2, 0).unwrap();
         match a.reserve(3, 0) {
             Err(ApiError::Overloaded {
                 retry_after,
                 message,
             }) => {
-                assert_eq!(retry_after, a.pushback(3));
+                assert_eq!(retry_after, a.pushback(1));
                 assert!(message.contains("retry in"), "{message}");
             }
             Err(other) => panic!("{other:?}"),
             Ok(_) => panic!("admitted past the queue"),
         }
         assert_eq!(a.pushback(10_000), MAX_PUSHBACK);
+        // Waiting cannot help a call larger than the whole queue: no retry hint.
+        assert!(matches!(
+            a.reserve(5, 0),
+            Err(ApiError::ResourceExhausted(_))
+        ));
     }
 
     #[tokio::test]
