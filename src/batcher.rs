@@ -143,6 +143,8 @@ struct Shared<I, O> {
     /// Items on their way (admitted, not yet submitted): the worker waits for a batch to fill only
     /// while there are some ([`Batcher::wait_only_for_arrivals`]).
     arrivals: std::sync::OnceLock<Box<dyn Fn() -> usize + Send + Sync>>,
+    /// Items of the batch the worker is computing now.
+    computing: std::sync::atomic::AtomicUsize,
 }
 
 pub struct Batcher<I, O> {
@@ -166,6 +168,7 @@ impl<I: Send + 'static, O: Send + 'static> Batcher<I, O> {
             ready: Condvar::new(),
             cfg,
             arrivals: std::sync::OnceLock::new(),
+            computing: std::sync::atomic::AtomicUsize::new(0),
         });
         let worker_shared = shared.clone();
         let worker = std::thread::Builder::new()
@@ -185,6 +188,13 @@ impl<I: Send + 'static, O: Send + 'static> Batcher<I, O> {
     /// Items waiting now.
     pub fn queue_depth(&self) -> usize {
         self.lock().items.len()
+    }
+
+    /// Items of the batch being computed now (0 between batches).
+    pub fn computing(&self) -> usize {
+        self.shared
+            .computing
+            .load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Queues all of `items` or none of them.
@@ -411,7 +421,10 @@ fn worker_loop<R: BatchRunner>(shared: Arc<Shared<R::Item, R::Output>>, mut runn
             items.push(q.item);
         }
         metrics::histogram!("skupatch_batch_size").record(n as f64);
+        let computing = &shared.computing;
+        computing.store(n, std::sync::atomic::Ordering::Relaxed);
         let outputs = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| runner.run(items)));
+        computing.store(0, std::sync::atomic::Ordering::Relaxed);
         let compute_time = started.elapsed();
         metrics::histogram!("skupatch_inference_seconds").record(compute_time.as_secs_f64());
         let mut outputs: Vec<Option<anyhow::Result<R::Output>>> = match outputs {
@@ -508,6 +521,32 @@ mod tests {
             batches,
             calls,
         )
+    }
+
+    #[tokio::test]
+    async fn the_batch_being_computed_is_counted_until_it_finishes() {
+        let (r, batches, _) = doubler(400);
+        let cfg = BatcherConfig {
+            max_batch_size: 4,
+            max_wait: Duration::ZERO,
+            max_queue: 16,
+        };
+        let b = Batcher::new(cfg, r);
+        assert_eq!(b.computing(), 0);
+        let ticket = b.submit(vec![1, 2, 3], None).unwrap();
+        let t = Instant::now();
+        while b.computing() == 0 && t.elapsed() < Duration::from_secs(20) {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        // Taken off the queue, still counted: admission sees it as work ahead of a new call.
+        assert_eq!((b.queue_depth(), b.computing()), (0, 3));
+        let out = tokio::time::timeout(Duration::from_secs(20), ticket)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(out.len(), 3);
+        assert_eq!(b.computing(), 0);
+        assert_eq!(*batches.lock().unwrap(), vec![3]);
     }
 
     #[tokio::test]

@@ -53,12 +53,11 @@ impl SegmenterService {
             cfg.default_score_threshold
                 .unwrap_or_else(|| engine.pipeline.inference().default_score_threshold())
         });
-        // Capacity first: a refusal must not cost a decode.
+        // Capacity first: a refusal must not cost a decode. The batch being computed counts, so an
+        // admitted call waits at most --max-queue items' service time.
         let n_items = req.sku_ids.len() * if req.mirror { 2 } else { 1 };
-        let reservation = self
-            .state
-            .admission
-            .reserve(n_items, engine.batcher.queue_depth())?;
+        let ahead = engine.batcher.queue_depth() + engine.batcher.computing();
+        let reservation = self.state.admission.reserve(n_items, ahead)?;
         // Unknown SKUs are answered before the image is decoded.
         let embeddings = engine.embeddings(&self.state.store, &req.sku_ids).await?;
         let permit = self.state.decode.acquire(deadline).await?;
