@@ -90,13 +90,29 @@ impl ImageFeatures {
     }
 
     fn of(image: &RgbImage, cfg: &SiftConfig) -> Self {
-        let (w, h) = (image.width() as usize, image.height() as usize);
-        let grey = GreyImage::from_rgb8(w, h, image.as_raw());
-        let fitted = grey.fit_within(MAX_SIDE);
-        let to_original = w as f32 / fitted.width.max(1) as f32;
+        let (w, h) = image.dimensions();
+        let side = w.max(h) as usize;
+        // A 16 MP photo is shrunk before it becomes floats (64 MB of them at full size).
+        let small;
+        let fitted = if side > MAX_SIDE {
+            let f = MAX_SIDE as f64 / side as f64;
+            let (sw, sh) = (
+                ((w as f64 * f).round() as u32).max(1),
+                ((h as f64 * f).round() as u32).max(1),
+            );
+            small = image::imageops::thumbnail(image, sw, sh);
+            &small
+        } else {
+            image
+        };
+        let grey = GreyImage::from_rgb8(
+            fitted.width() as usize,
+            fitted.height() as usize,
+            fitted.as_raw(),
+        );
         Self {
-            keypoints: detect_and_describe(&fitted, cfg),
-            to_original,
+            keypoints: detect_and_describe(&grey, cfg),
+            to_original: w as f32 / fitted.width().max(1) as f32,
         }
     }
 }
