@@ -2,6 +2,8 @@
 //! by the normalised DLT (Hartley normalisation, h33 = 1), then a
 //! least-squares re-fit on the inliers of the best model.
 
+use super::rng::SplitMix64;
+
 const MAX_ITERATIONS: usize = 2000;
 const CONFIDENCE: f64 = 0.995;
 const SAMPLE_SIZE: usize = 4;
@@ -48,7 +50,7 @@ pub fn ransac_homography(
     let mut iteration = 0;
     while iteration < needed {
         iteration += 1;
-        let sample = rng.distinct4(pairs.len()).map(|i| pairs[i]);
+        let sample = distinct4(&mut rng, pairs.len()).map(|i| pairs[i]);
         if is_degenerate(&sample) {
             continue;
         }
@@ -79,36 +81,18 @@ pub fn ransac_homography(
     (count, Some(h))
 }
 
-/// splitmix64 (Steele, Lea & Flood 2014): tiny, fast, well mixed.
-struct SplitMix64(u64);
-
-impl SplitMix64 {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in 0..n (multiply-shift; bias is negligible for point counts).
-    fn below(&mut self, n: usize) -> usize {
-        ((u128::from(self.next_u64()) * n as u128) >> 64) as usize
-    }
-
-    /// Four distinct indices below `n` (`n >= 4`).
-    fn distinct4(&mut self, n: usize) -> [usize; SAMPLE_SIZE] {
-        let mut out = [0; SAMPLE_SIZE];
-        let mut filled = 0;
-        while filled < SAMPLE_SIZE {
-            let candidate = self.below(n);
-            if !out[..filled].contains(&candidate) {
-                out[filled] = candidate;
-                filled += 1;
-            }
+/// Four distinct indices below `n` (`n >= 4`).
+fn distinct4(rng: &mut SplitMix64, n: usize) -> [usize; SAMPLE_SIZE] {
+    let mut out = [0; SAMPLE_SIZE];
+    let mut filled = 0;
+    while filled < SAMPLE_SIZE {
+        let candidate = rng.below(n);
+        if !out[..filled].contains(&candidate) {
+            out[filled] = candidate;
+            filled += 1;
         }
-        out
     }
+    out
 }
 
 /// Iterations needed to draw one all-inlier sample with probability
@@ -327,10 +311,6 @@ mod tests {
         ]
     }
 
-    fn uniform(rng: &mut SplitMix64, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * ((rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32)
-    }
-
     const TRUTH: Mat3 = [0.9, -0.3, 25.0, 0.35, 1.1, -12.0, 3e-4, -2e-4, 1.0];
 
     #[test]
@@ -339,13 +319,13 @@ mod tests {
         let mut src = Vec::new();
         let mut dst = Vec::new();
         for _ in 0..40 {
-            let p = [uniform(&mut rng, 0.0, 640.0), uniform(&mut rng, 0.0, 480.0)];
+            let p = [rng.uniform(0.0, 640.0), rng.uniform(0.0, 480.0)];
             src.push(p);
             dst.push(apply(&TRUTH, p));
         }
         for _ in 0..60 {
-            src.push([uniform(&mut rng, 0.0, 640.0), uniform(&mut rng, 0.0, 480.0)]);
-            dst.push([uniform(&mut rng, 0.0, 640.0), uniform(&mut rng, 0.0, 480.0)]);
+            src.push([rng.uniform(0.0, 640.0), rng.uniform(0.0, 480.0)]);
+            dst.push([rng.uniform(0.0, 640.0), rng.uniform(0.0, 480.0)]);
         }
         // Interleave so inliers are not a prefix.
         let order: Vec<usize> = (0..100).map(|i| (i * 37) % 100).collect();

@@ -170,21 +170,7 @@ fn dot(a: &Desc, b: &Desc) -> f32 {
 mod tests {
     use super::*;
 
-    struct Rng(u64);
-
-    impl Rng {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-
-        fn below(&mut self, n: usize) -> usize {
-            ((u128::from(self.next_u64()) * n as u128) >> 64) as usize
-        }
-    }
+    use crate::local_features::rng::SplitMix64 as Rng;
 
     fn random_descriptors(n: usize, rng: &mut Rng) -> Vec<[u8; 128]> {
         (0..n)
