@@ -123,10 +123,18 @@ impl Engine {
                 Some(b) => b,
                 None => Arc::new(self.recompute(store, id).await?),
             };
-            let emb = self
+            let mut emb = self
                 .pipeline
                 .embedding_from_bytes(&bytes)
                 .map_err(ApiError::internal)?;
+            if self.pipeline.lacks_local_features(&emb) {
+                // Stored while verification was off: once, with the photos' keypoints.
+                let bytes = self.recompute_now(store, id).await?;
+                emb = self
+                    .pipeline
+                    .embedding_from_bytes(&bytes)
+                    .map_err(ApiError::internal)?;
+            }
             out.push(Arc::new(emb));
         }
         Ok(out)
@@ -147,6 +155,18 @@ impl Engine {
                 return Ok(bytes);
             }
         }
+        self.compute_and_store(store, sku_id, version, patches)
+            .await
+    }
+
+    /// Embeds a SKU's stored patches and stores the result whatever is cached (no claim: the cached
+    /// embedding exists, it only lacks what this operating point needs).
+    async fn recompute_now(
+        self: &Arc<Self>,
+        store: &Store,
+        sku_id: &str,
+    ) -> Result<Vec<u8>, ApiError> {
+        let (version, patches) = self.stored_patches(store, sku_id).await?;
         self.compute_and_store(store, sku_id, version, patches)
             .await
     }

@@ -23,10 +23,11 @@ use crate::model::mask_refine::RefinedMasks;
 use crate::model::net::{PatchEmbedding, SkuPatchNet};
 use crate::model::preprocess;
 
-/// One patch photo ready to embed: the network's input tensor and the photo's local features.
+/// One patch photo ready to embed: the network's input tensor and, when the operating point
+/// verifies instances, the photo's local features.
 pub struct PreparedPatch {
     tensor: Tensor,
-    keypoints: Keypoints,
+    keypoints: Option<Keypoints>,
 }
 
 /// A scene fitted onto the model canvas, ready to batch.
@@ -114,12 +115,24 @@ impl Pipeline {
 
     /// One patch photo as the network's input and its local features: lets a caller drop each
     /// full-size photo as soon as it is converted (32 photos at the 16 MP limit are 1.5 GB decoded
-    /// at once).
+    /// at once). Keypoints only when verification is on: they cost a registration more than the
+    /// network does; an embedding stored without them is recomputed when a server that verifies
+    /// first needs it ([`Pipeline::lacks_local_features`]).
     pub fn prepare_patch(&self, patch: &RgbImage) -> PreparedPatch {
         PreparedPatch {
             tensor: preprocess::patch_to_tensor(patch, self.config().patch_size),
-            keypoints: verification::photo_keypoints(patch),
+            keypoints: self
+                .inference
+                .local_features
+                .is_some()
+                .then(|| verification::photo_keypoints(patch)),
         }
+    }
+
+    /// True when this operating point verifies instances but `emb` was stored without its photos'
+    /// keypoints (embedded while verification was off, or before embedding format 3).
+    pub fn lacks_local_features(&self, emb: &PatchEmbedding) -> bool {
+        self.inference.local_features.is_some() && emb.local.is_empty()
     }
 
     /// [`Pipeline::embed_patches`] on photos from [`Pipeline::prepare_patch`].
@@ -129,7 +142,7 @@ impl Pipeline {
             patches.into_iter().map(|p| (p.tensor, p.keypoints)).unzip();
         let batch = Tensor::stack(&tensors, 0)?;
         let mut emb = self.net.embed_patches(&batch)?;
-        emb.local = local;
+        emb.local = local.into_iter().flatten().collect();
         Ok(emb)
     }
 
