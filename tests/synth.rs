@@ -22,6 +22,46 @@ fn small(out: &Path, split: Split, seed: u64) -> SynthConfig {
     }
 }
 
+/// Every annotation of every 320x240 image: a known category, RLE, area and box that agree, and visible
+/// masks that never overlap. Returns the instance counts per difficulty.
+fn assert_exact_disjoint_masks<'a>(
+    ds: &'a DatasetDir,
+    cat_ids: &BTreeSet<u64>,
+) -> BTreeMap<&'a str, Vec<usize>> {
+    let coco = &ds.coco;
+    let by_image = coco.annotations_by_image();
+    let mut per_difficulty: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
+    for im in &coco.images {
+        let img = image::open(ds.image_path(im)).unwrap();
+        assert_eq!((img.width(), img.height()), (320, 240));
+        let anns = by_image.get(&im.id).cloned().unwrap_or_default();
+        per_difficulty
+            .entry(im.difficulty.as_deref().unwrap())
+            .or_default()
+            .push(anns.len());
+        let mut covered = vec![0u8; 320 * 240];
+        for a in anns {
+            assert!(cat_ids.contains(&a.category_id));
+            assert_eq!(a.segmentation.size, [240, 320]);
+            let rle = Rle::from_compressed(&a.segmentation.counts, 240, 320).unwrap();
+            assert_eq!(rle.area() as f32, a.area);
+            assert!(a.area > 0.0);
+            assert_eq!(rle.bbox(), a.bbox);
+            let mask = rle.to_mask();
+            assert_eq!(mask.iter().filter(|&&v| v != 0).count() as f32, a.area);
+            for (c, m) in covered.iter_mut().zip(&mask) {
+                assert!(
+                    !(*c != 0 && *m != 0),
+                    "visible masks of image {} overlap",
+                    im.id
+                );
+                *c |= *m;
+            }
+        }
+    }
+    per_difficulty
+}
+
 #[test]
 fn small_run_is_a_valid_consistent_dataset() {
     let tmp = tempfile::tempdir().unwrap();
@@ -63,36 +103,7 @@ fn small_run_is_a_valid_consistent_dataset() {
         .collect();
     assert_eq!(difficulties, BTreeSet::from(["easy", "hard"]));
 
-    let by_image = coco.annotations_by_image();
-    let mut per_difficulty: BTreeMap<&str, Vec<usize>> = BTreeMap::new();
-    for im in &coco.images {
-        let img = image::open(ds.image_path(im)).unwrap();
-        assert_eq!((img.width(), img.height()), (320, 240));
-        let anns = by_image.get(&im.id).cloned().unwrap_or_default();
-        per_difficulty
-            .entry(im.difficulty.as_deref().unwrap())
-            .or_default()
-            .push(anns.len());
-        let mut covered = vec![0u8; 320 * 240];
-        for a in anns {
-            assert!(cat_ids.contains(&a.category_id));
-            assert_eq!(a.segmentation.size, [240, 320]);
-            let rle = Rle::from_compressed(&a.segmentation.counts, 240, 320).unwrap();
-            assert_eq!(rle.area() as f32, a.area);
-            assert!(a.area > 0.0);
-            assert_eq!(rle.bbox(), a.bbox);
-            let mask = rle.to_mask();
-            assert_eq!(mask.iter().filter(|&&v| v != 0).count() as f32, a.area);
-            for (c, m) in covered.iter_mut().zip(&mask) {
-                assert!(
-                    !(*c != 0 && *m != 0),
-                    "visible masks of image {} overlap",
-                    im.id
-                );
-                *c |= *m;
-            }
-        }
-    }
+    let per_difficulty = assert_exact_disjoint_masks(&ds, &cat_ids);
     // Hard scenes hold clearly more instances than easy ones.
     let mean = |v: &Vec<usize>| v.iter().sum::<usize>() as f32 / v.len() as f32;
     assert!(
@@ -101,6 +112,55 @@ fn small_run_is_a_valid_consistent_dataset() {
     );
     assert!(per_difficulty["easy"].iter().all(|&n| (1..=6).contains(&n)));
     assert!(coco.annotations.iter().any(|a| a.iscrowd == 0));
+}
+
+/// The realistic camera and scene model (tilt, glare, scale, shadows, noise, JPEG, monochrome cameras):
+/// the same seed gives the same bytes, masks stay exact and disjoint under every transform, and the
+/// monochrome share shows.
+#[test]
+fn realistic_scenes_are_deterministic_with_exact_masks() {
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let cfg = SynthConfig {
+        scenes: 8,
+        realism: 1.0,
+        grayscale_fraction: 0.5,
+        ..small(a.path(), Split::Train, 11)
+    };
+    generate(&cfg).unwrap();
+    generate(&SynthConfig {
+        out_dir: b.path().to_path_buf(),
+        ..cfg.clone()
+    })
+    .unwrap();
+    let ds = DatasetDir::open(a.path()).unwrap();
+    let other = DatasetDir::open(b.path()).unwrap();
+    assert_eq!(
+        std::fs::read(a.path().join("annotations.json")).unwrap(),
+        std::fs::read(b.path().join("annotations.json")).unwrap()
+    );
+    let cat_ids: BTreeSet<u64> = ds.coco.categories.iter().map(|c| c.id).collect();
+    assert_exact_disjoint_masks(&ds, &cat_ids);
+    let mut monochrome = 0;
+    for im in &ds.coco.images {
+        let (x, y) = (
+            image::open(ds.image_path(im)).unwrap().to_rgb8(),
+            image::open(other.image_path(im)).unwrap().to_rgb8(),
+        );
+        assert_eq!(
+            x.as_raw(),
+            y.as_raw(),
+            "image {} differs between runs",
+            im.id
+        );
+        if x.pixels().all(|p| p[0] == p[1] && p[1] == p[2]) {
+            monochrome += 1;
+        }
+    }
+    assert!(
+        (1..ds.coco.images.len()).contains(&monochrome),
+        "{monochrome} of {} scenes monochrome",
+        ds.coco.images.len()
+    );
 }
 
 #[test]
