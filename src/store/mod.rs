@@ -331,6 +331,74 @@ macro_rules! record_sql {
         )
     };
 }
+/// The helpers both backends share line for line, for one sqlx connection and row type: writing a
+/// SKU's patches and its embedding, and reading its record.
+macro_rules! dialect_helpers {
+    ($conn:ty, $row:ty) => {
+        async fn insert_patches(
+            conn: &mut $conn,
+            sku_id: &str,
+            first_seq: i64,
+            patches: &[Vec<u8>],
+        ) -> Result<(), sqlx::Error> {
+            for (seq, data) in (first_seq..).zip(patches) {
+                sqlx::query($crate::store::sql::INSERT_PATCH)
+                    .bind(sku_id)
+                    .bind(seq)
+                    .bind(data.as_slice())
+                    .execute(&mut *conn)
+                    .await?;
+            }
+            Ok(())
+        }
+
+        async fn upsert_embedding(
+            conn: &mut $conn,
+            sku_id: &str,
+            version: i64,
+            emb: &$crate::store::Embedding,
+            now: i64,
+        ) -> Result<(), sqlx::Error> {
+            sqlx::query($crate::store::sql::UPSERT_EMBEDDING)
+                .bind(sku_id)
+                .bind(&emb.model_id)
+                .bind(version)
+                .bind(emb.data.as_slice())
+                .bind(now)
+                .execute(conn)
+                .await?;
+            Ok(())
+        }
+
+        async fn fetch_record(
+            conn: &mut $conn,
+            sku_id: &str,
+        ) -> Result<Option<$crate::store::SkuRecord>, sqlx::Error> {
+            sqlx::query($crate::store::sql::RECORD_BY_ID)
+                .bind(sku_id)
+                .fetch_optional(conn)
+                .await?
+                .as_ref()
+                .map(record_from_row)
+                .transpose()
+        }
+
+        fn record_from_row(row: &$row) -> Result<$crate::store::SkuRecord, sqlx::Error> {
+            use sqlx::Row as _;
+            Ok($crate::store::SkuRecord {
+                sku_id: row.try_get("sku_id")?,
+                display_name: row.try_get("display_name")?,
+                patch_count: $crate::store::count_u32(row.try_get("patch_count")?),
+                patches_version: row.try_get("patches_version")?,
+                model_id: row.try_get("model_id")?,
+                created_at_ms: row.try_get("created_at_ms")?,
+                updated_at_ms: row.try_get("updated_at_ms")?,
+            })
+        }
+    };
+}
+pub(crate) use dialect_helpers;
+
 /// SQL both backends run verbatim.
 pub(crate) mod sql {
     pub const RECORD_BY_ID: &str = record_sql!("WHERE s.sku_id = $1");

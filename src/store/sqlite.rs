@@ -15,8 +15,8 @@ use sqlx::sqlite::{
 use sqlx::{Row, SqlitePool};
 
 use super::{
-    check_append, claim_cutoff, count_u32, exists_conflict, sql, AddPatches, Backend, Claim,
-    Embedding, OnExisting, RegisterSku, RestoreSku, Restored, SkuRecord, StoreConfig, StoreError,
+    check_append, claim_cutoff, exists_conflict, sql, AddPatches, Backend, Claim, Embedding,
+    OnExisting, RegisterSku, RestoreSku, Restored, SkuRecord, StoreConfig, StoreError,
     VersionedPatches, ACQUIRE_TIMEOUT,
 };
 
@@ -347,62 +347,4 @@ async fn next_version(conn: &mut SqliteConnection) -> Result<i64, sqlx::Error> {
         .await
 }
 
-async fn insert_patches(
-    conn: &mut SqliteConnection,
-    sku_id: &str,
-    first_seq: i64,
-    patches: &[Vec<u8>],
-) -> Result<(), sqlx::Error> {
-    for (seq, data) in (first_seq..).zip(patches) {
-        sqlx::query(sql::INSERT_PATCH)
-            .bind(sku_id)
-            .bind(seq)
-            .bind(data.as_slice())
-            .execute(&mut *conn)
-            .await?;
-    }
-    Ok(())
-}
-
-async fn upsert_embedding(
-    conn: &mut SqliteConnection,
-    sku_id: &str,
-    version: i64,
-    emb: &Embedding,
-    now: i64,
-) -> Result<(), sqlx::Error> {
-    sqlx::query(sql::UPSERT_EMBEDDING)
-        .bind(sku_id)
-        .bind(&emb.model_id)
-        .bind(version)
-        .bind(emb.data.as_slice())
-        .bind(now)
-        .execute(conn)
-        .await?;
-    Ok(())
-}
-
-async fn fetch_record(
-    conn: &mut SqliteConnection,
-    sku_id: &str,
-) -> Result<Option<SkuRecord>, sqlx::Error> {
-    sqlx::query(sql::RECORD_BY_ID)
-        .bind(sku_id)
-        .fetch_optional(conn)
-        .await?
-        .as_ref()
-        .map(record_from_row)
-        .transpose()
-}
-
-fn record_from_row(row: &SqliteRow) -> Result<SkuRecord, sqlx::Error> {
-    Ok(SkuRecord {
-        sku_id: row.try_get("sku_id")?,
-        display_name: row.try_get("display_name")?,
-        patch_count: count_u32(row.try_get("patch_count")?),
-        patches_version: row.try_get("patches_version")?,
-        model_id: row.try_get("model_id")?,
-        created_at_ms: row.try_get("created_at_ms")?,
-        updated_at_ms: row.try_get("updated_at_ms")?,
-    })
-}
+super::dialect_helpers!(SqliteConnection, SqliteRow);
