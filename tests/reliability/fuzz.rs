@@ -47,6 +47,10 @@ enum Kind {
     JpegRgb,
     /// A JPEG carrying an EXIF orientation tag (1-8).
     JpegExif(u16),
+    /// Four-channel JPEG: plain CMYK, or the YCCK transform Adobe writes.
+    JpegCmyk {
+        ycck: bool,
+    },
 }
 
 fn kind() -> impl Strategy<Value = Kind> {
@@ -64,6 +68,7 @@ fn kind() -> impl Strategy<Value = Kind> {
         Just(Kind::JpegL8),
         Just(Kind::JpegRgb),
         (1u16..=8).prop_map(Kind::JpegExif),
+        any::<bool>().prop_map(|ycck| Kind::JpegCmyk { ycck }),
     ]
 }
 
@@ -188,7 +193,27 @@ fn make(kind: Kind, w: u32, h: u32, seed: u8) -> Vec<u8> {
             Jpeg,
         ),
         Kind::JpegExif(o) => with_exif(&make(Kind::JpegRgb, w, h, seed), o),
+        Kind::JpegCmyk { ycck } => {
+            let data: Vec<u8> = (0..h)
+                .flat_map(|y| (0..w).flat_map(move |x| (0..4).map(move |c| px(x, y, c))))
+                .collect();
+            cmyk_jpeg(&data, w, h, ycck)
+        }
     }
+}
+
+/// A four-channel JPEG (`data`: C, M, Y, K bytes a pixel).
+fn cmyk_jpeg(data: &[u8], w: u32, h: u32, ycck: bool) -> Vec<u8> {
+    let mut out = Vec::new();
+    let colour = if ycck {
+        jpeg_encoder::ColorType::CmykAsYcck
+    } else {
+        jpeg_encoder::ColorType::Cmyk
+    };
+    jpeg_encoder::Encoder::new(&mut out, 90)
+        .encode(data, w as u16, h as u16, colour)
+        .unwrap();
+    out
 }
 
 /// A damaged copy: truncated, bytes flipped, a range overwritten, or all three.
@@ -243,6 +268,36 @@ fn crc32(data: &[u8]) -> u32 {
         }
     }
     !crc
+}
+
+/// A CMYK JPEG (what print workflows and some scanners write), plain or Adobe's YCCK, decodes to
+/// RGB: cyan ink comes out cyan, no ink white, full black ink black.
+#[test]
+fn cmyk_jpegs_decode_to_their_colours() {
+    let (w, h) = (48u32, 16u32);
+    let data: Vec<u8> = (0..h)
+        .flat_map(|_| {
+            (0..w).flat_map(|x| match x / 16 {
+                0 => [255u8, 0, 0, 0],
+                1 => [0, 0, 0, 0],
+                _ => [0, 0, 0, 255],
+            })
+        })
+        .collect();
+    for ycck in [false, true] {
+        let img = decode_rgb(&cmyk_jpeg(&data, w, h, ycck), &LIMITS).unwrap();
+        assert_eq!(img.dimensions(), (w, h));
+        let (cyan, white, black) = (
+            img.get_pixel(8, 8).0,
+            img.get_pixel(24, 8).0,
+            img.get_pixel(40, 8).0,
+        );
+        let seen = format!("ycck {ycck}: {cyan:?} {white:?} {black:?}");
+        let near = |p: [u8; 3], q: [u8; 3]| p.iter().zip(q).all(|(&a, b)| a.abs_diff(b) <= 12);
+        assert!(near(cyan, [0, 255, 255]), "{seen}");
+        assert!(near(white, [255, 255, 255]), "{seen}");
+        assert!(near(black, [0, 0, 0]), "{seen}");
+    }
 }
 
 /// A photo stored sideways with EXIF orientation 6 (turn 90 degrees clockwise) or 8 (counter-clockwise)
