@@ -8,6 +8,8 @@ score x ((1 - a) + a x min(1, max(0, n - 4) / N)). Prints mask / box mAP for a g
 with ../shared/devset/evaluate.py (images without `query_category_ids` are asked for the SKUs present).
 
 usage: scripts/local_feature_rescore.py DATA_DIR RESULTS.json [--feature sift|orb]
+Environment: HALF=1 searches scenes and patches at half size (SIFT without its initial doubling),
+HALF_SCENE=1 / HALF_PATCH=1 only the scenes / only the patches.
 needs: pip install opencv-python-headless pycocotools numpy
 """
 import argparse
@@ -31,7 +33,7 @@ HALF = os.environ.get("HALF") == "1"
 
 def features(detector, path, scene=False):
     grey = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
-    half = HALF or (scene and os.environ.get("HALF_SCENE") == "1") or (not scene and os.environ.get("HALF_PATCH") == "1")
+    half = HALF or os.environ.get("HALF_SCENE" if scene else "HALF_PATCH") == "1"
     if half:  # emulates SIFT without its initial 2x upsampling
         grey = cv2.resize(grey, (grey.shape[1] // 2, grey.shape[0] // 2), interpolation=cv2.INTER_AREA)
     kps, desc = detector.detectAndCompute(grey, None)

@@ -92,8 +92,8 @@ pub struct ServeConfig {
     #[arg(long, env = "SKUPATCH_REFINE_TOP")]
     pub refine_top: Option<usize>,
     /// Local-feature verification of every instance against its SKU's photos, at this weight
-    /// (unset: the checkpoint's, off for the shipped one; 0.3 measured best; 0: off). More accurate on
-    /// hard bins, about a third fewer calls a second (README, Performance).
+    /// (unset: the checkpoint's, off for the shipped one; 0: off). Its accuracy and its cost in calls
+    /// a second: README, "Operating it".
     #[arg(long, env = "SKUPATCH_LOCAL_FEATURES_WEIGHT")]
     pub local_features_weight: Option<f32>,
     /// Instances per request when a request leaves max_instances 0.

@@ -115,8 +115,8 @@ impl Pipeline {
 
     /// One patch photo as the network's input and its local features: lets a caller drop each
     /// full-size photo as soon as it is converted (32 photos at the 16 MP limit are 1.5 GB decoded
-    /// at once). Keypoints only when verification is on: they cost a registration more than the
-    /// network does; an embedding stored without them is recomputed when a server that verifies
+    /// at once). Keypoints only when verification is on, so a registration pays for them only when
+    /// they are used; an embedding stored without them is recomputed when a server that verifies
     /// first needs it ([`Pipeline::lacks_local_features`]).
     pub fn prepare_patch(&self, patch: &RgbImage) -> PreparedPatch {
         PreparedPatch {

@@ -17,7 +17,7 @@ use crate::model::net::PatchEmbedding;
 
 /// Photos and scenes are searched for keypoints at most this large (longer side, px), a bound on the
 /// cost of a 40 MP frame. Scenes are then searched at twice that: a bin item's printed detail is
-/// small, and without the doubling the verification bought nothing (docs/TRAINING.md).
+/// small (docs/TRAINING.md, "Local-feature verification", measures both sizes).
 const MAX_SIDE: usize = 640;
 /// Keypoints kept in an (upsampled) scene, strongest first.
 const SCENE_KEYPOINTS: usize = 4000;
@@ -213,17 +213,13 @@ fn on_mask(inst: &Instance, scene: &Keypoints, to_original: f32) -> Vec<bool> {
 mod tests {
     use super::*;
     use crate::inference::instance::RotatedBox;
+    use crate::local_features::rng::SplitMix64;
     use crate::rle::Rle;
 
     /// Colourful blobs on a gradient: texture SIFT finds keypoints in, different for each seed.
     fn texture(w: u32, h: u32, seed: u64) -> RgbImage {
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 11) as f32 / (1u64 << 53) as f32
-        };
+        let mut rng = SplitMix64(seed);
+        let mut next = move || rng.uniform(0.0, 1.0);
         let blobs: Vec<[f32; 6]> = (0..60)
             .map(|_| {
                 [

@@ -6,7 +6,7 @@
 
 pub mod homography;
 pub mod matching;
-mod rng;
+pub(crate) mod rng;
 pub mod sift;
 
 pub use homography::ransac_homography;

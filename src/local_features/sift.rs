@@ -65,51 +65,6 @@ impl GreyImage {
         }
     }
 
-    /// Downscaled (area average / box filter is fine) so that its longer side is at most `max_side`; unchanged if already smaller.
-    pub fn fit_within(&self, max_side: usize) -> GreyImage {
-        let long = self.width.max(self.height);
-        if long <= max_side {
-            return self.clone();
-        }
-        if max_side == 0 {
-            return Self::empty();
-        }
-        let scale = max_side as f64 / long as f64;
-        let shrink = |side: usize| {
-            if side == 0 {
-                0
-            } else {
-                ((side as f64 * scale).round() as usize).clamp(1, max_side)
-            }
-        };
-        let (new_w, new_h) = (shrink(self.width), shrink(self.height));
-        let cols = area_taps(self.width, new_w);
-        let rows = area_taps(self.height, new_h);
-
-        // Horizontal pass to height x new_w, then vertical pass to new_h x new_w.
-        let mut tmp = vec![0.0f32; self.height * new_w];
-        for (y, tmp_row) in tmp.chunks_exact_mut(new_w.max(1)).enumerate() {
-            let row_start = y * self.width;
-            for (out, taps) in tmp_row.iter_mut().zip(&cols) {
-                *out = taps
-                    .iter()
-                    .map(|&(j, w)| w * self.pixel_at(row_start + j))
-                    .sum();
-            }
-        }
-        let mut pixels = vec![0.0f32; new_w * new_h];
-        for (out_row, taps) in pixels.chunks_exact_mut(new_w.max(1)).zip(&rows) {
-            for &(j, w) in taps {
-                axpy(out_row, &tmp[j * new_w..(j + 1) * new_w], w);
-            }
-        }
-        GreyImage {
-            width: new_w,
-            height: new_h,
-            pixels,
-        }
-    }
-
     fn empty() -> Self {
         Self {
             width: 0,
@@ -118,43 +73,12 @@ impl GreyImage {
         }
     }
 
-    fn pixel_at(&self, index: usize) -> f32 {
-        self.pixels.get(index).copied().unwrap_or(0.0)
-    }
-
     fn blank(width: usize, height: usize) -> Self {
         Self {
             width,
             height,
             pixels: vec![0.0; width * height],
         }
-    }
-}
-
-/// For each output sample of an area (box) resampling from `src_len` to
-/// `dst_len <= src_len` samples: the source indices and their coverage weights.
-fn area_taps(src_len: usize, dst_len: usize) -> Vec<Vec<(usize, f32)>> {
-    let ratio = src_len as f64 / dst_len.max(1) as f64;
-    (0..dst_len)
-        .map(|i| {
-            let a = i as f64 * ratio;
-            let b = (a + ratio).min(src_len as f64);
-            let first = a.floor() as usize;
-            let last = (b.ceil() as usize).min(src_len);
-            (first..last)
-                .filter_map(|j| {
-                    let overlap = b.min(j as f64 + 1.0) - a.max(j as f64);
-                    (overlap > 1e-9).then(|| (j, (overlap / ratio) as f32))
-                })
-                .collect()
-        })
-        .collect()
-}
-
-/// `acc += a * x`, written so that it vectorises.
-fn axpy(acc: &mut [f32], x: &[f32], a: f32) {
-    for (o, &v) in acc.iter_mut().zip(x) {
-        *o += a * v;
     }
 }
 
@@ -202,15 +126,6 @@ impl Keypoints {
 
     pub fn is_empty(&self) -> bool {
         self.xy.is_empty()
-    }
-
-    /// Scaled positions (e.g. keypoints found on a downscaled copy mapped back): xy *= factor.
-    pub fn scaled(mut self, factor: f32) -> Self {
-        for p in &mut self.xy {
-            p[0] *= factor;
-            p[1] *= factor;
-        }
-        self
     }
 }
 
@@ -1237,9 +1152,6 @@ mod tests {
         assert_eq!(c.len(), 10.min(a.len()));
         // The cap keeps the strongest: the same leading keypoints.
         assert_eq!(c.xy[..], a.xy[..c.len()]);
-
-        let scaled = a.clone().scaled(2.0);
-        assert_eq!(scaled.xy[0], [a.xy[0][0] * 2.0, a.xy[0][1] * 2.0]);
     }
 
     #[test]
@@ -1258,43 +1170,6 @@ mod tests {
         assert_eq!(short.pixels.len(), 16);
         assert_eq!(short.pixels[10], 0.0);
         assert!(GreyImage::from_rgb8(usize::MAX, 2, &rgb).pixels.is_empty());
-    }
-
-    #[test]
-    fn fit_within_area_averages() {
-        // 4x2 -> max side 2 -> 2x1, each output the mean of a 2x2 block.
-        let img = GreyImage {
-            width: 4,
-            height: 2,
-            pixels: vec![0.0, 0.2, 0.4, 0.6, 0.2, 0.4, 0.6, 0.8],
-        };
-        let small = img.fit_within(2);
-        assert_eq!((small.width, small.height), (2, 1));
-        assert!((small.pixels[0] - 0.2).abs() < 1e-6);
-        assert!((small.pixels[1] - 0.6).abs() < 1e-6);
-        assert_eq!(img.fit_within(4), img);
-        assert_eq!(img.fit_within(100), img);
-
-        let big = textured_image(640, 480, 9);
-        let fit = big.fit_within(500);
-        assert_eq!((fit.width, fit.height), (500, 375));
-        // Area averaging preserves the mean and the value range.
-        let mean = |i: &GreyImage| i.pixels.iter().sum::<f32>() / i.pixels.len() as f32;
-        assert!((mean(&big) - mean(&fit)).abs() < 1e-3);
-        assert!(fit
-            .pixels
-            .iter()
-            .all(|&p| (-1e-5..=1.0 + 1e-5).contains(&p)));
-
-        let tall = GreyImage {
-            width: 3,
-            height: 1000,
-            pixels: vec![0.25; 3000],
-        };
-        let t = tall.fit_within(100);
-        assert_eq!((t.width, t.height), (1, 100));
-        assert!(t.pixels.iter().all(|&p| (p - 0.25).abs() < 1e-5));
-        assert_eq!(tall.fit_within(0).pixels.len(), 0);
     }
 
     #[test]
