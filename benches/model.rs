@@ -217,17 +217,23 @@ fn main() -> anyhow::Result<()> {
     let real_dir = arg("--real")
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from("../shared/devset/skupatch_dev_v1"));
-    if let Some((one, all, skus)) = real_bins(&net, &cfg, &opts, &real_dir, iters.min(5))? {
-        rows.push(Row {
-            name: "real hard bin, 1 SKU (median of 5 bins)".into(),
-            ms: one,
-            gflop: None,
-        });
-        rows.push(Row {
-            name: format!("real hard bin, all {skus:.1} asked SKUs (median)"),
-            ms: all,
-            gflop: None,
-        });
+    // As served: queries that cannot reach the operating threshold keep their coarse masks.
+    let inference = skupatch::inference::config::InferenceConfig::load(&model_dir)
+        .unwrap_or_else(|_| skupatch::inference::config::InferenceConfig::for_model(&cfg));
+    let served = inference.forward_options_keeping(inference.default_score_threshold());
+    for (how, o) in [("all refined", &opts), ("served", &served)] {
+        if let Some((one, all, skus)) = real_bins(&net, &cfg, o, &real_dir, iters.min(5))? {
+            rows.push(Row {
+                name: format!("real hard bin, 1 SKU, {how} (median of 5)"),
+                ms: one,
+                gflop: None,
+            });
+            rows.push(Row {
+                name: format!("real hard bin, all {skus:.1} SKUs, {how}"),
+                ms: all,
+                gflop: None,
+            });
+        }
     }
 
     // Components at batch 1.

@@ -855,9 +855,10 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
     let vm = VarMap::new();
     let net = tiny_net(&vm, &cfg);
     // The head's zero-initialised outputs made random, so its residual and other-instance inputs
-    // reach the masks compared below.
+    // reach the masks compared below; and the class heads', so the queries' scores differ.
     for (name, v) in vm.data().lock().unwrap().iter() {
-        if name.starts_with("mask_refine.") && name.ends_with("weight") {
+        let scoring = name.contains("class") || name.starts_with("proposals.");
+        if (name.starts_with("mask_refine.") || scoring) && name.ends_with("weight") {
             v.set(&Tensor::randn(0f32, 0.3, v.dims(), &Device::Cpu).unwrap())
                 .unwrap();
         }
@@ -965,6 +966,54 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
         let one = scores_of(&single, ScoreRule::ClassProposalMean, rescore);
         for (a, b) in one[0].iter().zip(&rescored[i]) {
             assert!((a - b).abs() < 1e-4, "item {i}: {a} vs {b}");
+        }
+    }
+    // Gated at a score: the slots whose queries cannot reach it are left unrefined (after the last
+    // one that does), the refined ones are the masks of the ungated pass, and every score that
+    // could pass the threshold the gate was set for is the same.
+    use skupatch::model::mask_refine::UNREFINED;
+    let min = scores[0][query[0][1] as usize];
+    let gated_opts = ForwardOptions {
+        refine_min_score: min,
+        ..top3
+    };
+    let gated = net
+        .forward_scenes(&scenes, &scene_of, &items, &gated_opts)
+        .unwrap();
+    let g = gated.refined.as_ref().unwrap();
+    let g_query = g.query.to_vec2::<u32>().unwrap();
+    let (mut kept, mut left) = (0, 0);
+    for (i, (gq, q)) in g_query.iter().zip(&query).enumerate() {
+        let last = q.iter().rposition(|&k| scores[i][k as usize] >= min);
+        for (t, (&a, &b)) in gq.iter().zip(q).enumerate() {
+            if last.is_some_and(|l| t <= l) {
+                kept += 1;
+                assert_eq!(a, b, "item {i} slot {t}");
+                let d = max_abs_diff(
+                    &g.logits.narrow(0, i, 1).unwrap().narrow(1, t, 1).unwrap(),
+                    &r.logits.narrow(0, i, 1).unwrap().narrow(1, t, 1).unwrap(),
+                );
+                assert!(
+                    d <= 1e-4 * max_abs(&r.logits).max(1.0),
+                    "item {i} slot {t}: {d}"
+                );
+            } else {
+                left += 1;
+                assert_eq!(a, UNREFINED, "item {i} slot {t}");
+            }
+        }
+    }
+    assert!(
+        kept > 0 && left > 0,
+        "{kept} refined, {left} left: pick another gate"
+    );
+    let threshold = min * rescore_cfg.max_gain();
+    let gated_scores = scores_of(&gated, ScoreRule::ClassProposalMean, rescore);
+    for (i, (a, b)) in rescored.iter().zip(&gated_scores).enumerate() {
+        for (k, (&a, &b)) in a.iter().zip(b).enumerate() {
+            if a >= threshold || b >= threshold {
+                assert!((a - b).abs() < 1e-5, "item {i} query {k}: {a} vs {b}");
+            }
         }
     }
     // A checkpoint without the head loads as before: no refined masks.

@@ -68,7 +68,7 @@ impl Engine {
             canvas[1],
             image::Rgb([90, 90, 90]),
         ))?;
-        self.pipeline.infer(&[(&scene, &emb)])?;
+        self.pipeline.infer(&[(&scene, &emb)], 0.0)?;
         Ok(())
     }
 

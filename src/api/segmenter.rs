@@ -80,9 +80,10 @@ impl SegmenterService {
         let preprocess_ms = ms(started.elapsed());
         let letterbox = *job.letterbox();
         // The reservation ends as the items enter the batcher's queue, where they count from then on.
-        let ticket = engine
-            .batcher
-            .submit_releasing(job.items(), deadline, reservation)?;
+        let ticket =
+            engine
+                .batcher
+                .submit_releasing(job.items(score_threshold), deadline, reservation)?;
         // Answer at the deadline even while queued; dropping the ticket makes the worker skip the items.
         let results = match deadline {
             Some(d) => tokio::time::timeout_at(d.into(), ticket)

@@ -200,6 +200,20 @@ impl InferenceConfig {
             score: self.score,
             selection_nms: self.selection_nms,
             refine_top: self.refine_top,
+            refine_min_score: 0.0,
+        }
+    }
+
+    /// [`InferenceConfig::forward_options`] for a caller that keeps only detections scoring at
+    /// least `score_threshold`: queries no re-scoring could lift to it are not refined.
+    pub fn forward_options_keeping(&self, score_threshold: f32) -> ForwardOptions {
+        let gain = self
+            .colour_rescore
+            .as_ref()
+            .map_or(1.0, ColourRescoreConfig::max_gain);
+        ForwardOptions {
+            refine_min_score: (score_threshold / gain).max(0.0),
+            ..self.forward_options()
         }
     }
 

@@ -46,14 +46,16 @@ impl SegmentJob {
     }
 
     /// Network items: every SKU on the scene, then every SKU on the mirror. Each is one item of work,
-    /// so a batcher's sizes and queue bound count the real cost.
-    pub fn items(&self) -> Vec<SegmentItem> {
+    /// so a batcher's sizes and queue bound count the real cost. `score_threshold`: the lowest score
+    /// [`SegmentJob::finish`] will keep.
+    pub fn items(&self, score_threshold: f32) -> Vec<SegmentItem> {
         self.views
             .iter()
             .flat_map(|v| {
                 self.embeddings.iter().map(move |e| SegmentItem {
                     scene: v.clone(),
                     embedding: e.clone(),
+                    score_threshold,
                 })
             })
             .collect()
@@ -104,7 +106,7 @@ impl SegmentJob {
                 .iter()
                 .flat_map(|v| skus.iter().map(move |e| (v.as_ref(), e.as_ref())))
                 .collect();
-            let mut raws = pipeline.infer(&items)?.into_iter();
+            let mut raws = pipeline.infer(&items, cfg.score_threshold)?.into_iter();
             for view in per_view.iter_mut() {
                 view.extend(raws.by_ref().take(skus.len()));
             }

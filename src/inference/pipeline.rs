@@ -155,8 +155,14 @@ impl Pipeline {
         Ok(Scene { tensor, letterbox })
     }
 
-    /// One batched forward pass over (scene, SKU embedding) items; one result per item.
-    pub fn infer(&self, items: &[(&Scene, &PatchEmbedding)]) -> Result<Vec<RawDetections>> {
+    /// One batched forward pass over (scene, SKU embedding) items; one result per item. The caller
+    /// keeps only detections scoring at least `score_threshold` (0: all of them); queries that cannot
+    /// reach it keep their coarse masks, which saves their refinement.
+    pub fn infer(
+        &self,
+        items: &[(&Scene, &PatchEmbedding)],
+        score_threshold: f32,
+    ) -> Result<Vec<RawDetections>> {
         if items.is_empty() {
             return Ok(Vec::new());
         }
@@ -180,7 +186,7 @@ impl Pipeline {
             &images,
             &scene_of,
             &embeddings,
-            &self.inference.forward_options(),
+            &self.inference.forward_options_keeping(score_threshold),
         )?;
         let rows_per_photo = ColourMatch::palette_rows(self.config().patch_size as usize);
         let scores = scoring::scores(
@@ -270,6 +276,8 @@ pub struct SegmentRunner {
 pub struct SegmentItem {
     pub scene: Arc<Scene>,
     pub embedding: Arc<PatchEmbedding>,
+    /// The lowest score its caller keeps.
+    pub score_threshold: f32,
 }
 
 impl crate::batcher::BatchRunner for SegmentRunner {
@@ -281,7 +289,12 @@ impl crate::batcher::BatchRunner for SegmentRunner {
             .iter()
             .map(|i| (i.scene.as_ref(), i.embedding.as_ref()))
             .collect();
-        match self.pipeline.infer(&pairs) {
+        // One forward pass for the batch: it keeps what its most demanding caller keeps.
+        let threshold = items
+            .iter()
+            .map(|i| i.score_threshold)
+            .fold(f32::INFINITY, f32::min);
+        match self.pipeline.infer(&pairs, threshold.max(0.0)) {
             Ok(v) => v.into_iter().map(Ok).collect(),
             Err(e) => {
                 let msg = format!("{e:#}");

@@ -53,6 +53,12 @@ impl Default for ColourRescoreConfig {
 }
 
 impl ColourRescoreConfig {
+    /// The largest factor re-scoring can apply (every cell and palette colour matched): a query
+    /// scoring below `t / max_gain()` ends below `t`.
+    pub fn max_gain(&self) -> f32 {
+        (1.0 + FLOOR).powf(self.power) * (1.0 + FLOOR).powf(self.coverage_power.max(0.0))
+    }
+
     pub fn validate(&self) -> std::result::Result<(), String> {
         let radius_ok = self.chroma_radius > 0.0 && self.chroma_radius <= 1.0;
         let power_ok =
@@ -201,23 +207,34 @@ pub fn rescore(
         if q.is_empty() {
             continue;
         }
-        let factors: Vec<f32> = sh
+        // Slots the head left unrefined (UNREFINED, past the row) have no factor.
+        let factors: Vec<Option<f32>> = sh
             .iter()
+            .zip(q)
             .enumerate()
-            .map(|(t, &v)| {
-                let share = (v + FLOOR).powf(cfg.power);
-                let covered = coverage
-                    .and_then(|v| v.get(i)?.get(t).copied())
-                    .filter(|v| v.is_finite()) // NaN: not measured (one photo)
-                    .map_or(1.0, |v| (v + FLOOR).powf(cfg.coverage_power));
-                share * covered
+            .map(|(t, (&v, &k))| {
+                ((k as usize) < row.len()).then(|| {
+                    let share = (v + FLOOR).powf(cfg.power);
+                    let covered = coverage
+                        .and_then(|v| v.get(i)?.get(t).copied())
+                        .filter(|v| v.is_finite()) // NaN: not measured (one photo)
+                        .map_or(1.0, |v| (v + FLOOR).powf(cfg.coverage_power));
+                    share * covered
+                })
             })
             .collect();
-        let least = factors.iter().copied().fold(f32::INFINITY, f32::min);
+        let least = factors
+            .iter()
+            .flatten()
+            .copied()
+            .fold(f32::INFINITY, f32::min);
+        if least == f32::INFINITY {
+            continue;
+        }
         let mut refined_here = vec![None; row.len()];
-        for (&k, &f) in q.iter().zip(&factors) {
-            if let Some(slot) = refined_here.get_mut(k as usize) {
-                *slot = Some(f);
+        for (&k, f) in q.iter().zip(&factors) {
+            if let (Some(slot), Some(f)) = (refined_here.get_mut(k as usize), f) {
+                *slot = Some(*f);
             }
         }
         for (s, f) in row.iter_mut().zip(refined_here) {
@@ -322,6 +339,25 @@ mod tests {
             &rescored(&unmeasured, &with_coverage),
             [0.8 * 1.02, 0.5 * 0.52, 0.9 * 0.52, 0.1 * 0.52],
         );
+        // A slot left unrefined (the gate) has no factor: query 0 alone sets the least, and no slot
+        // refined leaves the scores as they are.
+        let gated = |query: Vec<Vec<u32>>| {
+            let mut s = vec![vec![0.8f32, 0.5, 0.9, 0.1]];
+            rescore(&mut s, &query, &evidence, &cfg);
+            s
+        };
+        use crate::model::mask_refine::UNREFINED;
+        close(
+            &gated(vec![vec![UNREFINED, 0]]),
+            [0.8 * 1.02, 0.5 * 1.02, 0.9 * 1.02, 0.1 * 1.02],
+        );
+        assert_eq!(
+            gated(vec![vec![UNREFINED, UNREFINED]]),
+            vec![vec![0.8f32, 0.5, 0.9, 0.1]]
+        );
+        // The most any factor can be, with both shares whole.
+        let gain = with_coverage.max_gain();
+        assert!((gain - 1.02f32 * 1.02).abs() < 1e-6, "{gain}");
     }
 
     #[test]

@@ -44,6 +44,10 @@ pub struct ForwardOptions {
     pub selection_nms: f32,
     /// Queries per item the refinement head refines, best first (0: none, DCT masks only).
     pub refine_top: usize,
+    /// Of those, the ones scoring below this keep their DCT mask (`RefineInput::min_score`): set by
+    /// a caller that drops them anyway. 0: all are refined.
+    #[serde(default)]
+    pub refine_min_score: f32,
 }
 
 impl Default for ForwardOptions {
@@ -53,6 +57,7 @@ impl Default for ForwardOptions {
             score: ScoreRule::ClassProposalMean,
             selection_nms: 1.0,
             refine_top: 10,
+            refine_min_score: 0.0,
         }
     }
 }

@@ -101,7 +101,15 @@ pub struct RefineInput<'a> {
     pub scores: &'a Tensor,
     /// `[B, T]` u32: which queries to refine.
     pub query: &'a Tensor,
+    /// Queries of `query` scoring below this keep their DCT mask (slot [`UNREFINED`]) once no later
+    /// query of their item reaches it: a caller that drops detections below a threshold need not
+    /// pay for their masks. They still count as other instances for the refined ones, so the refined
+    /// masks are those of `min_score` 0.
+    pub min_score: f32,
 }
+
+/// The query index of a slot the head left unrefined ([`RefineInput::min_score`]).
+pub const UNREFINED: u32 = u32::MAX;
 
 /// Refined masks of T queries per item.
 #[derive(Clone, Debug)]
@@ -143,6 +151,37 @@ impl CellColours {
 }
 
 impl RefinedMasks {
+    /// The same masks with unrefined slots appended up to `t` per item: query [`UNREFINED`], zero
+    /// boxes, logits at -inf (no covered cell) and cells that match no colour.
+    fn padded(self, t: usize) -> Result<RefinedMasks> {
+        let (b, have, g, _) = self.logits.dims4()?;
+        if have >= t {
+            return Ok(self);
+        }
+        let more = t - have;
+        let dev = self.logits.device();
+        let pad = |v: &Tensor, fill: Tensor| Tensor::cat(&[v, &fill], 1);
+        let cells = more * g * g;
+        Ok(RefinedMasks {
+            query: pad(&self.query, Tensor::full(UNREFINED, (b, more), dev)?)?,
+            boxes: pad(&self.boxes, Tensor::zeros((b, more, 4), DType::F32, dev)?)?,
+            regions: pad(&self.regions, Tensor::zeros((b, more, 4), DType::F32, dev)?)?,
+            logits: pad(
+                &self.logits,
+                Tensor::full(f32::NEG_INFINITY, (b, more, g, g), dev)?,
+            )?,
+            colours: self.colours.map(|mut c| {
+                c.rgb
+                    .iter_mut()
+                    .for_each(|v| v.resize(v.len() + cells * 3, 0.0));
+                c.chroma_distance
+                    .iter_mut()
+                    .for_each(|v| v.resize(v.len() + cells, f32::INFINITY));
+                c
+            }),
+        })
+    }
+
     /// Item-wise concatenation of parts computed on consecutive items.
     pub fn cat(parts: &[&RefinedMasks]) -> Result<RefinedMasks> {
         let cat = |f: fn(&RefinedMasks) -> &Tensor| -> Result<Tensor> {
@@ -432,9 +471,16 @@ impl MaskRefiner {
         Ok((feats, cells))
     }
 
-    /// `[n, G*G, other_instances::FEATURES]` where the item's other refined queries put their DCT
-    /// masks, at this query's grid points (no gradient: a cue, like the colours).
-    fn others_input(&self, x: &RefineInput, pick: &Picked, points: &Tensor) -> Result<Tensor> {
+    /// `[n, G*G, other_instances::FEATURES]` where the item's other asked queries (`pick`) put their
+    /// DCT masks, at the grid points of its first `refined` ones (no gradient: a cue, like the
+    /// colours).
+    fn others_input(
+        &self,
+        x: &RefineInput,
+        pick: &Picked,
+        refined: usize,
+        points: &Tensor,
+    ) -> Result<Tensor> {
         let Some((basis, resolution)) = &self.mask_basis else {
             candle_core::bail!("mask refinement: this head has no other-instance inputs");
         };
@@ -464,10 +510,11 @@ impl MaskRefiner {
                 resolution: *resolution,
                 scores: &vec(&scores)?,
             },
+            refined,
             &vec(points)?,
             g2,
         );
-        let n = pick.rows.dim(0)?;
+        let n = x.scene_of.len() * refined;
         Tensor::from_vec(feats, (n, g2, other_instances::FEATURES), points.device())
     }
 
@@ -495,7 +542,7 @@ impl MaskRefiner {
     pub fn forward(&self, x: &RefineInput) -> Result<RefinedMasks> {
         let b = x.objects.dim(0)?;
         if b <= chunking::REFINE_ITEMS_PER_PASS {
-            return self.forward_items(x);
+            return self.forward_gated(x);
         }
         let parts = chunking::in_pieces(b, chunking::REFINE_ITEMS_PER_PASS, |start, len| {
             let rows = |t: &Tensor| t.narrow(0, start, len);
@@ -512,21 +559,49 @@ impl MaskRefiner {
                 coeffs: &rows(x.coeffs)?,
                 scores: &rows(x.scores)?,
                 query: &rows(x.query)?,
+                min_score: x.min_score,
             };
-            self.forward_items(&part)
+            self.forward_gated(&part)
         })?;
         RefinedMasks::cat(&parts.iter().collect::<Vec<_>>())
     }
 
-    fn forward_items(&self, x: &RefineInput) -> Result<RefinedMasks> {
+    /// The slots of `x.query` worth refining at `x.min_score` (per item, up to its last query that
+    /// reaches it; the most over the items), refined, and the rest padded [`UNREFINED`].
+    fn forward_gated(&self, x: &RefineInput) -> Result<RefinedMasks> {
+        let t = x.query.dim(1)?;
+        let slots = if x.min_score > 0.0 && t > 0 {
+            let scores = x.scores.detach().to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            let query = x.query.to_dtype(DType::U32)?.to_vec2::<u32>()?;
+            scores
+                .iter()
+                .zip(&query)
+                .map(|(s, q)| {
+                    q.iter()
+                        .rposition(|&k| s.get(k as usize).is_some_and(|&v| v >= x.min_score))
+                        .map_or(0, |last| last + 1)
+                })
+                .max()
+                .unwrap_or(0)
+        } else {
+            t
+        };
+        self.forward_items(x, slots)?.padded(t)
+    }
+
+    /// Refines the first `slots` queries of each item of `x.query`; all of `x.query` are the other
+    /// instances the refined ones see.
+    fn forward_items(&self, x: &RefineInput, slots: usize) -> Result<RefinedMasks> {
         let (b, k, d) = x.objects.dims3()?;
-        let (qb, t) = x.query.dims2()?;
-        if qb != b || x.scene_of.len() != b {
+        let (qb, t_all) = x.query.dims2()?;
+        if qb != b || x.scene_of.len() != b || slots > t_all {
             candle_core::bail!(
-                "mask_refine: {qb} query rows and {} scene indices for {b} items",
+                "mask_refine: {qb} query rows ({slots} of {t_all} refined) and {} scene indices \
+                 for {b} items",
                 x.scene_of.len()
             );
         }
+        let t = slots;
         let g = self.cfg.grid;
         let c = self.cfg.channels;
         let dev = x.objects.device();
@@ -542,27 +617,36 @@ impl MaskRefiner {
                 colours: None,
             });
         }
-        // Rows of the flattened [B*K, ..] tensors.
+        // Rows of the flattened [B*K, ..] tensors: every asked query, and the refined ones.
         let offsets = Tensor::arange(0u32, b as u32, dev)?
             .affine(k as f64, 0.0)?
             .reshape((b, 1))?;
-        let rows = x
-            .query
-            .to_dtype(DType::U32)?
-            .broadcast_add(&offsets)?
-            .flatten_all()?;
-        let pick = |v: &Tensor, width: usize| -> Result<Tensor> {
-            v.detach().reshape((b * k, width))?.index_select(&rows, 0)
+        let query = x.query.to_dtype(DType::U32)?.narrow(1, 0, t)?;
+        let rows_of = |q: &Tensor| q.broadcast_add(&offsets)?.flatten_all();
+        let rows = rows_of(&query)?;
+        let pick = |v: &Tensor, rows: &Tensor, width: usize| -> Result<Tensor> {
+            v.detach().reshape((b * k, width))?.index_select(rows, 0)
         };
-        let objects = pick(x.objects, d)?.reshape((b, t, d))?;
-        let boxes = pick(x.boxes, 4)?.reshape((b, t, 4))?;
-        let coeffs = pick(x.coeffs, x.coeffs.dim(2)?)?;
-        let picked = Picked {
-            rows: rows.clone(),
-            n_all: b * k,
-            per_item: t,
-            boxes: boxes.clone(),
-            coeffs: coeffs.clone(),
+        let objects = pick(x.objects, &rows, d)?.reshape((b, t, d))?;
+        let boxes = pick(x.boxes, &rows, 4)?.reshape((b, t, 4))?;
+        let coeffs = pick(x.coeffs, &rows, x.coeffs.dim(2)?)?;
+        let picked = if t == t_all {
+            Picked {
+                rows: rows.clone(),
+                n_all: b * k,
+                per_item: t,
+                boxes: boxes.clone(),
+                coeffs: coeffs.clone(),
+            }
+        } else {
+            let all = rows_of(&x.query.to_dtype(DType::U32)?)?;
+            Picked {
+                n_all: b * k,
+                per_item: t_all,
+                boxes: pick(x.boxes, &all, 4)?.reshape((b, t_all, 4))?,
+                coeffs: pick(x.coeffs, &all, x.coeffs.dim(2)?)?,
+                rows: all,
+            }
         };
         let e = self.cfg.expand as f64;
         let centre = boxes.narrow(2, 0, 2)?;
@@ -611,7 +695,7 @@ impl MaskRefiner {
             None => (None, None),
         };
         let others = match &self.others_proj {
-            Some(_) => Some(self.others_input(x, &picked, &points)?),
+            Some(_) => Some(self.others_input(x, &picked, t, &points)?),
             None => None,
         };
         let deltas = chunking::in_pieces(n, chunking::REFINE_QUERIES_PER_CONV, |start, len| {
@@ -632,7 +716,7 @@ impl MaskRefiner {
         let delta = Tensor::cat(&deltas, 0)?;
         let logits = (delta.reshape((n, g * g, 1))? + coarse)?.reshape((b, t, g, g))?;
         Ok(RefinedMasks {
-            query: x.query.to_dtype(DType::U32)?,
+            query,
             boxes,
             regions,
             logits,
@@ -685,6 +769,7 @@ mod tests {
             coeffs: &Tensor::zeros((1, 0, 256), DType::F32, &dev)?,
             scores: &none,
             query: &q,
+            min_score: 0.0,
         })?;
         assert_eq!(out.logits.dims(), &[1, 0, 32, 32]);
         Ok(())
@@ -739,6 +824,7 @@ mod tests {
             coeffs: &coeffs,
             scores: &Tensor::from_slice(&[0.9f32, 0.6], (1, 2), &dev)?,
             query: &Tensor::from_slice(&[1u32, 0], (1, 2), &dev)?,
+            min_score: 0.0,
         })?;
         assert_eq!(out.logits.dims(), &[1, 2, 20, 20]);
         assert_eq!(out.query.to_vec2::<u32>()?, vec![vec![1, 0]]);

@@ -674,6 +674,7 @@ impl SkuPatchNet {
                         coeffs: &last.masks,
                         scores: &scores,
                         query: &MaskRefiner::top_queries(&scores, opts.refine_top)?,
+                        min_score: opts.refine_min_score,
                     })
                 })?)
             }

@@ -45,25 +45,33 @@ fn sample(map: &[f32], r: usize, u: f32, v: f32) -> f32 {
         + fy * ((1.0 - fx) * at(y0 + 1.0, x0) + fx * at(y0 + 1.0, x0 + 1.0))
 }
 
-/// For each query and each of its `points_per_query` points (`(x, y)` canvas-normalised, query-major),
-/// over the other queries of the same item that are not its duplicates (box IoU below
-/// [`DUPLICATE_IOU`]): the largest score-weighted mask value there, and the largest mask value of
-/// those that score higher than this query (the item's surer finds, usually the ones on top).
-/// Returns `[queries, points_per_query, FEATURES]` row-major.
-pub fn other_instances(q: &QueryMasks, points: &[f32], points_per_query: usize) -> Vec<f32> {
+/// For each of the first `targets` queries of each item and each of its `points_per_query` points
+/// (`(x, y)` canvas-normalised, target-major), over the other queries of the same item that are not
+/// its duplicates (box IoU below [`DUPLICATE_IOU`]): the largest score-weighted mask value there, and
+/// the largest mask value of those that score higher than this query (the item's surer finds,
+/// usually the ones on top). Returns `[items * targets, points_per_query, FEATURES]` row-major.
+pub fn other_instances(
+    q: &QueryMasks,
+    targets: usize,
+    points: &[f32],
+    points_per_query: usize,
+) -> Vec<f32> {
     let n = q.scores.len();
     let rr = q.resolution * q.resolution;
     let t = q.per_item.max(1);
+    let targets = targets.min(t);
+    let items = n / t;
     let boxes: Vec<&[f32]> = q.boxes.chunks_exact(4).collect();
-    let mut out = vec![0f32; n * points_per_query * FEATURES];
+    let mut out = vec![0f32; items * targets * points_per_query * FEATURES];
     out.par_chunks_mut(points_per_query * FEATURES)
         .enumerate()
-        .for_each(|(i, dst)| {
-            let item = i / t;
+        .for_each(|(row, dst)| {
+            let (item, slot) = (row / targets, row % targets);
+            let i = item * t + slot;
             let others: Vec<usize> = (item * t..((item + 1) * t).min(n))
                 .filter(|&j| j != i && cxcywh_iou(boxes[i], boxes[j]) < DUPLICATE_IOU)
                 .collect();
-            let pts = &points[i * points_per_query * 2..(i + 1) * points_per_query * 2];
+            let pts = &points[row * points_per_query * 2..(row + 1) * points_per_query * 2];
             for &j in &others {
                 let [cx, cy, w, h] = [boxes[j][0], boxes[j][1], boxes[j][2], boxes[j][3]];
                 if w <= 0.0 || h <= 0.0 {
@@ -110,7 +118,7 @@ mod tests {
         };
         // Every query looks at the centre of query 1's box and at the centre of query 0's.
         let points: Vec<f32> = (0..4).flat_map(|_| [0.75f32, 0.5, 0.25, 0.5]).collect();
-        let f = other_instances(&q, &points, 2);
+        let f = other_instances(&q, 3, &points, 2);
         let at = |i: usize, p: usize, k: usize| f[(i * 2 + p) * FEATURES + k];
         // Query 0 sees query 1 (score 0.8, surer) on the right, and not its duplicate on the left.
         assert!((at(0, 0, 0) - 0.8).abs() < 1e-6 && (at(0, 0, 1) - 1.0).abs() < 1e-6);
@@ -120,6 +128,18 @@ mod tests {
         assert_eq!(at(1, 0, 0), 0.0);
         // Item 1's only query sees nothing of item 0.
         assert!(f[3 * 2 * FEATURES..].iter().all(|&v| v == 0.0));
+        // Two queries per item, only the first of each a target: the same features as when all are.
+        let q2 = QueryMasks { per_item: 2, ..q };
+        let all = other_instances(&q2, 2, &points, 2);
+        let first: Vec<f32> = [0usize, 1, 2, 3]
+            .iter()
+            .step_by(2)
+            .flat_map(|&i| points[i * 4..i * 4 + 4].to_vec())
+            .collect();
+        let targets = other_instances(&q2, 1, &first, 2);
+        let per = 2 * FEATURES;
+        assert_eq!(&targets[..per], &all[..per]);
+        assert_eq!(&targets[per..], &all[2 * per..3 * per]);
     }
 
     #[test]
