@@ -1016,6 +1016,40 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
             }
         }
     }
+    // Gated so that an item has nothing to refine: the batch keeps the others' colours and scores.
+    let bests: Vec<f32> = query
+        .iter()
+        .zip(&scores)
+        .map(|(q, s)| s[q[0] as usize])
+        .collect();
+    let top = bests.iter().copied().fold(f32::MIN, f32::max);
+    assert!(
+        bests.iter().any(|&v| v < top),
+        "{bests:?}: pick another gate"
+    );
+    let none_opts = ForwardOptions {
+        refine_min_score: top,
+        ..top3
+    };
+    let some_gated = net
+        .forward_scenes(&scenes, &scene_of, &items, &none_opts)
+        .unwrap();
+    let sg = some_gated.refined.as_ref().unwrap();
+    assert!(
+        sg.colours.is_some(),
+        "colours lost with an item that has none refined"
+    );
+    let all_left = sg.query.to_vec2::<u32>().unwrap();
+    assert!(all_left.iter().any(|q| q.iter().all(|&k| k == UNREFINED)));
+    let threshold = top * rescore_cfg.max_gain();
+    let sg_scores = scores_of(&some_gated, ScoreRule::ClassProposalMean, rescore);
+    for (i, (a, b)) in rescored.iter().zip(&sg_scores).enumerate() {
+        for (k, (&a, &b)) in a.iter().zip(b).enumerate() {
+            if a >= threshold || b >= threshold {
+                assert!((a - b).abs() < 1e-5, "item {i} query {k}: {a} vs {b}");
+            }
+        }
+    }
     // A checkpoint without the head loads as before: no refined masks.
     let plain = tiny_net(&VarMap::new(), &ModelConfig::tiny());
     let out = plain

@@ -607,14 +607,27 @@ impl MaskRefiner {
         let dev = x.objects.device();
         let n = b * t;
         if n == 0 {
-            // No query to refine (an empty selection): nothing to compute, every query keeps its
-            // DCT mask.
+            // No query to refine (an empty selection, or all gated): nothing to compute, every
+            // query keeps its DCT mask. A head that compares colours still says so, with no cells,
+            // or a batch holding this item would lose every other item's colours when joined.
+            let colours = match self.palette_proj {
+                Some(_) => Some(CellColours {
+                    rgb: vec![Vec::new(); b],
+                    chroma_distance: vec![Vec::new(); b],
+                    palettes: x
+                        .palettes
+                        .iter()
+                        .map(|p| p.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>())
+                        .collect::<Result<_>>()?,
+                }),
+                None => None,
+            };
             return Ok(RefinedMasks {
                 query: Tensor::zeros((b, t), DType::U32, dev)?,
                 boxes: Tensor::zeros((b, t, 4), DType::F32, dev)?,
                 regions: Tensor::zeros((b, t, 4), DType::F32, dev)?,
                 logits: Tensor::zeros((b, t, g, g), DType::F32, dev)?,
-                colours: None,
+                colours,
             });
         }
         // Rows of the flattened [B*K, ..] tensors: every asked query, and the refined ones.
