@@ -972,14 +972,27 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
     // one that does), the refined ones are the masks of the ungated pass, and every score that
     // could pass the threshold the gate was set for is the same.
     use skupatch::model::mask_refine::UNREFINED;
-    let min = scores[0][query[0][1] as usize];
-    let gated_opts = ForwardOptions {
-        refine_min_score: min,
-        ..top3
+    let gated_at = |min: f32| {
+        let o = ForwardOptions {
+            refine_min_score: min,
+            ..top3
+        };
+        net.forward_scenes(&scenes, &scene_of, &items, &o).unwrap()
     };
-    let gated = net
-        .forward_scenes(&scenes, &scene_of, &items, &gated_opts)
-        .unwrap();
+    // Every score that could reach `min`'s threshold is the ungated one.
+    let same_scores_above = |min: f32, gated: &Predictions| {
+        let threshold = min * rescore_cfg.max_gain();
+        let got = scores_of(gated, ScoreRule::ClassProposalMean, rescore);
+        for (i, (a, b)) in rescored.iter().zip(&got).enumerate() {
+            for (k, (&a, &b)) in a.iter().zip(b).enumerate() {
+                if a >= threshold || b >= threshold {
+                    assert!((a - b).abs() < 1e-5, "item {i} query {k}: {a} vs {b}");
+                }
+            }
+        }
+    };
+    let min = scores[0][query[0][1] as usize];
+    let gated = gated_at(min);
     let g = gated.refined.as_ref().unwrap();
     let g_query = g.query.to_vec2::<u32>().unwrap();
     let (mut kept, mut left) = (0, 0);
@@ -1007,15 +1020,7 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
         kept > 0 && left > 0,
         "{kept} refined, {left} left: pick another gate"
     );
-    let threshold = min * rescore_cfg.max_gain();
-    let gated_scores = scores_of(&gated, ScoreRule::ClassProposalMean, rescore);
-    for (i, (a, b)) in rescored.iter().zip(&gated_scores).enumerate() {
-        for (k, (&a, &b)) in a.iter().zip(b).enumerate() {
-            if a >= threshold || b >= threshold {
-                assert!((a - b).abs() < 1e-5, "item {i} query {k}: {a} vs {b}");
-            }
-        }
-    }
+    same_scores_above(min, &gated);
     // Gated so that an item has nothing to refine: the batch keeps the others' colours and scores.
     let bests: Vec<f32> = query
         .iter()
@@ -1027,13 +1032,7 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
         bests.iter().any(|&v| v < top),
         "{bests:?}: pick another gate"
     );
-    let none_opts = ForwardOptions {
-        refine_min_score: top,
-        ..top3
-    };
-    let some_gated = net
-        .forward_scenes(&scenes, &scene_of, &items, &none_opts)
-        .unwrap();
+    let some_gated = gated_at(top);
     let sg = some_gated.refined.as_ref().unwrap();
     assert!(
         sg.colours.is_some(),
@@ -1041,15 +1040,7 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
     );
     let all_left = sg.query.to_vec2::<u32>().unwrap();
     assert!(all_left.iter().any(|q| q.iter().all(|&k| k == UNREFINED)));
-    let threshold = top * rescore_cfg.max_gain();
-    let sg_scores = scores_of(&some_gated, ScoreRule::ClassProposalMean, rescore);
-    for (i, (a, b)) in rescored.iter().zip(&sg_scores).enumerate() {
-        for (k, (&a, &b)) in a.iter().zip(b).enumerate() {
-            if a >= threshold || b >= threshold {
-                assert!((a - b).abs() < 1e-5, "item {i} query {k}: {a} vs {b}");
-            }
-        }
-    }
+    same_scores_above(top, &some_gated);
     // A checkpoint without the head loads as before: no refined masks.
     let plain = tiny_net(&VarMap::new(), &ModelConfig::tiny());
     let out = plain
