@@ -7,8 +7,6 @@ use std::collections::HashMap;
 use anyhow::{ensure, Context, Result};
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Tensor, Var};
-
-use crate::model::sampling::with_f32;
 use serde::{Deserialize, Serialize};
 
 /// Hyper-parameters shared by all groups.
@@ -55,8 +53,6 @@ pub struct AdamW {
     cfg: AdamWConfig,
     groups: Vec<Group>,
     step_t: u64,
-    /// CPU f32 variables take [`fused_update`].
-    fused: bool,
 }
 
 impl AdamW {
@@ -91,7 +87,6 @@ impl AdamW {
             cfg,
             groups,
             step_t: 0,
-            fused: true,
         })
     }
 
@@ -124,26 +119,28 @@ impl AdamW {
                 let Some(grad) = grads.get(p.var.as_tensor()) else {
                     continue;
                 };
-                let h = Update {
-                    cfg: c,
-                    lr,
-                    bc1,
-                    bc2,
-                    grad_scale,
+                let grad = if grad_scale != 1.0 {
+                    (grad * grad_scale)?
+                } else {
+                    grad.clone()
                 };
-                if !(self.fused && fused_update(p, grad, &h)?) {
-                    reference_update(p, grad, &h)?;
-                }
+                // Detached: a moment that kept its op graph would chain every earlier step's tensors
+                // behind it (RSS grew ~160 MB a step until the OOM killer stopped the run).
+                let grad = grad.detach();
+                p.m = ((&p.m * c.beta1)? + (&grad * (1.0 - c.beta1))?)?.detach();
+                p.v = ((&p.v * c.beta2)? + (grad.sqr()? * (1.0 - c.beta2))?)?.detach();
+                let denom = ((&p.v / bc2)?.sqrt()? + c.eps)?;
+                let update = ((&p.m / bc1)? / denom)?;
+                let theta = p.var.as_tensor();
+                let theta = if p.decay {
+                    (theta * (1.0 - lr * c.weight_decay))?
+                } else {
+                    theta.clone()
+                };
+                p.var.set(&(theta - (update * lr)?)?)?;
             }
         }
         Ok(())
-    }
-
-    /// Uses the tensor-op update for every variable (the reference the fused one is tested against).
-    #[cfg(test)]
-    fn unfused(mut self) -> Self {
-        self.fused = false;
-        self
     }
 
     /// Moments as named tensors (`m.<var>`, `v.<var>`, `step`), for `optimizer.safetensors`.
@@ -186,88 +183,6 @@ impl AdamW {
         self.step_t = step.to_dtype(DType::F32)?.to_vec1::<f32>()?[0] as u64;
         Ok(())
     }
-}
-
-/// What one step's update of a variable needs besides it.
-struct Update {
-    cfg: AdamWConfig,
-    /// The group's learning rate.
-    lr: f64,
-    /// Bias corrections `1 - beta^t`.
-    bc1: f64,
-    bc2: f64,
-    grad_scale: f64,
-}
-
-/// The AdamW update in tensor ops (any device and dtype).
-fn reference_update(p: &mut Param, grad: &Tensor, h: &Update) -> Result<()> {
-    let c = h.cfg;
-    let grad = if h.grad_scale != 1.0 {
-        (grad * h.grad_scale)?
-    } else {
-        grad.clone()
-    };
-    // Detached: a moment that kept its op graph would chain every earlier step's tensors behind it
-    // (RSS grew ~160 MB a step until the OOM killer stopped the run).
-    let grad = grad.detach();
-    p.m = ((&p.m * c.beta1)? + (&grad * (1.0 - c.beta1))?)?.detach();
-    p.v = ((&p.v * c.beta2)? + (grad.sqr()? * (1.0 - c.beta2))?)?.detach();
-    let denom = ((&p.v / h.bc2)?.sqrt()? + c.eps)?;
-    let update = ((&p.m / h.bc1)? / denom)?;
-    let theta = p.var.as_tensor();
-    let theta = if p.decay {
-        (theta * (1.0 - h.lr * c.weight_decay))?
-    } else {
-        theta.clone()
-    };
-    p.var.set(&(theta - (update * h.lr)?)?)?;
-    Ok(())
-}
-
-/// The same update for a CPU f32 variable in one pass over its values, gradient and moments (the
-/// tensor ops read and write each of them several times, over every trainable weight each step).
-/// False, doing nothing, for other devices and dtypes.
-fn fused_update(p: &mut Param, grad: &Tensor, h: &Update) -> Result<bool> {
-    let theta = p.var.as_tensor();
-    let cpu_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
-    if !(cpu_f32(theta) && cpu_f32(grad) && cpu_f32(&p.m) && cpu_f32(&p.v))
-        || grad.shape() != theta.shape()
-    {
-        return Ok(false);
-    }
-    let c = h.cfg;
-    let (b1, b2) = (c.beta1 as f32, c.beta2 as f32);
-    let (scale, eps, lr) = (h.grad_scale as f32, c.eps as f32, h.lr as f32);
-    let (inv_bc1, inv_bc2) = (1.0 / h.bc1 as f32, 1.0 / h.bc2 as f32);
-    let keep = if p.decay {
-        (1.0 - h.lr * c.weight_decay) as f32
-    } else {
-        1.0
-    };
-    let n = theta.elem_count();
-    let (mut m, mut v, mut out) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
-    with_f32(theta, "adamw", |th| {
-        with_f32(grad, "adamw", |g| {
-            with_f32(&p.m, "adamw", |m0| {
-                with_f32(&p.v, "adamw", |v0| {
-                    for i in 0..n {
-                        let gi = g[i] * scale;
-                        let mi = b1 * m0[i] + (1.0 - b1) * gi;
-                        let vi = b2 * v0[i] + (1.0 - b2) * gi * gi;
-                        let update = mi * inv_bc1 / ((vi * inv_bc2).sqrt() + eps);
-                        m[i] = mi;
-                        v[i] = vi;
-                        out[i] = th[i] * keep - update * lr;
-                    }
-                })
-            })
-        })
-    })????;
-    let (shape, dev) = (theta.shape().clone(), theta.device().clone());
-    p.m = Tensor::from_vec(m, shape.clone(), &dev)?;
-    p.v = Tensor::from_vec(v, shape.clone(), &dev)?;
-    p.var.set(&Tensor::from_vec(out, shape, &dev)?)?;
-    Ok(true)
 }
 
 /// L2 norm of all gradients of `vars` together (missing gradients count as zero).
@@ -368,64 +283,6 @@ mod tests {
         opt2.load_state(&state)?;
         assert_eq!(opt2.step_t, 300);
         assert!(opt2.load_state(&HashMap::new()).is_err());
-        Ok(())
-    }
-
-    #[test]
-    fn fused_update_equals_the_tensor_ops() -> Result<()> {
-        let dev = Device::Cpu;
-        // A matrix (decayed) and a bias (not), the same start for both optimisers.
-        let start = [
-            Tensor::randn(0f32, 1.0, (6, 5), &dev)?,
-            Tensor::randn(0f32, 1.0, 7, &dev)?,
-        ];
-        let make = |fused: bool| -> Result<(AdamW, Vec<Var>)> {
-            let vars: Vec<Var> = start
-                .iter()
-                .map(|t| Var::from_tensor(&t.copy()?))
-                .collect::<candle_core::Result<_>>()?;
-            let group = ParamGroup {
-                name: "all".into(),
-                lr_mult: 0.5,
-                vars: vars
-                    .iter()
-                    .enumerate()
-                    .map(|(i, v)| (format!("p{i}"), v.clone()))
-                    .collect(),
-            };
-            let opt = AdamW::new(vec![group], AdamWConfig::default())?;
-            Ok((if fused { opt } else { opt.unfused() }, vars))
-        };
-        let (mut fast, fast_vars) = make(true)?;
-        let (mut slow, slow_vars) = make(false)?;
-        for step in 0..6 {
-            // The same gradients (a loss on each set's own values, which start equal), clipped on
-            // odd steps.
-            let grads_of = |vars: &[Var]| -> Result<GradStore> {
-                let loss = (vars[0].as_tensor().sqr()?.sum_all()?
-                    + (vars[1].as_tensor() * 3.0)?.cos()?.sum_all()?)?;
-                Ok(loss.backward()?)
-            };
-            let scale = if step % 2 == 1 { 0.3 } else { 1.0 };
-            fast.step(&grads_of(&fast_vars)?, 1e-2, scale)?;
-            slow.step(&grads_of(&slow_vars)?, 1e-2, scale)?;
-            for (a, b) in fast_vars.iter().zip(&slow_vars) {
-                let d = (a.as_tensor() - b.as_tensor())?
-                    .abs()?
-                    .flatten_all()?
-                    .max(0)?
-                    .to_scalar::<f32>()?;
-                assert!(d < 1e-5, "step {step}: {d}");
-            }
-        }
-        let (fs, ss) = (fast.state()?, slow.state()?);
-        let max_abs =
-            |t: &Tensor| -> Result<f32> { Ok(t.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?) };
-        for (k, a) in &fs {
-            // f32 rounding of the same sums in another order.
-            let d = max_abs(&(a - &ss[k])?)?;
-            assert!(d <= 1e-4 * max_abs(a)?.max(1e-3), "{k}: {d}");
-        }
         Ok(())
     }
 
