@@ -29,16 +29,20 @@ struct Row {
     gflop: Option<f64>,
 }
 
+/// Per forward option, median ms for one SKU and for all asked ones; the mean number asked.
+type RealBins = (Vec<(f64, f64)>, f64);
+
 /// On up to five hard bins of a dataset whose images carry `query_skus` (the shared dev set's
-/// format): median ms of a forward pass for the first asked SKU and for all of them, and the mean
-/// number asked. None when the directory is not there.
+/// format), for each of `opts` (the bins loaded and embedded once): median ms of a forward pass for
+/// the first asked SKU and for all of them; and the mean number asked. None when the directory is
+/// not there.
 fn real_bins(
     net: &SkuPatchNet,
     cfg: &ModelConfig,
-    opts: &skupatch::model::forward_options::ForwardOptions,
+    opts: &[&skupatch::model::forward_options::ForwardOptions],
     dir: &std::path::Path,
     iters: usize,
-) -> anyhow::Result<Option<(f64, f64, f64)>> {
+) -> anyhow::Result<Option<RealBins>> {
     use skupatch::model::preprocess::{image_to_canvas, patch_to_tensor};
     let Ok(text) = std::fs::read(dir.join("annotations.json")) else {
         return Ok(None);
@@ -55,7 +59,10 @@ fn real_bins(
     if hard.is_empty() {
         return Ok(None);
     }
-    let (mut one, mut all, mut asked) = (Vec::new(), Vec::new(), 0usize);
+    // Per option, per bin: one SKU, all asked SKUs.
+    let mut times: Vec<(Vec<f64>, Vec<f64>)> = vec![(Vec::new(), Vec::new()); opts.len()];
+    let mut asked = 0usize;
+    let bins = hard.len() as f64;
     for image in hard {
         let file = image["file_name"].as_str().unwrap_or_default();
         let rgb = image::open(dir.join("images").join(file))?.to_rgb8();
@@ -77,20 +84,22 @@ fn real_bins(
         }
         let refs: Vec<_> = embs.iter().collect();
         asked += refs.len();
-        one.push(median_ms(iters, || {
-            net.forward_scenes(&scene, &[0], &refs[..1], opts).unwrap();
-        }));
         let scene_of = vec![0; refs.len()];
-        all.push(median_ms(iters, || {
-            net.forward_scenes(&scene, &scene_of, &refs, opts).unwrap();
-        }));
+        for (o, (one, all)) in opts.iter().zip(times.iter_mut()) {
+            one.push(median_ms(iters, || {
+                net.forward_scenes(&scene, &[0], &refs[..1], o).unwrap();
+            }));
+            all.push(median_ms(iters, || {
+                net.forward_scenes(&scene, &scene_of, &refs, o).unwrap();
+            }));
+        }
     }
     let med = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    let n = one.len() as f64;
-    Ok(Some((med(one), med(all), asked as f64 / n)))
+    let medians = times.into_iter().map(|(o, a)| (med(o), med(a))).collect();
+    Ok(Some((medians, asked as f64 / bins)))
 }
 
 fn main() -> anyhow::Result<()> {
@@ -114,9 +123,9 @@ fn main() -> anyhow::Result<()> {
             (net, cfg, "random weights (no checkpoint)".to_string())
         }
     };
-    let opts = skupatch::inference::config::InferenceConfig::load(&model_dir)
-        .unwrap_or_else(|_| skupatch::inference::config::InferenceConfig::for_model(&cfg))
-        .forward_options();
+    let inference = skupatch::inference::config::InferenceConfig::load(&model_dir)
+        .unwrap_or_else(|_| skupatch::inference::config::InferenceConfig::for_model(&cfg));
+    let opts = inference.forward_options();
     let [cw, ch] = cfg.canvas;
     let (cw, ch) = (cw as usize, ch as usize);
     // `--loop-forward N [--loop-batch B]`: only N forward passes at batch B (default 1), for `perf`.
@@ -218,11 +227,11 @@ fn main() -> anyhow::Result<()> {
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from("../shared/devset/skupatch_dev_v1"));
     // As served: queries that cannot reach the operating threshold keep their coarse masks.
-    let inference = skupatch::inference::config::InferenceConfig::load(&model_dir)
-        .unwrap_or_else(|_| skupatch::inference::config::InferenceConfig::for_model(&cfg));
     let served = inference.forward_options_keeping(inference.default_score_threshold());
-    for (how, o) in [("all refined", &opts), ("served", &served)] {
-        if let Some((one, all, skus)) = real_bins(&net, &cfg, o, &real_dir, iters.min(5))? {
+    if let Some((medians, skus)) =
+        real_bins(&net, &cfg, &[&opts, &served], &real_dir, iters.min(5))?
+    {
+        for (how, (one, all)) in ["all refined", "served"].iter().zip(medians) {
             rows.push(Row {
                 name: format!("real hard bin, 1 SKU, {how} (median of 5)"),
                 ms: one,

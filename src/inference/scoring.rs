@@ -204,9 +204,6 @@ pub fn rescore(
         .zip(&evidence.share)
         .enumerate()
     {
-        if q.is_empty() {
-            continue;
-        }
         // Slots the head left unrefined (UNREFINED, past the row) have no factor.
         let factors: Vec<Option<f32>> = sh
             .iter()
@@ -229,6 +226,7 @@ pub fn rescore(
             .copied()
             .fold(f32::INFINITY, f32::min);
         if least == f32::INFINITY {
+            // Nothing refined in this item: its scores stay as they are.
             continue;
         }
         let mut refined_here = vec![None; row.len()];

@@ -14,6 +14,7 @@ use crate::local_features::homography::ransac_homography;
 use crate::local_features::matching::ratio_matches;
 use crate::local_features::sift::{detect_and_describe, GreyImage, Keypoints, SiftConfig};
 use crate::model::net::PatchEmbedding;
+use crate::model::preprocess;
 
 /// Photos and scenes are searched for keypoints at most this large (longer side, px), a bound on the
 /// cost of a 40 MP frame. Scenes are then searched at twice that: a bin item's printed detail is
@@ -95,11 +96,7 @@ impl ImageFeatures {
         // A 16 MP photo is shrunk before it becomes floats (64 MB of them at full size).
         let small;
         let fitted = if side > MAX_SIDE {
-            let f = MAX_SIDE as f64 / side as f64;
-            let (sw, sh) = (
-                ((w as f64 * f).round() as u32).max(1),
-                ((h as f64 * f).round() as u32).max(1),
-            );
+            let (sw, sh) = preprocess::scaled(w, h, MAX_SIDE as f64 / side as f64, w, h);
             small = image::imageops::thumbnail(image, sw, sh);
             &small
         } else {

@@ -2,7 +2,7 @@
 //! brute-force matching with the ratio test, and RANSAC homography fitting.
 //!
 //! Everything is plain single-threaded `std` Rust; the three modules do not
-//! depend on each other.
+//! depend on each other (RANSAC and the tests draw from `rng`).
 
 pub mod homography;
 pub mod matching;

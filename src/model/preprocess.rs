@@ -12,7 +12,7 @@ use crate::inference::postprocess::Letterbox;
 const PATCH_PAD: u8 = 127;
 
 /// Size of `(w, h)` scaled by `scale`, at least 1 pixel and at most the box.
-fn scaled(w: u32, h: u32, scale: f64, max_w: u32, max_h: u32) -> (u32, u32) {
+pub(crate) fn scaled(w: u32, h: u32, scale: f64, max_w: u32, max_h: u32) -> (u32, u32) {
     let sw = ((w as f64 * scale).round() as u32).clamp(1, max_w.max(1));
     let sh = ((h as f64 * scale).round() as u32).clamp(1, max_h.max(1));
     (sw, sh)
