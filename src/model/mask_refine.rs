@@ -102,9 +102,10 @@ pub struct RefineInput<'a> {
     /// `[B, T]` u32: which queries to refine.
     pub query: &'a Tensor,
     /// Queries of `query` scoring below this keep their DCT mask (slot [`UNREFINED`]) once no later
-    /// query of their item reaches it: a caller that drops detections below a threshold need not
-    /// pay for their masks. They still count as other instances for the refined ones, so the refined
-    /// masks are those of `min_score` 0.
+    /// query of their item reaches it (items refined in one pass, [`chunking::REFINE_ITEMS_PER_PASS`],
+    /// keep as many slots as the one that needs most): a caller that drops detections below a
+    /// threshold need not pay for their masks. They still count as other instances for the refined
+    /// ones, so the refined masks are those of `min_score` 0.
     pub min_score: f32,
 }
 
