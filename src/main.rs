@@ -133,6 +133,10 @@ struct TrainArgs {
     /// with --resume: the loss weights come from the command line.
     #[arg(long, default_value_t = 0.0)]
     mask_dice: f64,
+    /// IoU-aware class targets: a matched query's target is its box IoU to this power (0: 1, as in
+    /// every stage up to 24). Give it again with --resume.
+    #[arg(long, default_value_t = 0.0)]
+    class_iou_power: f64,
     /// A ModelConfig JSON file to train instead of the preset (experiments).
     #[arg(long)]
     model_config: Option<PathBuf>,
@@ -292,6 +296,7 @@ fn train_config(a: TrainArgs) -> Result<TrainConfig> {
         cfg.warmup_steps = w;
     }
     cfg.loss.mask_dice = a.mask_dice;
+    cfg.loss.class_iou_power = a.class_iou_power;
     if let Some(path) = &a.model_config {
         let text = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
         let parse = || format!("parsing {}", path.display());

@@ -1,6 +1,6 @@
 //! The set-prediction loss (paper sec. III-E with Deformable-DETR habits): per decoder layer, match
 //! queries to GT with the Hungarian matcher, then sigmoid focal loss on the class logit (normalised by
-//! the number of GT), L1 + GIoU on matched boxes, smooth-L1 on matched mask DCT vectors. The final layer
+//! the number of GT; optionally IoU-aware, [`LossConfig::class_iou_power`]), L1 + GIoU on matched boxes, smooth-L1 on matched mask DCT vectors. The final layer
 //! and every auxiliary layer get the same loss, each with its own matching. Two-stage models add a dense
 //! loss on their encoder proposals ([`proposal_loss`]): no matching, every token on an instance counts.
 
@@ -8,7 +8,7 @@ use anyhow::{ensure, Result};
 use candle_core::{DType, Tensor};
 use serde::{Deserialize, Serialize};
 
-use super::boxes::{cxcywh_to_xyxy, cxcywh_to_xyxy_t, giou_xyxy_t};
+use super::boxes::{cxcywh_to_xyxy, cxcywh_to_xyxy_t, giou_xyxy_t, iou_xyxy};
 use super::matcher::MatchCost;
 use crate::model::proposals::ProposalOutput;
 
@@ -42,6 +42,39 @@ pub struct LossConfig {
     /// Box IoU from which a refined query learns an instance's mask (`train::refine_loss`).
     #[serde(default = "refine_min_iou")]
     pub refine_min_iou: f64,
+    /// IoU-aware class targets (after the quality focal loss of GFL, Li et al. 2020): a matched query's
+    /// (and a positive proposal token's) class target is its detached box IoU with the instance to this
+    /// power, so the score ranks well-placed detections above loose ones. 0 (every run before stage
+    /// 25): hard 0/1 targets.
+    #[serde(default)]
+    pub class_iou_power: f64,
+}
+
+/// Smallest soft class target: a matched query whose box misses its instance still counts as positive.
+const MIN_SOFT_TARGET: f64 = 0.01;
+
+/// Class target of a positive whose (detached) `cxcywh` box is `pred` for the instance at `gt`.
+fn class_target(pred: [f32; 4], gt: [f32; 4], power: f64) -> f32 {
+    if power == 0.0 {
+        return 1.0;
+    }
+    let iou = iou_xyxy(
+        cxcywh_to_xyxy(pred.map(f64::from)),
+        cxcywh_to_xyxy(gt.map(f64::from)),
+    );
+    iou.max(MIN_SOFT_TARGET).powf(power) as f32
+}
+
+/// The `[B, T, 4]` boxes as host rows when soft targets need them.
+fn host_boxes(boxes: &Tensor, power: f64) -> Result<Option<Vec<Vec<Vec<f32>>>>> {
+    if power == 0.0 {
+        return Ok(None);
+    }
+    Ok(Some(boxes.detach().to_dtype(DType::F32)?.to_vec3()?))
+}
+
+fn box4(b: &[f32]) -> [f32; 4] {
+    [b[0], b[1], b[2], b[3]]
 }
 
 /// Box IoU from which a refined query learns a ground-truth mask, unless the config says otherwise.
@@ -71,6 +104,7 @@ impl Default for LossConfig {
             mask_dice: 0.0,
             mask_refine: 1.0,
             refine_min_iou: refine_min_iou(),
+            class_iou_power: 0.0,
         }
     }
 }
@@ -162,7 +196,9 @@ impl LossParts {
     }
 }
 
-/// Elementwise sigmoid focal loss (Lin et al.): `alpha_t (1 - p_t)^gamma BCE(x, t)`.
+/// Elementwise sigmoid focal loss (Lin et al.): `alpha_t |p - t|^gamma BCE(x, t)`, `alpha_t` being
+/// `alpha` where `t > 0` and `1 - alpha` elsewhere. For 0/1 targets `|p - t| = 1 - p_t`; for soft
+/// targets it is the quality focal loss, whose minimum is at `p = t`.
 pub fn sigmoid_focal_elems(
     logits: &Tensor,
     targets: &Tensor,
@@ -173,7 +209,6 @@ pub fn sigmoid_focal_elems(
     let ce =
         ((logits.relu()? - (logits * targets)?)? + (logits.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
     let p = candle_nn::ops::sigmoid(logits)?;
-    // t is 0/1, so 1 - p_t = |p - t|.
     let one_minus_pt = (&p - targets)?.abs()?;
     let modulator = if gamma == 2.0 {
         one_minus_pt.sqr()?
@@ -181,7 +216,8 @@ pub fn sigmoid_focal_elems(
         // Clamped so the power's gradient stays finite at 0.
         one_minus_pt.clamp(1e-12f32, 1f32)?.powf(gamma)?
     };
-    let alpha_t = targets.affine(2.0 * alpha - 1.0, 1.0 - alpha)?;
+    let positive = targets.gt(0f64)?.to_dtype(targets.dtype())?;
+    let alpha_t = positive.affine(2.0 * alpha - 1.0, 1.0 - alpha)?;
     Ok((alpha_t * modulator)?.mul(&ce)?)
 }
 
@@ -216,9 +252,13 @@ pub fn layer_loss(
     let mut tgt_boxes = Vec::new();
     let mut tgt_masks = Vec::new();
     let mut tgt_shapes = Vec::new();
+    let pred_boxes = host_boxes(layer.boxes, cfg.class_iou_power)?;
     for (i, (t, ms)) in targets.iter().zip(matches).enumerate() {
         for &(q, g) in ms {
-            cls_t[i * k + q] = 1.0;
+            cls_t[i * k + q] = match &pred_boxes {
+                Some(pb) => class_target(box4(&pb[i][q]), t.boxes[g], cfg.class_iou_power),
+                None => 1.0,
+            };
             idx.push((i * k + q) as u32);
             tgt_boxes.extend_from_slice(&t.boxes[g]);
             ensure!(
@@ -394,11 +434,17 @@ pub fn proposal_loss(
     let mut weight = vec![1f32; b * t];
     let mut idx = Vec::new();
     let mut tgt_boxes = Vec::new();
+    let pred_boxes = host_boxes(&p.boxes, cfg.class_iou_power)?;
     for (i, target) in targets.iter().enumerate() {
         for (j, a) in assign_tokens(&p.centres, target).into_iter().enumerate() {
             match a {
                 Some(g) => {
-                    cls_t[i * t + j] = 1.0;
+                    cls_t[i * t + j] = match &pred_boxes {
+                        Some(pb) => {
+                            class_target(box4(&pb[i][j]), target.boxes[g], cfg.class_iou_power)
+                        }
+                        None => 1.0,
+                    };
                     idx.push((i * t + j) as u32);
                     tgt_boxes.extend_from_slice(&target.boxes[g]);
                 }
@@ -592,6 +638,66 @@ mod tests {
         }];
         let with_crowd = criterion(&[layer], None, &crowd, &cfg, None)?;
         assert!(with_crowd.class < parts.class);
+        Ok(())
+    }
+
+    #[test]
+    fn soft_targets_are_quality_focal() -> Result<()> {
+        // Zero exactly where the probability equals the soft target, positive on either side, and
+        // weighted as a positive (alpha), not by the target's value.
+        let t = 0.6f64;
+        let at = |p: f64| -> Result<f32> {
+            let x = (p / (1.0 - p)).ln() as f32;
+            Ok(sigmoid_focal_loss(&t1(&[x]), &t1(&[t as f32]), 0.25, 2.0)?.to_scalar()?)
+        };
+        assert!(at(t)?.abs() < 1e-6);
+        let (below, above) = (at(0.4)?, at(0.8)?);
+        let bce = |p: f64| -(t * p.ln() + (1.0 - t) * (1.0 - p).ln());
+        assert!(
+            (below as f64 - 0.25 * 0.04 * bce(0.4)).abs() < 1e-5,
+            "{below}"
+        );
+        assert!(
+            (above as f64 - 0.25 * 0.04 * bce(0.8)).abs() < 1e-5,
+            "{above}"
+        );
+        Ok(())
+    }
+
+    #[test]
+    fn iou_aware_targets_follow_the_box() -> Result<()> {
+        let dev = Device::Cpu;
+        let gt = [0.5f32, 0.5, 0.2, 0.2];
+        let targets = vec![Target {
+            boxes: vec![gt],
+            masks: vec![vec![0.0, 0.0]],
+            ..Default::default()
+        }];
+        let masks = Tensor::zeros((1, 1, 2), DType::F32, &dev)?;
+        let logits = Tensor::from_slice(&[0.0f32], (1, 1), &dev)?;
+        let class_at = |pred: [f32; 4], power: f64| -> Result<f32> {
+            let boxes = Tensor::from_slice(&pred, (1, 1, 4), &dev)?;
+            let layer = LayerPreds {
+                logits: &logits,
+                boxes: &boxes,
+                masks: &masks,
+            };
+            let cfg = LossConfig {
+                class_iou_power: power,
+                ..LossConfig::default()
+            };
+            Ok(criterion(&[layer], None, &targets, &cfg, None)?.class)
+        };
+        // Power 0 is the hard target whatever the box; a perfect box gives the same at any power.
+        let hard = class_at([0.55, 0.5, 0.2, 0.2], 0.0)?;
+        assert!((hard - class_at(gt, 0.0)?).abs() < 1e-7);
+        assert!((class_at(gt, 1.0)? - hard).abs() < 1e-5);
+        // Shifted by a quarter of its width: IoU 0.15 / 0.25 = 0.6; p = 0.5.
+        let iou = 0.15f64 / 0.25;
+        let want = 0.25 * (0.5 - iou).powi(2) * 2f64.ln();
+        let soft = class_at([0.55, 0.5, 0.2, 0.2], 1.0)?;
+        assert!((soft as f64 - want).abs() < 1e-5, "{soft} vs {want}");
+        assert!(soft < hard);
         Ok(())
     }
 

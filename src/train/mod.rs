@@ -165,6 +165,10 @@ impl TrainConfig {
             "the mask Dice weight must be non-negative"
         );
         ensure!(
+            self.loss.class_iou_power >= 0.0 && self.loss.class_iou_power.is_finite(),
+            "the class IoU power must be non-negative"
+        );
+        ensure!(
             self.loss.mask_refine >= 0.0 && self.loss.mask_refine.is_finite(),
             "the mask refinement weight must be non-negative"
         );
