@@ -96,6 +96,11 @@ pub struct ServeConfig {
     /// a second: README, "Operating it".
     #[arg(long, env = "SKUPATCH_LOCAL_FEATURES_WEIGHT")]
     pub local_features_weight: Option<f32>,
+    /// Monochrome bins matched against grey copies of the SKUs' photos, computed once per SKU on
+    /// first use and stored beside its embedding (unset: the checkpoint's, on; false: the photos
+    /// as registered).
+    #[arg(long, env = "SKUPATCH_LUMA_PATCHES_FOR_MONOCHROME")]
+    pub luma_patches_for_monochrome: Option<bool>,
     /// Instances per request when a request leaves max_instances 0.
     #[arg(
         long,

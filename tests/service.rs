@@ -974,3 +974,82 @@ async fn bearer_auth_guards_the_services() {
     reg.list_skus(ok).await.unwrap();
     server.shutdown().await.unwrap();
 }
+
+/// A monochrome bin is matched against grey copies of a SKU's colour photos: the answer over gRPC
+/// is the one the pipeline gives with grey photos, not the colour embedding's, and the grey
+/// embedding is stored beside the colour one under its own key.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_monochrome_bin_is_matched_against_grey_photos() {
+    use skupatch::inference::job::SegmentJob;
+    use skupatch::inference::monochrome::{luma, PatchView};
+    use skupatch::inference::pipeline::Pipeline;
+    use std::sync::Arc;
+
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("t.db");
+    let server = start(config(&db)).await;
+    let (mut reg, mut seg) = clients(&server).await;
+    let photos = patches(3, 200);
+    reg.register_sku(RegisterSkuRequest {
+        sku_id: "mono-1".into(),
+        patches: photos.clone(),
+        display_name: String::new(),
+    })
+    .await
+    .unwrap();
+    let grey_bin = luma(&scene(200));
+    let got = seg
+        .segment(segment_req(png(&grey_bin), &["mono-1"]))
+        .await
+        .unwrap()
+        .into_inner();
+    server.shutdown().await.unwrap();
+
+    let pipeline = Pipeline::load(&model_dir()).unwrap();
+    let decoded: Vec<RgbImage> = photos
+        .iter()
+        .map(|p| image::load_from_memory(p).unwrap().to_rgb8())
+        .collect();
+    let pp = skupatch::inference::postprocess::PostprocessConfig {
+        score_threshold: 0.01,
+        ..pipeline.postprocess_defaults()
+    };
+    let answer = |view: PatchView| -> Vec<f32> {
+        let emb = Arc::new(pipeline.embed_patches_as(&decoded, view).unwrap());
+        let job = SegmentJob::prepare(&pipeline, &grey_bin, vec![emb], false).unwrap();
+        assert_eq!(job.patch_view(), PatchView::Luma);
+        let mut scores: Vec<f32> = job.run(&pipeline, &pp, 1).unwrap()[0]
+            .iter()
+            .map(|i| i.score)
+            .collect();
+        scores.truncate(got.instances.len().max(1));
+        scores
+    };
+    let grey = answer(PatchView::Luma);
+    let scores: Vec<f32> = got.instances.iter().map(|i| i.score).collect();
+    assert!(!scores.is_empty());
+    assert_eq!(scores.len(), grey.len(), "{scores:?} vs {grey:?}");
+    for (a, b) in scores.iter().zip(&grey) {
+        assert!((a - b).abs() < 1e-4, "{scores:?} vs {grey:?}");
+    }
+    let colour = answer(PatchView::Colour);
+    assert!(
+        colour.iter().zip(&grey).any(|(a, b)| (a - b).abs() > 1e-3),
+        "the colour photos would give the same answer: {colour:?}"
+    );
+
+    let store = skupatch::store::Store::open(&skupatch::store::StoreConfig {
+        url: format!("sqlite://{}", db.display()),
+        max_connections: 1,
+        embedding_cache_capacity: 0,
+    })
+    .await
+    .unwrap();
+    let ids = ["mono-1".to_string()];
+    for view in [PatchView::Colour, PatchView::Luma] {
+        let key = view.model_id(&got.model_id);
+        let stored = store.get_embeddings(&ids, &key).await.unwrap();
+        assert!(stored[0].is_some(), "no embedding under {key}");
+    }
+    store.close().await;
+}

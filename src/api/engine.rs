@@ -11,6 +11,7 @@ use super::admission::DecodePool;
 use super::error::ApiError;
 use crate::batcher::{Batcher, BatcherConfig};
 use crate::imageio::{self, DecodeLimits};
+use crate::inference::monochrome::PatchView;
 use crate::inference::pipeline::{Pipeline, SegmentItem, SegmentRunner};
 use crate::inference::postprocess::RawDetections;
 use crate::model::net::PatchEmbedding;
@@ -72,8 +73,8 @@ impl Engine {
         Ok(())
     }
 
-    /// Decodes patch bytes (field names for messages start at `first_index`) and embeds them, one
-    /// SKU at a time. Decoding runs on the blocking pool holding a decode slot (32 full-size photos
+    /// Decodes patch bytes (field names for messages start at `first_index`) and embeds them as
+    /// `view` shows them, one SKU at a time. Decoding runs on the blocking pool holding a decode slot (32 full-size photos
     /// decoded at once are the largest allocation a client can cause); the network runs on the model
     /// worker between Segment batches, so an embedding never competes with a batch for the cores.
     pub async fn embed_encoded(
@@ -81,6 +82,7 @@ impl Engine {
         field: &'static str,
         patches: Vec<Vec<u8>>,
         first_index: usize,
+        view: PatchView,
     ) -> Result<(Vec<Vec<u8>>, Vec<u8>), ApiError> {
         // The semaphore is never closed.
         let _turn = self.embedding.acquire().await.map_err(ApiError::internal)?;
@@ -93,7 +95,7 @@ impl Engine {
             for (i, p) in patches.iter().enumerate() {
                 let img = imageio::decode_rgb(p, &PATCH_LIMITS)
                     .map_err(|e| ApiError::invalid(format!("{field}[{}] {e}", i + first_index)))?;
-                prepared.push(engine.pipeline.prepare_patch(&img));
+                prepared.push(engine.pipeline.prepare_patch_as(&img, view));
             }
             Ok::<_, ApiError>((patches, prepared))
         })
@@ -110,18 +112,22 @@ impl Engine {
         Ok((patches, embedded.map_err(ApiError::internal)?))
     }
 
-    /// Embeddings of `sku_ids` for this model, computing (and caching) any that are missing.
+    /// Embeddings of `sku_ids` for this model with their photos shown as `view` shows them,
+    /// computing (and caching) any that are missing.
     pub async fn embeddings(
         self: &Arc<Self>,
         store: &Store,
         sku_ids: &[String],
+        view: PatchView,
     ) -> Result<Vec<Arc<PatchEmbedding>>, ApiError> {
-        let cached = store.get_embeddings(sku_ids, self.model_id()).await?;
+        let cached = store
+            .get_embeddings(sku_ids, &view.model_id(self.model_id()))
+            .await?;
         let mut out = Vec::with_capacity(sku_ids.len());
         for (id, bytes) in sku_ids.iter().zip(cached) {
             let bytes = match bytes {
                 Some(b) => b,
-                None => Arc::new(self.recompute(store, id).await?),
+                None => Arc::new(self.recompute(store, id, view).await?),
             };
             let mut emb = self
                 .pipeline
@@ -129,7 +135,7 @@ impl Engine {
                 .map_err(ApiError::internal)?;
             if self.pipeline.lacks_local_features(&emb) {
                 // Stored while verification was off: once, with the photos' keypoints.
-                let bytes = self.recompute_now(store, id).await?;
+                let bytes = self.recompute_now(store, id, view).await?;
                 emb = self
                     .pipeline
                     .embedding_from_bytes(&bytes)
@@ -148,14 +154,19 @@ impl Engine {
         self: &Arc<Self>,
         store: &Store,
         sku_id: &str,
+        view: PatchView,
     ) -> Result<Vec<u8>, ApiError> {
         let (version, patches) = self.stored_patches(store, sku_id).await?;
-        if !store.claim_embedding(self.claim(sku_id, version)).await? {
-            if let Some(bytes) = self.wait_for_embedding(store, sku_id).await? {
+        let model_id = view.model_id(self.model_id());
+        if !store
+            .claim_embedding(claim(sku_id, version, &model_id))
+            .await?
+        {
+            if let Some(bytes) = self.wait_for_embedding(store, sku_id, &model_id).await? {
                 return Ok(bytes);
             }
         }
-        self.compute_and_store(store, sku_id, version, patches)
+        self.compute_and_store(store, sku_id, version, patches, view)
             .await
     }
 
@@ -165,9 +176,10 @@ impl Engine {
         self: &Arc<Self>,
         store: &Store,
         sku_id: &str,
+        view: PatchView,
     ) -> Result<Vec<u8>, ApiError> {
         let (version, patches) = self.stored_patches(store, sku_id).await?;
-        self.compute_and_store(store, sku_id, version, patches)
+        self.compute_and_store(store, sku_id, version, patches, view)
             .await
     }
 
@@ -179,21 +191,15 @@ impl Engine {
         sku_id: &str,
     ) -> Result<bool, ApiError> {
         let (version, patches) = self.stored_patches(store, sku_id).await?;
-        if !store.claim_embedding(self.claim(sku_id, version)).await? {
+        if !store
+            .claim_embedding(claim(sku_id, version, self.model_id()))
+            .await?
+        {
             return Ok(false);
         }
-        self.compute_and_store(store, sku_id, version, patches)
+        self.compute_and_store(store, sku_id, version, patches, PatchView::Colour)
             .await?;
         Ok(true)
-    }
-
-    fn claim<'a>(&'a self, sku_id: &'a str, version: i64) -> Claim<'a> {
-        Claim {
-            sku_id,
-            model_id: self.model_id(),
-            patches_version: version,
-            timeout: CLAIM_TIMEOUT,
-        }
     }
 
     async fn stored_patches(
@@ -213,13 +219,14 @@ impl Engine {
         &self,
         store: &Store,
         sku_id: &str,
+        model_id: &str,
     ) -> Result<Option<Vec<u8>>, ApiError> {
         let ids = [sku_id.to_owned()];
         let deadline = tokio::time::Instant::now() + CLAIM_TIMEOUT;
         while tokio::time::Instant::now() < deadline {
             tokio::time::sleep(CLAIM_POLL).await;
             if let Some(Some(bytes)) = store
-                .get_embeddings(&ids, self.model_id())
+                .get_embeddings(&ids, model_id)
                 .await?
                 .into_iter()
                 .next()
@@ -240,10 +247,13 @@ impl Engine {
         sku_id: &str,
         version: i64,
         patches: Vec<Vec<u8>>,
+        view: PatchView,
     ) -> Result<Vec<u8>, ApiError> {
-        let (_, bytes) = self.embed_encoded("stored patches", patches, 0).await?;
+        let (_, bytes) = self
+            .embed_encoded("stored patches", patches, 0, view)
+            .await?;
         let emb = Embedding {
-            model_id: self.model_id().to_string(),
+            model_id: view.model_id(self.model_id()).into_owned(),
             data: bytes.clone(),
         };
         // A concurrent patch change makes this embedding stale; the store refuses it then, and the
@@ -283,5 +293,14 @@ impl Engine {
                 "re-embedded SKUs for the serving model"
             );
         }
+    }
+}
+
+fn claim<'a>(sku_id: &'a str, version: i64, model_id: &'a str) -> Claim<'a> {
+    Claim {
+        sku_id,
+        model_id,
+        patches_version: version,
+        timeout: CLAIM_TIMEOUT,
     }
 }

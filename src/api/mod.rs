@@ -250,6 +250,7 @@ pub async fn start(
     let overrides = InferenceOverrides {
         refine_top: config.refine_top,
         local_features_weight: config.local_features_weight,
+        luma_patches_for_monochrome: config.luma_patches_for_monochrome,
         ..Default::default()
     };
     let batcher_cfg = config.batcher();

@@ -7,6 +7,7 @@ use tonic::{Request, Response, Status};
 
 use super::error::ApiError;
 use super::{convert, observe, validate, AppState};
+use crate::inference::monochrome::PatchView;
 use crate::proto;
 use crate::proto::sku_registry_server::SkuRegistry;
 use crate::store::{AddPatches, Embedding, RegisterSku};
@@ -21,7 +22,9 @@ impl RegistryService {
         validate::display_name(&req.display_name)?;
         validate::patch_count("patches", req.patches.len(), 1)?;
         let engine = self.state.engine()?;
-        let (patches, bytes) = engine.embed_encoded("patches", req.patches, 0).await?;
+        let (patches, bytes) = engine
+            .embed_encoded("patches", req.patches, 0, PatchView::Colour)
+            .await?;
         let record = self
             .state
             .store
@@ -59,7 +62,7 @@ impl RegistryService {
         }
         all.extend(req.patches);
         let (all, bytes) = engine
-            .embed_encoded("patches", all, 0)
+            .embed_encoded("patches", all, 0, PatchView::Colour)
             .await
             .map_err(|e| match e {
                 // Messages index the new patches as the client sent them.

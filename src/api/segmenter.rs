@@ -11,6 +11,7 @@ use super::error::ApiError;
 use super::{convert, observe, validate, AppState};
 use crate::imageio;
 use crate::inference::job::SegmentJob;
+use crate::inference::monochrome::PatchView;
 use crate::inference::postprocess::PostprocessConfig;
 use crate::proto;
 use crate::proto::segmenter_server::Segmenter;
@@ -59,7 +60,9 @@ impl SegmenterService {
         let ahead = engine.batcher.queue_depth() + engine.batcher.computing();
         let reservation = self.state.admission.reserve(n_items, ahead)?;
         // Unknown SKUs are answered before the image is decoded.
-        let embeddings = engine.embeddings(&self.state.store, &req.sku_ids).await?;
+        let embeddings = engine
+            .embeddings(&self.state.store, &req.sku_ids, PatchView::Colour)
+            .await?;
         let permit = self.state.decode.acquire(deadline).await?;
 
         let limits = imageio::DecodeLimits {
@@ -69,7 +72,7 @@ impl SegmenterService {
         let pipeline = engine.pipeline.clone();
         let image = req.image;
         let mirror = req.mirror;
-        let job = tokio::task::spawn_blocking(move || {
+        let mut job = tokio::task::spawn_blocking(move || {
             let _permit = permit;
             let rgb = imageio::decode_rgb(&image, &limits)
                 .map_err(|e| ApiError::invalid(format!("image {e}")))?;
@@ -77,6 +80,13 @@ impl SegmenterService {
         })
         .await
         .map_err(ApiError::internal)??;
+        if job.patch_view() != PatchView::Colour {
+            let view = job.patch_view();
+            let embeddings = engine
+                .embeddings(&self.state.store, &req.sku_ids, view)
+                .await?;
+            job.use_embeddings(embeddings).map_err(ApiError::internal)?;
+        }
         let preprocess_ms = ms(started.elapsed());
         let letterbox = *job.letterbox();
         // The reservation ends as the items enter the batcher's queue, where they count from then on.

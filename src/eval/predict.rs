@@ -13,6 +13,7 @@ use anyhow::{Context, Result};
 use super::{EvalReport, PatchRun};
 use crate::dataset::{CocoDetection, CocoRle, DatasetDir};
 use crate::inference::job::SegmentJob;
+use crate::inference::monochrome::PatchView;
 use crate::inference::pipeline::Pipeline;
 use crate::inference::postprocess::PostprocessConfig;
 use crate::model::net::PatchEmbedding;
@@ -87,7 +88,30 @@ pub fn predict(
         .iter()
         .map(|c| (c.id, c.name.as_str()))
         .collect();
-    let mut embeddings: BTreeMap<u64, Arc<PatchEmbedding>> = BTreeMap::new();
+    // Per (SKU, how its photos are shown): a monochrome bin's SKUs are embedded from grey copies.
+    let mut embeddings: BTreeMap<(u64, PatchView), Arc<PatchEmbedding>> = BTreeMap::new();
+    let mut embedding = |c: u64, view: PatchView| -> Result<Arc<PatchEmbedding>> {
+        if let Some(e) = embeddings.get(&(c, view)) {
+            return Ok(e.clone());
+        }
+        let sku = names
+            .get(&c)
+            .with_context(|| format!("annotation category {c} has no category entry"))?;
+        let paths = ds.patch_paths(sku)?;
+        let patches = paths
+            .iter()
+            .take(num_patches.max(1))
+            .map(|p| {
+                Ok(image::open(p)
+                    .with_context(|| format!("reading {}", p.display()))?
+                    .to_rgb8())
+            })
+            .collect::<Result<Vec<_>>>()?;
+        anyhow::ensure!(!patches.is_empty(), "SKU {sku} has no patches");
+        let e = Arc::new(pipeline.embed_patches_as(&patches, view)?);
+        embeddings.insert((c, view), e.clone());
+        Ok(e)
+    };
     let by_image = ds.coco.annotations_by_image();
     let pp = PostprocessConfig {
         score_threshold: EVAL_SCORE_THRESHOLD,
@@ -110,35 +134,27 @@ pub fn predict(
         if cats.is_empty() {
             continue;
         }
-        for &c in &cats {
-            if let std::collections::btree_map::Entry::Vacant(slot) = embeddings.entry(c) {
-                let sku = names
-                    .get(&c)
-                    .with_context(|| format!("annotation category {c} has no category entry"))?;
-                let paths = ds.patch_paths(sku)?;
-                let patches = paths
-                    .iter()
-                    .take(num_patches.max(1))
-                    .map(|p| {
-                        Ok(image::open(p)
-                            .with_context(|| format!("reading {}", p.display()))?
-                            .to_rgb8())
-                    })
-                    .collect::<Result<Vec<_>>>()?;
-                anyhow::ensure!(!patches.is_empty(), "SKU {sku} has no patches");
-                slot.insert(Arc::new(pipeline.embed_patches(&patches)?));
-            }
-        }
         let path = ds.image_path(image);
         let rgb = image::open(&path)
             .with_context(|| format!("reading {}", path.display()))?
             .to_rgb8();
         let cat_list: Vec<u64> = cats.into_iter().collect();
-        let embs: Vec<Arc<PatchEmbedding>> =
-            cat_list.iter().map(|c| embeddings[c].clone()).collect();
+        let embs = cat_list
+            .iter()
+            .map(|&c| embedding(c, PatchView::Colour))
+            .collect::<Result<Vec<_>>>()?;
         // All of the image's SKUs in one request, as a WMS that knows the bin's contents asks; they go
         // through the model 8 at a time (with their mirrored views when mirroring: 16 items).
-        let job = SegmentJob::prepare(pipeline, &rgb, embs, cfg.mirror)?;
+        let mut job = SegmentJob::prepare(pipeline, &rgb, embs, cfg.mirror)?;
+        if job.patch_view() != PatchView::Colour {
+            let view = job.patch_view();
+            job.use_embeddings(
+                cat_list
+                    .iter()
+                    .map(|&c| embedding(c, view))
+                    .collect::<Result<Vec<_>>>()?,
+            )?;
+        }
         let per_sku = job.run(pipeline, &pp, SKUS_PER_PASS)?;
         for (&c, instances) in cat_list.iter().zip(per_sku) {
             for inst in instances {

@@ -78,6 +78,14 @@ pub struct InferenceConfig {
     /// Local-feature verification of the instances (`inference::verification`; absent: off).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub local_features: Option<LocalFeatureConfig>,
+    /// Monochrome bins are matched against grey copies of the SKUs' photos
+    /// (`inference::monochrome`). Absent: on.
+    #[serde(default = "on")]
+    pub luma_patches_for_monochrome: bool,
+}
+
+fn on() -> bool {
+    true
 }
 
 fn plain_top_k() -> f32 {
@@ -125,6 +133,7 @@ impl InferenceConfig {
             score_threshold: None,
             mask_threshold: None,
             local_features: None,
+            luma_patches_for_monochrome: true,
         }
     }
 
@@ -140,6 +149,7 @@ impl InferenceConfig {
             score_threshold: l.score_threshold,
             mask_threshold: l.mask_threshold,
             local_features: None,
+            luma_patches_for_monochrome: true,
         })
     }
 
@@ -261,6 +271,10 @@ pub struct InferenceOverrides {
     /// Local-feature verification's inliers for full evidence instead of the checkpoint's.
     #[arg(long)]
     pub local_features_inliers: Option<usize>,
+    /// Grey copies of the photos for monochrome bins (true) or the photos as registered (false),
+    /// instead of the checkpoint's.
+    #[arg(long)]
+    pub luma_patches_for_monochrome: Option<bool>,
 }
 
 impl InferenceOverrides {
@@ -296,6 +310,9 @@ impl InferenceOverrides {
             c.full_inliers = self.local_features_inliers.unwrap_or(c.full_inliers);
             out.local_features = (c.weight > 0.0).then_some(c);
         }
+        if let Some(on) = self.luma_patches_for_monochrome {
+            out.luma_patches_for_monochrome = on;
+        }
         out.validate().map_err(anyhow::Error::msg)?;
         Ok(out)
     }
@@ -329,6 +346,21 @@ mod tests {
             ..Default::default()
         };
         assert!(bad.apply(&base).is_err());
+    }
+
+    #[test]
+    fn grey_photos_for_monochrome_bins_are_on_unless_turned_off() {
+        let older: InferenceConfig = serde_json::from_str(r#"{"refine_top": 10}"#).unwrap();
+        assert!(older.luma_patches_for_monochrome);
+        let off = InferenceOverrides {
+            luma_patches_for_monochrome: Some(false),
+            ..Default::default()
+        };
+        let cfg = off.apply(&older).unwrap();
+        assert!(!cfg.luma_patches_for_monochrome);
+        let text = serde_json::to_string(&cfg).unwrap();
+        let back: InferenceConfig = serde_json::from_str(&text).unwrap();
+        assert!(!back.luma_patches_for_monochrome);
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! One Segment job, the same steps for the gRPC handler, the `segment` command and `eval`: the scene
-//! (and, mirroring, its mirror) fitted onto the canvas; one network item per (view, SKU); raw
+//! (and, mirroring, its mirror) fitted onto the canvas, and how the SKUs' photos must be shown for it
+//! (grey for a monochrome bin); one network item per (view, SKU); raw
 //! detections merged back per SKU, post-processed and arbitrated between the SKUs.
 
 use std::sync::Arc;
@@ -8,6 +9,7 @@ use anyhow::Result;
 use image::RgbImage;
 
 use crate::inference::instance::Instance;
+use crate::inference::monochrome::PatchView;
 use crate::inference::pipeline::{Pipeline, Scene, SegmentItem};
 use crate::inference::postprocess::{Letterbox, PostprocessConfig, RawDetections};
 use crate::inference::verification::{self, ImageFeatures};
@@ -20,10 +22,15 @@ pub struct SegmentJob {
     embeddings: Vec<Arc<PatchEmbedding>>,
     /// The scene's keypoints, when the operating point verifies instances and a SKU has photos' ones.
     features: Option<ImageFeatures>,
+    /// How the SKUs' photos must be shown for this scene ([`Pipeline::view_for`]).
+    patch_view: PatchView,
 }
 
 impl SegmentJob {
-    /// Fits `image` onto the canvas (and its mirror with `mirror`) for these SKUs, in this order.
+    /// Fits `image` onto the canvas (and its mirror with `mirror`) for these SKUs, in this order,
+    /// embedded from their photos as registered. When [`SegmentJob::patch_view`] is not
+    /// [`PatchView::Colour`], the caller swaps in the embeddings of that view
+    /// ([`SegmentJob::use_embeddings`]) before taking the items.
     pub fn prepare(
         pipeline: &Pipeline,
         image: &RgbImage,
@@ -42,7 +49,25 @@ impl SegmentJob {
             views,
             embeddings,
             features,
+            patch_view: pipeline.view_for(image),
         })
+    }
+
+    /// How the SKUs' photos must be shown to the network for this scene.
+    pub fn patch_view(&self) -> PatchView {
+        self.patch_view
+    }
+
+    /// The same SKUs' embeddings in [`SegmentJob::patch_view`], in the same order.
+    pub fn use_embeddings(&mut self, embeddings: Vec<Arc<PatchEmbedding>>) -> Result<()> {
+        anyhow::ensure!(
+            embeddings.len() == self.embeddings.len(),
+            "{} embeddings for {} SKUs",
+            embeddings.len(),
+            self.embeddings.len()
+        );
+        self.embeddings = embeddings;
+        Ok(())
     }
 
     /// Network items: every SKU on the scene, then every SKU on the mirror. Each is one item of work,

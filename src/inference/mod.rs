@@ -3,14 +3,15 @@
 //! checkpoint: patches -> embedding, scenes -> canvas, batched forward), `job` (one Segment call's steps, shared by every caller), `scoring` (the network's
 //! outputs -> detection scores, colour re-scoring), `instance` (what a call returns per item), `postprocess` (raw detections -> instances at the
 //! image's size), `arbitration` (cross-SKU arbitration within a request), `verification`
-//! (local-feature evidence for each instance), `mirror` (test-time mirroring), `offline` (the
-//! `segment` command).
+//! (local-feature evidence for each instance), `mirror` (test-time mirroring), `monochrome` (grey
+//! copies of the photos for monochrome bins), `offline` (the `segment` command).
 
 pub mod arbitration;
 pub mod config;
 pub mod instance;
 pub mod job;
 pub mod mirror;
+pub mod monochrome;
 pub mod offline;
 pub mod pipeline;
 pub mod postprocess;

@@ -9,6 +9,7 @@ use image::RgbImage;
 
 use crate::inference::instance::Instance;
 use crate::inference::job::SegmentJob;
+use crate::inference::monochrome::PatchView;
 use crate::inference::pipeline::Pipeline;
 use crate::inference::postprocess::PostprocessConfig;
 
@@ -66,7 +67,11 @@ pub fn run(a: &SegmentArgs) -> Result<String> {
         max_instances: a.max_instances,
         ..defaults
     };
-    let job = SegmentJob::prepare(&pipeline, &scene, vec![emb], a.mirror)?;
+    let mut job = SegmentJob::prepare(&pipeline, &scene, vec![emb], a.mirror)?;
+    if job.patch_view() != PatchView::Colour {
+        let grey = pipeline.embed_patches_as(&patches, job.patch_view())?;
+        job.use_embeddings(vec![Arc::new(grey)])?;
+    }
     let instances = job.run(&pipeline, &pp, usize::MAX)?.remove(0);
     let ms = t.elapsed().as_secs_f64() * 1e3;
     let json = response_json(&a.sku_id, &instances, &scene, pipeline.model_id());

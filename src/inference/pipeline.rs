@@ -11,6 +11,7 @@ use image::RgbImage;
 
 use crate::inference::config::InferenceConfig;
 use crate::inference::instance::Instance;
+use crate::inference::monochrome::{self, PatchView};
 use crate::inference::postprocess::{self, Letterbox, PostprocessConfig, RawDetections, SoftMask};
 use crate::inference::scoring;
 use crate::inference::verification;
@@ -109,8 +110,30 @@ impl Pipeline {
 
     /// N-to-1 fused embedding of one SKU's patches.
     pub fn embed_patches(&self, patches: &[RgbImage]) -> Result<PatchEmbedding> {
-        let prepared: Vec<PreparedPatch> = patches.iter().map(|p| self.prepare_patch(p)).collect();
+        self.embed_patches_as(patches, PatchView::Colour)
+    }
+
+    /// [`Pipeline::embed_patches`] with the photos shown in `view`.
+    pub fn embed_patches_as(
+        &self,
+        patches: &[RgbImage],
+        view: PatchView,
+    ) -> Result<PatchEmbedding> {
+        let prepared: Vec<PreparedPatch> = patches
+            .iter()
+            .map(|p| self.prepare_patch_as(p, view))
+            .collect();
         self.embed_prepared(prepared)
+    }
+
+    /// How the SKUs' photos are shown to the network for this scene: grey copies for a monochrome
+    /// bin when the operating point says so, else as registered.
+    pub fn view_for(&self, scene: &RgbImage) -> PatchView {
+        if self.inference.luma_patches_for_monochrome && monochrome::is_monochrome(scene) {
+            PatchView::Luma
+        } else {
+            PatchView::Colour
+        }
     }
 
     /// One patch photo as the network's input and its local features: lets a caller drop each
@@ -118,14 +141,15 @@ impl Pipeline {
     /// at once). Keypoints only when verification is on, so a registration pays for them only when
     /// they are used; an embedding stored without them is recomputed when a server that verifies
     /// first needs it ([`Pipeline::lacks_local_features`]).
-    pub fn prepare_patch(&self, patch: &RgbImage) -> PreparedPatch {
+    pub fn prepare_patch_as(&self, patch: &RgbImage, view: PatchView) -> PreparedPatch {
+        let patch = view.apply(patch);
         PreparedPatch {
-            tensor: preprocess::patch_to_tensor(patch, self.config().patch_size),
+            tensor: preprocess::patch_to_tensor(&patch, self.config().patch_size),
             keypoints: self
                 .inference
                 .local_features
                 .is_some()
-                .then(|| verification::photo_keypoints(patch)),
+                .then(|| verification::photo_keypoints(&patch)),
         }
     }
 
