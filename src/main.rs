@@ -133,6 +133,10 @@ struct TrainArgs {
     /// with --resume: the loss weights come from the command line.
     #[arg(long, default_value_t = 0.0)]
     mask_dice: f64,
+    /// A monochrome scene's patches shown grey, as the service shows them (stages up to 26: the
+    /// photos as rendered).
+    #[arg(long)]
+    luma_patches_for_monochrome: bool,
     /// IoU-aware class targets: a matched query's target is its box IoU to this power (0: 1, as in
     /// every stage up to 24). Give it again with --resume.
     #[arg(long, default_value_t = 0.0)]
@@ -297,6 +301,7 @@ fn train_config(a: TrainArgs) -> Result<TrainConfig> {
     }
     cfg.loss.mask_dice = a.mask_dice;
     cfg.loss.class_iou_power = a.class_iou_power;
+    cfg.luma_patches_for_monochrome = a.luma_patches_for_monochrome;
     if let Some(path) = &a.model_config {
         let text = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
         let parse = || format!("parsing {}", path.display());

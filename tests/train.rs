@@ -252,6 +252,7 @@ fn samples_have_letterboxed_targets_negatives_and_crowds() -> Result<()> {
         negative_fraction: 0.0,
         mask: model.mask,
         augment: AugmentConfig::none(),
+        luma_patches_for_monochrome: false,
     };
     let data = TrainData::open(dir.path(), dcfg.clone())?;
     let coco = CocoDataset::load_json(&dir.path().join("annotations.json"))?;
@@ -703,5 +704,59 @@ fn a_split_batch_averages_its_halves() -> Result<()> {
         compared += 1;
     }
     assert!(compared > 10, "{compared} gradients compared");
+    Ok(())
+}
+
+/// With `luma_patches_for_monochrome`, a monochrome scene's patches are grey, as the service shows
+/// them; a colour scene's stay in colour, and without the option nothing changes.
+#[test]
+fn monochrome_scenes_get_grey_patches_when_asked() -> Result<()> {
+    let dir = tempfile::tempdir()?;
+    write_dataset(dir.path())?;
+    let coco = CocoDataset::load_json(&dir.path().join("annotations.json"))?;
+    let scene0 = dir.path().join("images").join(&coco.images[0].file_name);
+    let grey = skupatch::inference::monochrome::luma(&image::open(&scene0)?.to_rgb8());
+    grey.save(&scene0)?;
+    let category_id = coco
+        .annotations
+        .iter()
+        .find(|a| a.image_id == coco.images[0].id)
+        .unwrap()
+        .category_id;
+    let model = test_model();
+    let dcfg = |on: bool| skupatch::train::data::DataConfig {
+        canvas: model.canvas,
+        patch_size: model.patch_size,
+        max_patches: 3,
+        negative_fraction: 0.0,
+        mask: model.mask,
+        augment: AugmentConfig::none(),
+        luma_patches_for_monochrome: on,
+    };
+    // Largest difference between colour channels over a sample's patches.
+    let spread = |on: bool, image: usize| -> Result<f32> {
+        let data = TrainData::open(dir.path(), dcfg(on))?;
+        let s = data.make_sample(Pair { image, category_id }, &mut SmallRng::seed_from_u64(3))?;
+        let p = s.patches;
+        let r = p.narrow(1, 0, 1)?;
+        let g = p.narrow(1, 1, 1)?;
+        let b = p.narrow(1, 2, 1)?;
+        let d = ((&r - &g)?.abs()? + (&g - &b)?.abs()?)?;
+        Ok(d.max_all()?.to_scalar::<f32>()?)
+    };
+    assert_eq!(spread(true, 0)?, 0.0);
+    assert!(spread(false, 0)? > 10.0);
+    let colour_scene = coco
+        .images
+        .iter()
+        .position(|im| {
+            im.id != coco.images[0].id
+                && coco
+                    .annotations
+                    .iter()
+                    .any(|a| a.image_id == im.id && a.category_id == category_id)
+        })
+        .expect("another scene of the SKU");
+    assert!(spread(true, colour_scene)? > 10.0);
     Ok(())
 }

@@ -21,6 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use super::loss::Target;
 use crate::dataset::DatasetDir;
+use crate::inference::monochrome;
 use crate::inference::postprocess::Letterbox;
 use crate::model::dct::{crop_to_box, MaskCodec, MaskCodecConfig};
 use crate::model::preprocess::{image_to_canvas, patch_to_tensor};
@@ -78,6 +79,10 @@ pub struct DataConfig {
     pub negative_fraction: f64,
     pub mask: MaskCodecConfig,
     pub augment: AugmentConfig,
+    /// A monochrome scene's patches are shown grey, as the service shows them
+    /// (`inference::monochrome`). Absent in run states from before it: off.
+    #[serde(default)]
+    pub luma_patches_for_monochrome: bool,
 }
 
 /// One (scene, SKU) training pair.
@@ -257,6 +262,7 @@ impl TrainData {
             .context("image index out of range")?;
         let path = self.dir.image_path(info);
         let mut scene = load_rgb(&path)?;
+        let grey_photos = self.cfg.luma_patches_for_monochrome && monochrome::is_monochrome(&scene);
         let (h0, w0) = (scene.height(), scene.width());
         let mut objects = Vec::new();
         let mut crowds = Vec::new();
@@ -329,6 +335,9 @@ impl TrainData {
         for pi in chosen.iter() {
             let mut p = load_rgb(&paths[pi])?;
             p = augment_patch(p, &aug, rng);
+            if grey_photos {
+                p = monochrome::luma(&p);
+            }
             patch_tensors.push(patch_to_tensor(&p, self.cfg.patch_size));
         }
         let patches = Tensor::stack(&patch_tensors, 0)?;

@@ -107,6 +107,9 @@ pub struct TrainConfig {
     /// states from before it: off, so such runs resume as they started.
     #[serde(default)]
     pub split_batch: bool,
+    /// Grey patches for monochrome scenes ([`DataConfig::luma_patches_for_monochrome`]).
+    #[serde(default)]
+    pub luma_patches_for_monochrome: bool,
 }
 
 impl TrainConfig {
@@ -140,6 +143,7 @@ impl TrainConfig {
             loss: LossConfig::default(),
             prefetch: 2,
             split_batch: true,
+            luma_patches_for_monochrome: false,
         }
     }
 
@@ -428,6 +432,7 @@ impl Trainer {
             negative_fraction: self.cfg.negative_fraction,
             mask: self.model_cfg.mask,
             augment: self.cfg.augment,
+            luma_patches_for_monochrome: self.cfg.luma_patches_for_monochrome,
         }
     }
 
