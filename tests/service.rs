@@ -40,6 +40,17 @@ async fn start(cfg: ServeConfig) -> RunningServer {
     server
 }
 
+/// The test's SQLite file opened directly, no cache, to look at what the server stored.
+async fn open_store(db: &Path) -> skupatch::store::Store {
+    skupatch::store::Store::open(&skupatch::store::StoreConfig {
+        url: format!("sqlite://{}", db.display()),
+        max_connections: 1,
+        embedding_cache_capacity: 0,
+    })
+    .await
+    .unwrap()
+}
+
 async fn clients(server: &RunningServer) -> (SkuRegistryClient<Channel>, SegmenterClient<Channel>) {
     let ch = Channel::from_shared(format!("http://{}", server.addr))
         .unwrap()
@@ -776,13 +787,7 @@ async fn a_new_operating_threshold_re_embeds_nothing() {
     op.mask_threshold = Some(0.4);
     op.save(&model).unwrap();
 
-    let store = skupatch::store::Store::open(&skupatch::store::StoreConfig {
-        url: format!("sqlite://{}", db.display()),
-        max_connections: 1,
-        embedding_cache_capacity: 0,
-    })
-    .await
-    .unwrap();
+    let store = open_store(&db).await;
     let missing = store
         .skus_missing_embedding(&before.model_id, 10)
         .await
@@ -1038,13 +1043,7 @@ async fn a_monochrome_bin_is_matched_against_grey_photos() {
         "the colour photos would give the same answer: {colour:?}"
     );
 
-    let store = skupatch::store::Store::open(&skupatch::store::StoreConfig {
-        url: format!("sqlite://{}", db.display()),
-        max_connections: 1,
-        embedding_cache_capacity: 0,
-    })
-    .await
-    .unwrap();
+    let store = open_store(&db).await;
     let ids = ["mono-1".to_string()];
     for view in [PatchView::Colour, PatchView::Luma] {
         let key = view.model_id(&got.model_id);

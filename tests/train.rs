@@ -124,6 +124,20 @@ fn write_dataset(root: &Path) -> Result<()> {
 /// key projections no gradient): canvas 128x128 (levels 16x16 .. 2x2), patches 96 px pooled to 3x3.
 /// Square: candle's conv2d backward pads both axes by the height's remainder, so a stride-2 extra
 /// level on a map of unequal parities (e.g. 4x3) fails to back-propagate.
+/// Samples of [`test_model`]'s sizes, up to 3 patches, no augmentation, no negatives.
+fn sample_config(luma_patches_for_monochrome: bool) -> skupatch::train::data::DataConfig {
+    let model = test_model();
+    skupatch::train::data::DataConfig {
+        canvas: model.canvas,
+        patch_size: model.patch_size,
+        max_patches: 3,
+        negative_fraction: 0.0,
+        mask: model.mask,
+        augment: AugmentConfig::none(),
+        luma_patches_for_monochrome,
+    }
+}
+
 fn test_model() -> ModelConfig {
     ModelConfig {
         canvas: [128, 128],
@@ -244,16 +258,7 @@ fn samples_have_letterboxed_targets_negatives_and_crowds() -> Result<()> {
     let dir = tempfile::tempdir()?;
     write_dataset(dir.path())?;
     let trainer_cfg = tiny_config(dir.path(), &dir.path().join("run"));
-    let model = test_model();
-    let mut dcfg = skupatch::train::data::DataConfig {
-        canvas: model.canvas,
-        patch_size: model.patch_size,
-        max_patches: 3,
-        negative_fraction: 0.0,
-        mask: model.mask,
-        augment: AugmentConfig::none(),
-        luma_patches_for_monochrome: false,
-    };
+    let mut dcfg = sample_config(false);
     let data = TrainData::open(dir.path(), dcfg.clone())?;
     let coco = CocoDataset::load_json(&dir.path().join("annotations.json"))?;
     let mut rng = SmallRng::seed_from_u64(1);
@@ -282,7 +287,7 @@ fn samples_have_letterboxed_targets_negatives_and_crowds() -> Result<()> {
             s.target.boxes[0]
         );
     }
-    assert_eq!(s.target.masks[0].len(), model.mask.coefficients);
+    assert_eq!(s.target.masks[0].len(), test_model().mask.coefficients);
     assert_eq!(s.image.dims(), &[3, 128, 128]);
     let n = s.patches.dim(0)?;
     assert!((1..=3).contains(&n));
@@ -723,19 +728,10 @@ fn monochrome_scenes_get_grey_patches_when_asked() -> Result<()> {
         .find(|a| a.image_id == coco.images[0].id)
         .unwrap()
         .category_id;
-    let model = test_model();
-    let dcfg = |on: bool| skupatch::train::data::DataConfig {
-        canvas: model.canvas,
-        patch_size: model.patch_size,
-        max_patches: 3,
-        negative_fraction: 0.0,
-        mask: model.mask,
-        augment: AugmentConfig::none(),
-        luma_patches_for_monochrome: on,
-    };
+
     // Largest difference between colour channels over a sample's patches.
     let spread = |on: bool, image: usize| -> Result<f32> {
-        let data = TrainData::open(dir.path(), dcfg(on))?;
+        let data = TrainData::open(dir.path(), sample_config(on))?;
         let s = data.make_sample(Pair { image, category_id }, &mut SmallRng::seed_from_u64(3))?;
         let p = s.patches;
         let r = p.narrow(1, 0, 1)?;
