@@ -74,9 +74,10 @@ impl Engine {
     }
 
     /// Decodes patch bytes (field names for messages start at `first_index`) and embeds them as
-    /// `view` shows them, one SKU at a time. Decoding runs on the blocking pool holding a decode slot (32 full-size photos
-    /// decoded at once are the largest allocation a client can cause); the network runs on the model
-    /// worker between Segment batches, so an embedding never competes with a batch for the cores.
+    /// `view` shows them, one SKU at a time. Decoding runs on the blocking pool holding a decode
+    /// slot (32 full-size photos decoded at once are the largest allocation a client can cause);
+    /// the network runs on the model worker between Segment batches, so an embedding never
+    /// competes with a batch for the cores.
     pub async fn embed_encoded(
         self: &Arc<Self>,
         field: &'static str,
