@@ -1,6 +1,6 @@
-//! Instances out: the time `postprocess::instances` takes for ten detections at three scene sizes, and
-//! the mask codec's reconstruction IoU over (resolution R, coefficients M), the table
-//! `MaskCodecConfig::default()` was chosen from.
+//! Instances out: the time `postprocess::instances` takes for ten detections at three scene sizes, the
+//! monochrome check every Segment call makes on its bin, and the mask codec's reconstruction IoU over
+//! (resolution R, coefficients M), the table `MaskCodecConfig::default()` was chosen from.
 //!
 //! `cargo bench --bench postprocess -- [--iters 20]`
 
@@ -11,6 +11,8 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 #[path = "../tests/support/mask_shapes.rs"]
 mod mask_shapes;
 
+use image::{Rgb, RgbImage};
+use skupatch::inference::monochrome::is_monochrome;
 use skupatch::inference::postprocess::{
     instances, Letterbox, PostprocessConfig, RawDetections, DEFAULT_NMS_IOU,
 };
@@ -135,8 +137,42 @@ fn codec_table() {
     }
 }
 
+/// `inference::monochrome::is_monochrome` on grey bins (every pixel read) and colour ones (it stops
+/// at the first 0.2 % of coloured pixels).
+fn monochrome_table(iters: usize) {
+    println!("\nmonochrome check per bin (`is_monochrome`)");
+    println!(
+        "| {:<11} | {:<7} | {:>9} | {:>9} |",
+        "scene", "kind", "median ms", "best ms"
+    );
+    println!("|{}|", ["-"; 4].map(|_| "-----------").join("|"));
+    for (w, h) in [(640, 480), (1920, 1080)] {
+        for grey in [true, false] {
+            let img = RgbImage::from_fn(w, h, |x, y| {
+                let v = ((x * 7 + y * 3) % 256) as u8;
+                if grey {
+                    Rgb([v, v, v])
+                } else {
+                    Rgb([v, v / 2, 255 - v])
+                }
+            });
+            assert_eq!(is_monochrome(&img), grey);
+            let (median, best) = time_ms(iters, || {
+                std::hint::black_box(is_monochrome(&img));
+            });
+            let kind = if grey { "grey" } else { "colour" };
+            println!(
+                "| {:<11} | {kind:<7} | {median:>9.3} | {best:>9.3} |",
+                format!("{w}x{h}")
+            );
+        }
+    }
+}
+
 fn main() {
     let iters = timing::flag("--iters", 20);
+    println!("machine: {}", skupatch::machine::describe());
     postprocess_table(iters);
+    monochrome_table(iters);
     codec_table();
 }
