@@ -133,12 +133,12 @@ struct TrainArgs {
     /// with --resume: the loss weights come from the command line.
     #[arg(long, default_value_t = 0.0)]
     mask_dice: f64,
-    /// A monochrome scene's patches shown grey, as the service shows them (stages up to 26: the
-    /// photos as rendered).
+    /// A monochrome scene's patches shown grey, as the service shows them (off: the photos as
+    /// rendered).
     #[arg(long)]
     luma_patches_for_monochrome: bool,
-    /// IoU-aware class targets: a matched query's target is its box IoU to this power (0: 1, as in
-    /// every stage up to 24). Give it again with --resume.
+    /// IoU-aware class targets: a matched query's target is its box IoU to this power (0: hard
+    /// targets of 1). Give it again with --resume.
     #[arg(long, default_value_t = 0.0)]
     class_iou_power: f64,
     /// A ModelConfig JSON file to train instead of the preset (experiments).

@@ -1015,6 +1015,7 @@ async fn a_monochrome_bin_is_matched_against_grey_photos() {
         .iter()
         .map(|p| image::load_from_memory(p).unwrap().to_rgb8())
         .collect();
+    // The request's cut and the server's default instance cap (the defaults' 100).
     let pp = skupatch::inference::postprocess::PostprocessConfig {
         score_threshold: 0.01,
         ..pipeline.postprocess_defaults()
@@ -1023,12 +1024,10 @@ async fn a_monochrome_bin_is_matched_against_grey_photos() {
         let emb = Arc::new(pipeline.embed_patches_as(&decoded, view).unwrap());
         let job = SegmentJob::prepare(&pipeline, &grey_bin, vec![emb], false).unwrap();
         assert_eq!(job.patch_view(), PatchView::Luma);
-        let mut scores: Vec<f32> = job.run(&pipeline, &pp, 1).unwrap()[0]
+        job.run(&pipeline, &pp, 1).unwrap()[0]
             .iter()
             .map(|i| i.score)
-            .collect();
-        scores.truncate(got.instances.len().max(1));
-        scores
+            .collect::<Vec<f32>>()
     };
     let grey = answer(PatchView::Luma);
     let scores: Vec<f32> = got.instances.iter().map(|i| i.score).collect();
@@ -1039,7 +1038,7 @@ async fn a_monochrome_bin_is_matched_against_grey_photos() {
     }
     let colour = answer(PatchView::Colour);
     assert!(
-        colour.iter().zip(&grey).any(|(a, b)| (a - b).abs() > 1e-3),
+        colour.len() != grey.len() || colour.iter().zip(&grey).any(|(a, b)| (a - b).abs() > 1e-3),
         "the colour photos would give the same answer: {colour:?}"
     );
 

@@ -139,22 +139,14 @@ pub fn predict(
             .with_context(|| format!("reading {}", path.display()))?
             .to_rgb8();
         let cat_list: Vec<u64> = cats.into_iter().collect();
+        let view = pipeline.view_for(&rgb);
         let embs = cat_list
             .iter()
-            .map(|&c| embedding(c, PatchView::Colour))
+            .map(|&c| embedding(c, view))
             .collect::<Result<Vec<_>>>()?;
         // All of the image's SKUs in one request, as a WMS that knows the bin's contents asks; they go
         // through the model 8 at a time (with their mirrored views when mirroring: 16 items).
-        let mut job = SegmentJob::prepare(pipeline, &rgb, embs, cfg.mirror)?;
-        if job.patch_view() != PatchView::Colour {
-            let view = job.patch_view();
-            job.use_embeddings(
-                cat_list
-                    .iter()
-                    .map(|&c| embedding(c, view))
-                    .collect::<Result<Vec<_>>>()?,
-            )?;
-        }
+        let job = SegmentJob::prepare(pipeline, &rgb, embs, cfg.mirror)?;
         let per_sku = job.run(pipeline, &pp, SKUS_PER_PASS)?;
         for (&c, instances) in cat_list.iter().zip(per_sku) {
             for inst in instances {

@@ -1,7 +1,7 @@
 //! One Segment job, the same steps for the gRPC handler, the `segment` command and `eval`: the scene
 //! (and, mirroring, its mirror) fitted onto the canvas, and how the SKUs' photos must be shown for it
-//! (grey for a monochrome bin); one network item per (view, SKU); raw
-//! detections merged back per SKU, post-processed and arbitrated between the SKUs.
+//! (grey for a monochrome bin); one network item per (view, SKU); raw detections merged back per
+//! SKU, post-processed and arbitrated between the SKUs.
 
 use std::sync::Arc;
 
@@ -28,9 +28,10 @@ pub struct SegmentJob {
 
 impl SegmentJob {
     /// Fits `image` onto the canvas (and its mirror with `mirror`) for these SKUs, in this order,
-    /// embedded from their photos as registered. When [`SegmentJob::patch_view`] is not
-    /// [`PatchView::Colour`], the caller swaps in the embeddings of that view
-    /// ([`SegmentJob::use_embeddings`]) before taking the items.
+    /// embedded in the view the scene needs ([`Pipeline::view_for`], kept as
+    /// [`SegmentJob::patch_view`]). A caller that fetched them before it saw the image (the gRPC
+    /// handler answers unknown SKUs before decoding) swaps in that view's embeddings with
+    /// [`SegmentJob::use_embeddings`] before taking the items.
     pub fn prepare(
         pipeline: &Pipeline,
         image: &RgbImage,

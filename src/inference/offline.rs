@@ -9,7 +9,6 @@ use image::RgbImage;
 
 use crate::inference::instance::Instance;
 use crate::inference::job::SegmentJob;
-use crate::inference::monochrome::PatchView;
 use crate::inference::pipeline::Pipeline;
 use crate::inference::postprocess::PostprocessConfig;
 
@@ -60,18 +59,14 @@ pub fn run(a: &SegmentArgs) -> Result<String> {
         .collect::<Result<Vec<_>>>()?;
     let scene = read_rgb(&a.image)?;
     let t = std::time::Instant::now();
-    let emb = Arc::new(pipeline.embed_patches(&patches)?);
+    let emb = Arc::new(pipeline.embed_patches_as(&patches, pipeline.view_for(&scene))?);
     let defaults = pipeline.postprocess_defaults();
     let pp = PostprocessConfig {
         score_threshold: a.score_threshold.unwrap_or(defaults.score_threshold),
         max_instances: a.max_instances,
         ..defaults
     };
-    let mut job = SegmentJob::prepare(&pipeline, &scene, vec![emb], a.mirror)?;
-    if job.patch_view() != PatchView::Colour {
-        let grey = pipeline.embed_patches_as(&patches, job.patch_view())?;
-        job.use_embeddings(vec![Arc::new(grey)])?;
-    }
+    let job = SegmentJob::prepare(&pipeline, &scene, vec![emb], a.mirror)?;
     let instances = job.run(&pipeline, &pp, usize::MAX)?.remove(0);
     let ms = t.elapsed().as_secs_f64() * 1e3;
     let json = response_json(&a.sku_id, &instances, &scene, pipeline.model_id());

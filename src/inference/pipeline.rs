@@ -159,7 +159,7 @@ impl Pipeline {
         self.inference.local_features.is_some() && emb.local.is_empty()
     }
 
-    /// [`Pipeline::embed_patches`] on photos from [`Pipeline::prepare_patch`].
+    /// [`Pipeline::embed_patches`] on photos from [`Pipeline::prepare_patch_as`].
     pub fn embed_prepared(&self, patches: Vec<PreparedPatch>) -> Result<PatchEmbedding> {
         anyhow::ensure!(!patches.is_empty(), "no patches to embed");
         let (tensors, local): (Vec<Tensor>, Vec<_>) =

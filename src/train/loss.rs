@@ -1,6 +1,7 @@
 //! The set-prediction loss (paper sec. III-E with Deformable-DETR habits): per decoder layer, match
 //! queries to GT with the Hungarian matcher, then sigmoid focal loss on the class logit (normalised by
-//! the number of GT; optionally IoU-aware, [`LossConfig::class_iou_power`]), L1 + GIoU on matched boxes, smooth-L1 on matched mask DCT vectors. The final layer
+//! the number of GT; optionally IoU-aware, [`LossConfig::class_iou_power`]), L1 + GIoU on matched
+//! boxes, smooth-L1 on matched mask DCT vectors. The final layer
 //! and every auxiliary layer get the same loss, each with its own matching. Two-stage models add a dense
 //! loss on their encoder proposals ([`proposal_loss`]): no matching, every token on an instance counts.
 
@@ -44,8 +45,8 @@ pub struct LossConfig {
     pub refine_min_iou: f64,
     /// IoU-aware class targets (after the quality focal loss of GFL, Li et al. 2020): a matched query's
     /// (and a positive proposal token's) class target is its detached box IoU with the instance to this
-    /// power, so the score ranks well-placed detections above loose ones. 0 (every run before stage
-    /// 25): hard 0/1 targets.
+    /// power, so the score ranks well-placed detections above loose ones. 0 (also when absent): hard
+    /// 0/1 targets.
     #[serde(default)]
     pub class_iou_power: f64,
 }
@@ -53,28 +54,31 @@ pub struct LossConfig {
 /// Smallest soft class target: a matched query whose box misses its instance still counts as positive.
 const MIN_SOFT_TARGET: f64 = 0.01;
 
-/// Class target of a positive whose (detached) `cxcywh` box is `pred` for the instance at `gt`.
-fn class_target(pred: [f32; 4], gt: [f32; 4], power: f64) -> f32 {
-    if power == 0.0 {
-        return 1.0;
-    }
-    let iou = iou_xyxy(
-        cxcywh_to_xyxy(pred.map(f64::from)),
-        cxcywh_to_xyxy(gt.map(f64::from)),
-    );
-    iou.max(MIN_SOFT_TARGET).powf(power) as f32
+/// Predicted `[B, T, 4]` `cxcywh` boxes, detached, as host rows.
+type HostBoxes = Vec<Vec<Vec<f32>>>;
+
+fn host_boxes(boxes: &Tensor) -> Result<HostBoxes> {
+    Ok(boxes.detach().to_dtype(DType::F32)?.to_vec3()?)
 }
 
-/// The `[B, T, 4]` boxes as host rows when soft targets need them.
-fn host_boxes(boxes: &Tensor, power: f64) -> Result<Option<Vec<Vec<Vec<f32>>>>> {
-    if power == 0.0 {
-        return Ok(None);
-    }
-    Ok(Some(boxes.detach().to_dtype(DType::F32)?.to_vec3()?))
+/// Class targets of positives: 1, or with a power their predicted box's IoU with the instance.
+struct ClassTargets<'a> {
+    /// Present exactly when `power > 0`.
+    boxes: Option<&'a HostBoxes>,
+    power: f64,
 }
 
-fn box4(b: &[f32]) -> [f32; 4] {
-    [b[0], b[1], b[2], b[3]]
+impl ClassTargets<'_> {
+    /// Target of prediction `j` of item `i`, a positive for the instance whose box is `gt`.
+    fn of(&self, i: usize, j: usize, gt: [f32; 4]) -> f32 {
+        let Some(boxes) = self.boxes else { return 1.0 };
+        let p = &boxes[i][j];
+        let iou = iou_xyxy(
+            cxcywh_to_xyxy([p[0], p[1], p[2], p[3]].map(f64::from)),
+            cxcywh_to_xyxy(gt.map(f64::from)),
+        );
+        iou.max(MIN_SOFT_TARGET).powf(self.power) as f32
+    }
 }
 
 /// Box IoU from which a refined query learns a ground-truth mask, unless the config says otherwise.
@@ -252,13 +256,19 @@ pub fn layer_loss(
     let mut tgt_boxes = Vec::new();
     let mut tgt_masks = Vec::new();
     let mut tgt_shapes = Vec::new();
-    let pred_boxes = host_boxes(layer.boxes, cfg.class_iou_power)?;
+    // One host copy of the boxes for what needs them: soft targets and crowd regions.
+    let soft = cfg.class_iou_power > 0.0;
+    let crowds = targets.iter().any(|t| !t.ignore.is_empty());
+    let pred_boxes = (soft || crowds)
+        .then(|| host_boxes(layer.boxes))
+        .transpose()?;
+    let class_targets = ClassTargets {
+        boxes: pred_boxes.as_ref().filter(|_| soft),
+        power: cfg.class_iou_power,
+    };
     for (i, (t, ms)) in targets.iter().zip(matches).enumerate() {
         for &(q, g) in ms {
-            cls_t[i * k + q] = match &pred_boxes {
-                Some(pb) => class_target(box4(&pb[i][q]), t.boxes[g], cfg.class_iou_power),
-                None => 1.0,
-            };
+            cls_t[i * k + q] = class_targets.of(i, q, t.boxes[g]);
             idx.push((i * k + q) as u32);
             tgt_boxes.extend_from_slice(&t.boxes[g]);
             ensure!(
@@ -280,7 +290,10 @@ pub fn layer_loss(
         }
     }
     let logits = layer.logits.to_dtype(DType::F32)?;
-    let cls_w = ignore_weights(layer.boxes, targets, &cls_t, k)?;
+    let cls_w = match &pred_boxes {
+        Some(boxes) if crowds => Some(ignore_weights(boxes, targets, &cls_t, k)),
+        _ => None,
+    };
     let cls_t = Tensor::from_vec(cls_t, (b, k), dev)?;
     let focal = sigmoid_focal_elems(&logits, &cls_t, cfg.focal_alpha, cfg.focal_gamma)?;
     let focal = match cls_w {
@@ -329,17 +342,8 @@ pub fn dice_loss(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
 }
 
 /// Class-loss weights that drop unmatched queries whose (detached) box lies at least half inside a
-/// crowd region; `None` when no target has crowd regions.
-fn ignore_weights(
-    boxes: &Tensor,
-    targets: &[Target],
-    cls_t: &[f32],
-    k: usize,
-) -> Result<Option<Vec<f32>>> {
-    if targets.iter().all(|t| t.ignore.is_empty()) {
-        return Ok(None);
-    }
-    let boxes: Vec<Vec<Vec<f32>>> = boxes.detach().to_dtype(DType::F32)?.to_vec3()?;
+/// crowd region.
+fn ignore_weights(boxes: &HostBoxes, targets: &[Target], cls_t: &[f32], k: usize) -> Vec<f32> {
     let mut w = vec![1f32; cls_t.len()];
     for (i, t) in targets.iter().enumerate() {
         for (q, b) in boxes[i].iter().enumerate() {
@@ -359,7 +363,7 @@ fn ignore_weights(
             }
         }
     }
-    Ok(Some(w))
+    w
 }
 
 /// L1 and (1 - GIoU) of the boxes `[B, T, 4]` picked by flat indices `idx` against `targets`
@@ -434,17 +438,18 @@ pub fn proposal_loss(
     let mut weight = vec![1f32; b * t];
     let mut idx = Vec::new();
     let mut tgt_boxes = Vec::new();
-    let pred_boxes = host_boxes(&p.boxes, cfg.class_iou_power)?;
+    let pred_boxes = (cfg.class_iou_power > 0.0)
+        .then(|| host_boxes(&p.boxes))
+        .transpose()?;
+    let class_targets = ClassTargets {
+        boxes: pred_boxes.as_ref(),
+        power: cfg.class_iou_power,
+    };
     for (i, target) in targets.iter().enumerate() {
         for (j, a) in assign_tokens(&p.centres, target).into_iter().enumerate() {
             match a {
                 Some(g) => {
-                    cls_t[i * t + j] = match &pred_boxes {
-                        Some(pb) => {
-                            class_target(box4(&pb[i][j]), target.boxes[g], cfg.class_iou_power)
-                        }
-                        None => 1.0,
-                    };
+                    cls_t[i * t + j] = class_targets.of(i, j, target.boxes[g]);
                     idx.push((i * t + j) as u32);
                     tgt_boxes.extend_from_slice(&target.boxes[g]);
                 }
