@@ -141,6 +141,10 @@ struct TrainArgs {
     /// targets of 1). Give it again with --resume.
     #[arg(long, default_value_t = 0.0)]
     class_iou_power: f64,
+    /// With --class-iou-power: the target also takes the decoded mask's IoU with the instance's mask
+    /// (needs --mask-dice above 0). Give it again with --resume.
+    #[arg(long)]
+    class_mask_iou: bool,
     /// A ModelConfig JSON file to train instead of the preset (experiments).
     #[arg(long)]
     model_config: Option<PathBuf>,
@@ -301,6 +305,7 @@ fn train_config(a: TrainArgs) -> Result<TrainConfig> {
     }
     cfg.loss.mask_dice = a.mask_dice;
     cfg.loss.class_iou_power = a.class_iou_power;
+    cfg.loss.class_mask_iou = a.class_mask_iou;
     cfg.luma_patches_for_monochrome = a.luma_patches_for_monochrome;
     if let Some(path) = &a.model_config {
         let text = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;

@@ -49,6 +49,11 @@ pub struct LossConfig {
     /// 0/1 targets.
     #[serde(default)]
     pub class_iou_power: f64,
+    /// With `class_iou_power > 0`, a matched query's target also takes its decoded mask's IoU with the
+    /// instance's mask on the box grid (to the same power): the metric is mask AP, and a box can be
+    /// right around a wrong mask. Needs the Dice term's codec basis (`mask_dice > 0`). Absent: off.
+    #[serde(default)]
+    pub class_mask_iou: bool,
 }
 
 /// Smallest soft class target: a matched query whose box misses its instance still counts as positive.
@@ -109,6 +114,7 @@ impl Default for LossConfig {
             mask_refine: 1.0,
             refine_min_iou: refine_min_iou(),
             class_iou_power: 0.0,
+            class_mask_iou: false,
         }
     }
 }
@@ -257,13 +263,13 @@ pub fn layer_loss(
     let mut tgt_masks = Vec::new();
     let mut tgt_shapes = Vec::new();
     // One host copy of the boxes for what needs them: soft targets and crowd regions.
-    let soft = cfg.class_iou_power > 0.0;
+    let soft_targets = cfg.class_iou_power > 0.0;
     let crowds = targets.iter().any(|t| !t.ignore.is_empty());
-    let pred_boxes = (soft || crowds)
+    let pred_boxes = (soft_targets || crowds)
         .then(|| host_boxes(layer.boxes))
         .transpose()?;
     let class_targets = ClassTargets {
-        boxes: pred_boxes.as_ref().filter(|_| soft),
+        boxes: pred_boxes.as_ref().filter(|_| soft_targets),
         power: cfg.class_iou_power,
     };
     for (i, (t, ms)) in targets.iter().zip(matches).enumerate() {
@@ -289,40 +295,42 @@ pub fn layer_loss(
             }
         }
     }
-    let logits = layer.logits.to_dtype(DType::F32)?;
     let cls_w = match &pred_boxes {
         Some(boxes) if crowds => Some(ignore_weights(boxes, targets, &cls_t, k)),
         _ => None,
     };
-    let cls_t = Tensor::from_vec(cls_t, (b, k), dev)?;
-    let focal = sigmoid_focal_elems(&logits, &cls_t, cfg.focal_alpha, cfg.focal_gamma)?;
-    let focal = match cls_w {
-        Some(w) => (focal * Tensor::from_vec(w, (b, k), dev)?)?,
-        None => focal,
-    };
-    let class = (focal.sum_all()? / num_gt)?;
     let n = idx.len();
     if n == 0 {
-        return LayerLoss::class_only(class);
+        return LayerLoss::class_only(class_loss(&layer, cls_t, cls_w, num_gt, cfg)?);
     }
-    let idx = Tensor::from_vec(idx, n, dev)?;
-    let (bbox_l1, giou) = box_losses(layer.boxes, &idx, tgt_boxes, num_gt)?;
+    let idx_t = Tensor::from_vec(idx.clone(), n, dev)?;
+    let (bbox_l1, giou) = box_losses(layer.boxes, &idx_t, tgt_boxes, num_gt)?;
     let pm = layer
         .masks
         .to_dtype(DType::F32)?
         .reshape((b * k, m))?
-        .index_select(&idx, 0)?;
+        .index_select(&idx_t, 0)?;
     let tm = Tensor::from_vec(tgt_masks, (n, m), dev)?;
     // Mean over the M coefficients so the term's scale does not grow with M.
     let mask = (smooth_l1(&pm, &tm, cfg.mask_beta)? / (num_gt * m as f64))?;
     let mask_dice = match mask_basis {
         Some(b) => {
             let soft = pm.matmul(b)?.clamp(0f32, 1f32)?;
+            if soft_targets && cfg.class_mask_iou {
+                let grid = soft.detach().to_vec2::<f32>()?;
+                let cells = b.dim(1)?;
+                for (j, (pred, t)) in grid.iter().zip(tgt_shapes.chunks(cells)).enumerate() {
+                    let q = mask_grid_iou(pred, t).max(MIN_SOFT_TARGET);
+                    let c = &mut cls_t[idx[j] as usize];
+                    *c = (*c * q.powf(cfg.class_iou_power) as f32).max(MIN_SOFT_TARGET as f32);
+                }
+            }
             let ts = Tensor::from_vec(tgt_shapes, (n, b.dim(1)?), dev)?;
             (dice_loss(&soft, &ts)? / num_gt)?
         }
         None => Tensor::zeros((), DType::F32, dev)?,
     };
+    let class = class_loss(&layer, cls_t, cls_w, num_gt, cfg)?;
     Ok(LayerLoss {
         class,
         bbox_l1,
@@ -330,6 +338,41 @@ pub fn layer_loss(
         mask,
         mask_dice,
     })
+}
+
+/// Focal class loss of a layer for targets `cls_t` (`[B*K]`) and optional per-query weights.
+fn class_loss(
+    layer: &LayerPreds,
+    cls_t: Vec<f32>,
+    cls_w: Option<Vec<f32>>,
+    num_gt: f64,
+    cfg: &LossConfig,
+) -> Result<Tensor> {
+    let (b, k) = layer.logits.dims2()?;
+    let dev = layer.logits.device();
+    let logits = layer.logits.to_dtype(DType::F32)?;
+    let cls_t = Tensor::from_vec(cls_t, (b, k), dev)?;
+    let focal = sigmoid_focal_elems(&logits, &cls_t, cfg.focal_alpha, cfg.focal_gamma)?;
+    let focal = match cls_w {
+        Some(w) => (focal * Tensor::from_vec(w, (b, k), dev)?)?,
+        None => focal,
+    };
+    Ok((focal.sum_all()? / num_gt)?)
+}
+
+/// IoU of two masks on the same box grid, each thresholded at 0.5; two empty masks agree fully.
+fn mask_grid_iou(pred: &[f32], target: &[f32]) -> f64 {
+    let (mut inter, mut union) = (0usize, 0usize);
+    for (&p, &t) in pred.iter().zip(target) {
+        let (p, t) = (p >= 0.5, t >= 0.5);
+        inter += usize::from(p && t);
+        union += usize::from(p || t);
+    }
+    if union == 0 {
+        1.0
+    } else {
+        inter as f64 / union as f64
+    }
 }
 
 /// Sum over rows of `1 - (2 p·t + 1) / (|p| + |t| + 1)` for soft masks `[n, P]` (the +1 keeps an empty
@@ -796,6 +839,62 @@ mod tests {
         };
         let off = criterion(&[layer], None, std::slice::from_ref(&target), &cfg, None)?;
         assert_eq!(off.mask_dice, 0.0);
+        Ok(())
+    }
+
+    #[test]
+    fn mask_iou_targets_follow_the_decoded_mask() -> Result<()> {
+        use crate::model::dct::{MaskCodec, MaskCodecConfig};
+        let dev = Device::Cpu;
+        let (r, m) = (16, 64);
+        let codec = MaskCodec::new(MaskCodecConfig {
+            resolution: r,
+            coefficients: m,
+        });
+        let basis = Tensor::from_vec(codec.basis(), (m, r * r), &dev)?;
+        // Target: the left half of the box. The box is exact, so box IoU is 1 and only the mask counts.
+        let left: Vec<f32> = (0..r * r).map(|p| f32::from(p % r < r / 2)).collect();
+        let left_quarter: Vec<f32> = (0..r * r).map(|p| f32::from(p % r < r / 4)).collect();
+        let gt = [0.5f32, 0.5, 0.2, 0.3];
+        let target = Target {
+            boxes: vec![gt],
+            masks: vec![codec.encode(&left)],
+            shapes: vec![left.clone()],
+            ..Default::default()
+        };
+        let boxes = Tensor::from_slice(&gt, (1, 1, 4), &dev)?;
+        let logits = Tensor::from_slice(&[0.0f32], (1, 1), &dev)?;
+        let class_of = |shape: &[f32], mask_iou: bool| -> Result<f32> {
+            let masks = Tensor::from_vec(codec.encode(shape), (1, 1, m), &dev)?;
+            let layer = LayerPreds {
+                logits: &logits,
+                boxes: &boxes,
+                masks: &masks,
+            };
+            let cfg = LossConfig {
+                mask_dice: 1.0,
+                class_iou_power: 1.0,
+                class_mask_iou: mask_iou,
+                ..Default::default()
+            };
+            let p = criterion(
+                &[layer],
+                None,
+                std::slice::from_ref(&target),
+                &cfg,
+                Some(&basis),
+            )?;
+            Ok(p.class)
+        };
+        // An exact mask keeps the box-only target (1); at p = 0.5 the loss is alpha * 0.25 * ln 2.
+        let box_only = class_of(&left_quarter, false)?;
+        let exact = class_of(&left, true)?;
+        assert!((exact - box_only).abs() < 1e-5, "{exact} vs {box_only}");
+        // Half the target's mask: IoU 0.5, so the target is 0.5 and the loss at p = 0.5 vanishes.
+        let half = class_of(&left_quarter, true)?;
+        assert!(half.abs() < 1e-4, "{half}");
+        assert!((mask_grid_iou(&left_quarter, &left) - 0.5).abs() < 1e-9);
+        assert_eq!(mask_grid_iou(&[0.0; 4], &[0.0; 4]), 1.0);
         Ok(())
     }
 

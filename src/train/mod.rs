@@ -173,6 +173,11 @@ impl TrainConfig {
             "the class IoU power must be non-negative"
         );
         ensure!(
+            !self.loss.class_mask_iou
+                || (self.loss.class_iou_power > 0.0 && self.loss.mask_dice > 0.0),
+            "mask-IoU class targets need a class IoU power and the mask Dice term (--mask-dice)"
+        );
+        ensure!(
             self.loss.mask_refine >= 0.0 && self.loss.mask_refine.is_finite(),
             "the mask refinement weight must be non-negative"
         );
