@@ -1,4 +1,5 @@
-//! Instances out: the time `postprocess::instances` takes for ten detections at three scene sizes, the
+//! Instances out: the time `postprocess::instances` takes for ten detections at three scene sizes (with
+//! and without dropping stray mask parts), the
 //! monochrome check every Segment call makes on its bin, and the mask codec's reconstruction IoU over
 //! (resolution R, coefficients M), the table `MaskCodecConfig::default()` was chosen from.
 //!
@@ -12,6 +13,7 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 mod mask_shapes;
 
 use image::{Rgb, RgbImage};
+use skupatch::inference::config::DEFAULT_MASK_MIN_PART;
 use skupatch::inference::monochrome::is_monochrome;
 use skupatch::inference::postprocess::{
     instances, Letterbox, PostprocessConfig, RawDetections, DEFAULT_NMS_IOU,
@@ -58,10 +60,10 @@ fn postprocess_table(iters: usize) {
     };
     println!("\npostprocess::instances, 10 detections, mask NMS {DEFAULT_NMS_IOU}, {iters} runs");
     println!(
-        "| {:<11} | {:<9} | {:>9} | {:>9} | {:>7} | {:>9} |",
-        "scene", "canvas", "median ms", "best ms", "kept", "mask px"
+        "| {:<11} | {:<9} | {:<10} | {:>9} | {:>9} | {:>7} | {:>9} |",
+        "scene", "canvas", "mask parts", "median ms", "best ms", "kept", "mask px"
     );
-    println!("|{}|", ["-"; 6].map(|_| "-----------").join("|"));
+    println!("|{}|", ["-"; 7].map(|_| "-----------").join("|"));
     for (w, h, cw, ch) in [
         (640, 480, 512, 384),
         (1920, 1080, 1024, 1024),
@@ -69,17 +71,25 @@ fn postprocess_table(iters: usize) {
     ] {
         let lb = Letterbox::fit(w, h, cw, ch);
         let raw = ten_detections(&lb, &codec);
-        let out = instances(&raw, &lb, &codec, &cfg);
-        let area: u64 = out.iter().map(|i| i.mask.area()).sum();
-        let (median, best) = time_ms(iters, || {
-            instances(&raw, &lb, &codec, &cfg);
-        });
-        println!(
-            "| {:<11} | {:<9} | {median:>9.2} | {best:>9.2} | {:>7} | {area:>9} |",
-            format!("{w}x{h}"),
-            format!("{cw}x{ch}"),
-            out.len()
-        );
+        // Every part kept, and the shipped cut (which walks each mask's runs once more).
+        for min_part in [None, Some(DEFAULT_MASK_MIN_PART)] {
+            let cfg = PostprocessConfig {
+                mask_min_part: min_part,
+                ..cfg
+            };
+            let out = instances(&raw, &lb, &codec, &cfg);
+            let area: u64 = out.iter().map(|i| i.mask.area()).sum();
+            let (median, best) = time_ms(iters, || {
+                instances(&raw, &lb, &codec, &cfg);
+            });
+            println!(
+                "| {:<11} | {:<9} | {:<10} | {median:>9.2} | {best:>9.2} | {:>7} | {area:>9} |",
+                format!("{w}x{h}"),
+                format!("{cw}x{ch}"),
+                min_part.map_or("all".to_string(), |f| format!(">= {f}")),
+                out.len()
+            );
+        }
     }
 }
 

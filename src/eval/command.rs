@@ -58,6 +58,7 @@ pub fn run(args: EvalArgs) -> Result<EvalReport> {
     let cfg = args.overrides.apply(pipeline.inference())?;
     let mask_threshold = cfg.default_mask_threshold();
     check_mask_threshold(mask_threshold).map_err(anyhow::Error::msg)?;
+    let mask_min_part = cfg.mask_min_part;
     pipeline.set_inference(cfg);
     let cross_sku = CrossSkuConfig {
         iou: args.cross_sku_iou,
@@ -72,6 +73,7 @@ pub fn run(args: EvalArgs) -> Result<EvalReport> {
             limit: args.limit,
             nms_iou: (args.nms_iou < 1.0).then_some(args.nms_iou),
             mask_threshold,
+            mask_min_part,
             // Factor 1 changes nothing (`arbitrate` returns at once).
             cross_sku: Some(cross_sku),
             detections_dir: args.detections,

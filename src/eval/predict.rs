@@ -28,6 +28,8 @@ pub struct PredictConfig {
     pub nms_iou: Option<f32>,
     /// Soft-mask level at which a pixel is object (the service uses the checkpoint's).
     pub mask_threshold: f32,
+    /// Smallest mask part kept, as a fraction of the largest (the service uses the checkpoint's).
+    pub mask_min_part: Option<f32>,
     /// Cross-SKU arbitration between the SKUs of an image (the service's default; `None`: off).
     pub cross_sku: Option<crate::inference::arbitration::CrossSkuConfig>,
     /// Also write each run's detections in COCO results format (pycocotools' `loadRes`) to
@@ -117,6 +119,7 @@ pub fn predict(
         score_threshold: EVAL_SCORE_THRESHOLD,
         max_instances: MAX_DETS,
         mask_threshold: cfg.mask_threshold,
+        mask_min_part: cfg.mask_min_part,
         nms_iou: cfg.nms_iou,
         cross_sku: cfg.cross_sku,
     };

@@ -41,6 +41,10 @@ pub fn parse_unit_interval(s: &str) -> Result<f32, String> {
     }
 }
 
+/// What a new model drops of a mask's smaller parts (fraction of its largest part), measured on
+/// validation draws with unseen artwork (docs/TRAINING.md, "Mask parts").
+pub const DEFAULT_MASK_MIN_PART: f32 = 0.3;
+
 /// A soft-mask level keeps some pixels and drops others only inside (0, 1).
 pub fn check_mask_threshold(t: f32) -> Result<(), String> {
     if t > 0.0 && t < 1.0 {
@@ -75,6 +79,10 @@ pub struct InferenceConfig {
     /// Soft-mask level at which a pixel is object (absent: 0.5).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mask_threshold: Option<f32>,
+    /// A returned mask's parts smaller than this fraction of its largest are dropped
+    /// (`inference::mask_parts`). Absent: every part kept, as checkpoints before the field ran.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mask_min_part: Option<f32>,
     /// Local-feature verification of the instances (`inference::verification`; absent: off).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub local_features: Option<LocalFeatureConfig>,
@@ -132,6 +140,7 @@ impl InferenceConfig {
                 .map(|_| ColourRescoreConfig::default()),
             score_threshold: None,
             mask_threshold: None,
+            mask_min_part: Some(DEFAULT_MASK_MIN_PART),
             local_features: None,
             luma_patches_for_monochrome: true,
         }
@@ -148,6 +157,7 @@ impl InferenceConfig {
             colour_rescore: l.mask_refine.and_then(|r| r.colour_rescore),
             score_threshold: l.score_threshold,
             mask_threshold: l.mask_threshold,
+            mask_min_part: None,
             local_features: None,
             luma_patches_for_monochrome: true,
         })
@@ -194,6 +204,11 @@ impl InferenceConfig {
         }
         if let Some(t) = self.mask_threshold {
             check_mask_threshold(t)?;
+        }
+        if let Some(f) = self.mask_min_part {
+            if !in_unit_interval(f) {
+                return Err(format!("mask_min_part {f} must be in (0, 1]"));
+            }
         }
         if let Some(c) = &self.colour_rescore {
             c.validate()?;
@@ -264,6 +279,10 @@ pub struct InferenceOverrides {
     /// Soft-mask level at which a pixel is object instead of the checkpoint's.
     #[arg(long)]
     pub mask_threshold: Option<f32>,
+    /// Drop a mask's parts smaller than this fraction of its largest, instead of the checkpoint's
+    /// (0: keep every part; 1: only the largest).
+    #[arg(long)]
+    pub mask_min_part: Option<f32>,
     /// Local-feature verification's weight instead of the checkpoint's (0: off; turns it on with
     /// the default inlier count otherwise).
     #[arg(long)]
@@ -304,6 +323,9 @@ impl InferenceOverrides {
         if let Some(t) = self.mask_threshold {
             out.mask_threshold = Some(t);
         }
+        if let Some(f) = self.mask_min_part {
+            out.mask_min_part = (f != 0.0).then_some(f);
+        }
         if self.local_features_weight.is_some() || self.local_features_inliers.is_some() {
             let mut c = cfg.local_features.unwrap_or_default();
             c.weight = self.local_features_weight.unwrap_or(c.weight);
@@ -321,6 +343,27 @@ impl InferenceOverrides {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mask_part_flag_sets_clears_and_checks_the_cut() {
+        let base = InferenceConfig::for_model(&ModelConfig::cpu());
+        assert_eq!(base.mask_min_part, Some(DEFAULT_MASK_MIN_PART));
+        let with = |f: f32| {
+            InferenceOverrides {
+                mask_min_part: Some(f),
+                ..Default::default()
+            }
+            .apply(&base)
+        };
+        assert_eq!(with(1.0).unwrap().mask_min_part, Some(1.0));
+        assert_eq!(with(0.0).unwrap().mask_min_part, None);
+        let err = with(1.5).unwrap_err().to_string();
+        assert!(err.contains("mask_min_part"), "{err}");
+        // Checkpoints written before the field keep every part.
+        let old: InferenceConfig =
+            serde_json::from_str(r#"{"score": "class_proposal_mean"}"#).unwrap();
+        assert_eq!(old.mask_min_part, None);
+    }
 
     #[test]
     fn local_feature_flags_turn_verification_on_and_off() {

@@ -117,6 +117,9 @@ pub struct PostprocessConfig {
     pub mask_threshold: f32,
     /// Drop an instance whose mask IoU with a higher-scored kept one exceeds this.
     pub nms_iou: Option<f32>,
+    /// Drop a mask's parts smaller than this fraction of its largest ([`super::mask_parts`]); `None`:
+    /// every part kept.
+    pub mask_min_part: Option<f32>,
     /// Between the SKUs of one scene ([`crate::inference::arbitration`]); `None`: each SKU on its own. Applied by
     /// [`crate::inference::job::SegmentJob::finish`], not by [`instances`] (one SKU).
     pub cross_sku: Option<CrossSkuConfig>,
@@ -130,6 +133,7 @@ impl Default for PostprocessConfig {
             max_instances: DEFAULT_MAX_INSTANCES,
             mask_threshold: FALLBACK_MASK_THRESHOLD,
             nms_iou: Some(DEFAULT_NMS_IOU),
+            mask_min_part: None,
             cross_sku: Some(CrossSkuConfig::default()),
         }
     }
@@ -180,6 +184,10 @@ pub fn instances(
                 paste_mask(&m.probs, m.grid, region, w, h, cfg.mask_threshold)
             }
             None => paste_mask(&codec.decode(coeffs), r, xyxy, w, h, cfg.mask_threshold),
+        };
+        let mask = match cfg.mask_min_part {
+            Some(f) => super::mask_parts::keep_main_parts(&mask, f),
+            None => mask,
         };
         if mask.area() == 0 {
             continue;
@@ -648,6 +656,7 @@ mod tests {
             max_instances: 0,
             mask_threshold: 0.5,
             nms_iou: None,
+            mask_min_part: None,
             cross_sku: None,
         };
         let got: Vec<f32> = instances(&raw, &lb, &codec, &cfg)
@@ -716,6 +725,51 @@ mod tests {
     }
 
     #[test]
+    fn a_mask_without_its_stray_part_has_a_tight_box() {
+        let lb = Letterbox::fit(200, 200, 200, 200);
+        let codec = codec();
+        let full = codec.encode(&vec![1.0; 64 * 64]);
+        // A 16x16 grid over 0..160 px: a 6x6-cell block and one far cell (10 px a side each cell).
+        let probs: Vec<f32> = (0..16 * 16)
+            .map(|i| f32::from((i / 16 < 6 && i % 16 < 6) || i == 15 * 16 + 15))
+            .collect();
+        let raw = RawDetections {
+            scores: vec![0.9],
+            boxes: vec![lb.orig_to_normalized([0.0, 0.0, 160.0, 160.0])],
+            mask_coeffs: vec![full],
+            refined: vec![Some(SoftMask {
+                grid: 16,
+                region: lb.orig_to_normalized([0.0, 0.0, 160.0, 160.0]),
+                probs,
+            })],
+        };
+        let mut cfg = PostprocessConfig {
+            mask_threshold: 0.5,
+            ..Default::default()
+        };
+        let all = instances(&raw, &lb, &codec, &cfg).remove(0);
+        cfg.mask_min_part = Some(0.3);
+        let main = instances(&raw, &lb, &codec, &cfg).remove(0);
+        // Bilinear sampling rounds the lone cell off to a few dozen pixels near (150, 150).
+        assert!(all.mask.area() > 60 * 60 + 50, "{}", all.mask.area());
+        assert!(all.bbox[2] > 150.0 && all.bbox[3] > 150.0, "{:?}", all.bbox);
+        // What is left is exactly the block's pixels of the full mask.
+        let (a, m) = (all.mask.to_mask(), main.mask.to_mask());
+        let block: Vec<u8> = (0..200 * 200)
+            .map(|p| {
+                if p % 200 < 100 && p / 200 < 100 {
+                    a[p]
+                } else {
+                    0
+                }
+            })
+            .collect();
+        assert_eq!(m, block);
+        assert_eq!(main.bbox, [0.0, 0.0, 60.0, 60.0]);
+        assert_eq!(main.bbox, main.mask.bbox());
+    }
+
+    #[test]
     fn mask_nms_drops_duplicates() {
         let lb = Letterbox::fit(200, 200, 200, 200);
         let codec = codec();
@@ -735,6 +789,7 @@ mod tests {
             max_instances: 10,
             mask_threshold: 0.5,
             nms_iou: Some(0.5),
+            mask_min_part: None,
             cross_sku: None,
         };
         let kept: Vec<f32> = instances(&raw, &lb, &codec, &cfg)
@@ -829,6 +884,7 @@ mod tests {
             max_instances: 100,
             mask_threshold: 0.5,
             nms_iou: Some(0.7),
+            mask_min_part: None,
             cross_sku: None,
         };
         assert_eq!(instances(&raw, &lb, &codec, &cfg).len(), 10);
