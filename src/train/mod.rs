@@ -859,7 +859,7 @@ impl Progress {
         let n = self.window.len() as f32;
         let avg = |f: fn(&LossRecord) -> f32| self.window.iter().map(f).sum::<f32>() / n;
         let msg = format!(
-            "loss {:.4} (cls {:.4} l1 {:.4} giou {:.4} mask {:.4} dice {:.4} prop {:.4} refine {:.4}) |g| {:.3} lr {:.2e} fwd {:.2}s bwd {:.2}s",
+            "loss {:.4} (cls {:.4} l1 {:.4} giou {:.4} mask {:.4} dice {:.4} prop {:.4} refine {:.4}) |g| {:.3} lr {:.2e} {}",
             avg(|r| r.total),
             avg(|r| r.class),
             avg(|r| r.bbox_l1),
@@ -870,8 +870,11 @@ impl Progress {
             avg(|r| r.mask_refine),
             avg(|r| r.grad_norm),
             r.lr,
-            avg(|r| r.forward_secs),
-            avg(|r| r.backward_secs)
+            match avg(|r| r.backward_secs) {
+                // Split batches overlap the two passes and measure only their sum.
+                b if b == 0.0 => format!("fwd+bwd {:.2}s", avg(|r| r.forward_secs)),
+                b => format!("fwd {:.2}s bwd {b:.2}s", avg(|r| r.forward_secs)),
+            }
         );
         self.window.clear();
         match &self.bar {
