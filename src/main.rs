@@ -162,8 +162,10 @@ struct TrainArgs {
 
 #[derive(clap::Args)]
 struct ExportArgs {
-    #[arg(long)]
-    run: PathBuf,
+    /// The run to export; given more than once, the runs' weights are averaged (one architecture;
+    /// the first run's config and operating point).
+    #[arg(long, required = true)]
+    run: Vec<PathBuf>,
     #[arg(long, default_value = DEFAULT_MODEL_DIR)]
     out: PathBuf,
     /// f16 or f32.
@@ -215,10 +217,12 @@ fn main() -> Result<()> {
                 "f32" => candle_core::DType::F32,
                 other => anyhow::bail!("--dtype {other:?}: use f16 or f32"),
             };
-            let id = skupatch::train::export(&a.run, &a.out, dtype)?;
+            let runs: Vec<&std::path::Path> = a.run.iter().map(|p| p.as_path()).collect();
+            let id = skupatch::train::export(&runs, &a.out, dtype)?;
+            let names: Vec<String> = a.run.iter().map(|p| p.display().to_string()).collect();
             println!(
                 "exported {} -> {} (model id {id})",
-                a.run.display(),
+                names.join(" + "),
                 a.out.display()
             );
             Ok(())

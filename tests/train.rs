@@ -565,11 +565,25 @@ fn checkpoint_resume_continues_exactly_and_exports_f16() -> Result<()> {
     assert_eq!(train(&part)?.steps_run, 0);
     // Export to f16: loadable, about half the bytes.
     let dest = dir.path().join("ship");
-    let id = export(&part_dir, &dest, DType::F16)?;
+    let id = export(&[part_dir.as_path()], &dest, DType::F16)?;
     let loaded = checkpoint::load(&dest, &Device::Cpu)?;
     assert_eq!(loaded.model_id, id);
     let t = candle_core::safetensors::load(dest.join("model.safetensors"), &Device::Cpu)?;
     assert!(t.values().all(|t| t.dtype() == DType::F16));
+    // Averaging a run with itself gives the run's weights back.
+    let twice = dir.path().join("twice");
+    export(
+        &[part_dir.as_path(), part_dir.as_path()],
+        &twice,
+        DType::F16,
+    )?;
+    let t2 = candle_core::safetensors::load(twice.join("model.safetensors"), &Device::Cpu)?;
+    assert_eq!(t.len(), t2.len());
+    for (name, a) in &t {
+        let (a, b) = (a.to_dtype(DType::F32)?, t2[name].to_dtype(DType::F32)?);
+        let diff: f32 = (a - b)?.abs()?.max_all()?.to_scalar()?;
+        assert_eq!(diff, 0.0, "{name}");
+    }
     let s32 = std::fs::metadata(part_dir.join("model.safetensors"))?.len();
     let s16 = std::fs::metadata(dest.join("model.safetensors"))?.len();
     assert!(s16 * 10 < s32 * 6, "f16 {s16} vs f32 {s32} bytes");

@@ -5,6 +5,7 @@
 //! augmentation, prefetch). A run directory holds `config.json` + `model.safetensors` (f32, loadable
 //! by `model::checkpoint::load`), `optimizer.safetensors` (AdamW moments) and `train_state.json`.
 
+pub mod averaging;
 pub mod boxes;
 pub mod data;
 pub mod loss;
@@ -872,7 +873,7 @@ impl Progress {
             r.lr,
             match avg(|r| r.backward_secs) {
                 // Split batches overlap the two passes and measure only their sum.
-                b if b == 0.0 => format!("fwd+bwd {:.2}s", avg(|r| r.forward_secs)),
+                0.0 => format!("fwd+bwd {:.2}s", avg(|r| r.forward_secs)),
                 b => format!("fwd {:.2}s bwd {b:.2}s", avg(|r| r.forward_secs)),
             }
         );
@@ -907,19 +908,38 @@ impl Progress {
 }
 
 /// Writes a shippable checkpoint of a run: same config, weights cast to `dtype` (F16 to ship),
-/// optimiser state and history left behind. Returns the exported model id.
-pub fn export(run_dir: &Path, dest_dir: &Path, dtype: DType) -> Result<String> {
-    let cfg_path = run_dir.join(checkpoint::CONFIG_FILE);
-    let model_cfg: ModelConfig = serde_json::from_slice(
-        &std::fs::read(&cfg_path).with_context(|| format!("reading {}", cfg_path.display()))?,
-    )
-    .with_context(|| format!("parsing {}", cfg_path.display()))?;
+/// optimiser state and history left behind. With several runs of one architecture, the weights are
+/// their mean ([`averaging`]); the config and operating point are the first run's. Returns the
+/// exported model id.
+pub fn export(run_dirs: &[&Path], dest_dir: &Path, dtype: DType) -> Result<String> {
+    let run_dir = *run_dirs.first().context("no run to export")?;
+    let read_config = |dir: &Path| -> Result<ModelConfig> {
+        let path = dir.join(checkpoint::CONFIG_FILE);
+        serde_json::from_slice(
+            &std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?,
+        )
+        .with_context(|| format!("parsing {}", path.display()))
+    };
+    let model_cfg = read_config(run_dir)?;
+    let shape = serde_json::to_value(&model_cfg)?;
+    for other in &run_dirs[1..] {
+        ensure!(
+            serde_json::to_value(read_config(other)?)? == shape,
+            "{} is another architecture than {}",
+            other.display(),
+            run_dir.display()
+        );
+    }
+    let weights: Vec<_> = run_dirs
+        .iter()
+        .map(|d| d.join(checkpoint::WEIGHTS_FILE))
+        .collect();
+    let weights: Vec<&Path> = weights.iter().map(|p| p.as_path()).collect();
     let varmap = VarMap::new();
-    let n = preload(
+    let n = insert_vars(
         &varmap,
-        &run_dir.join(checkpoint::WEIGHTS_FILE),
+        averaging::mean_weights(&weights, &Device::Cpu)?,
         "",
-        &Device::Cpu,
     )?;
     ensure!(n > 0, "{} has no weights", run_dir.display());
     let inference = InferenceConfig::load(run_dir)?;
