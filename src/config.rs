@@ -101,6 +101,11 @@ pub struct ServeConfig {
     /// as registered).
     #[arg(long, env = "SKUPATCH_LUMA_PATCHES_FOR_MONOCHROME")]
     pub luma_patches_for_monochrome: Option<bool>,
+    /// A returned mask's connected parts smaller than this fraction of its largest are dropped
+    /// before its box is taken (unset: the checkpoint's, 0.3 for the shipped one; 0: every part; 1:
+    /// only the largest).
+    #[arg(long, env = "SKUPATCH_MASK_MIN_PART")]
+    pub mask_min_part: Option<f32>,
     /// Instances per request when a request leaves max_instances 0.
     #[arg(
         long,

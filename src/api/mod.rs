@@ -251,6 +251,7 @@ pub async fn start(
         refine_top: config.refine_top,
         local_features_weight: config.local_features_weight,
         luma_patches_for_monochrome: config.luma_patches_for_monochrome,
+        mask_min_part: config.mask_min_part,
         ..Default::default()
     };
     let batcher_cfg = config.batcher();
