@@ -780,19 +780,28 @@ mod tests {
         Ok(())
     }
 
-    #[test]
-    fn dice_term_scores_decoded_overlap_and_trains_the_coefficients() -> Result<()> {
+    /// A 16 x 16, 64-coefficient mask codec, its basis as a tensor and the left half of the grid.
+    #[allow(clippy::type_complexity)]
+    fn small_codec_and_left_half(
+        dev: &Device,
+    ) -> Result<(usize, usize, crate::model::dct::MaskCodec, Tensor, Vec<f32>)> {
         use crate::model::dct::{MaskCodec, MaskCodecConfig};
-        use candle_core::Var;
-        let dev = Device::Cpu;
         let (r, m) = (16, 64);
         let codec = MaskCodec::new(MaskCodecConfig {
             resolution: r,
             coefficients: m,
         });
-        let basis = Tensor::from_vec(codec.basis(), (m, r * r), &dev)?;
-        // Target: the left half of the box; one prediction exact, one the right half.
+        let basis = Tensor::from_vec(codec.basis(), (m, r * r), dev)?;
         let left: Vec<f32> = (0..r * r).map(|p| f32::from(p % r < r / 2)).collect();
+        Ok((r, m, codec, basis, left))
+    }
+
+    #[test]
+    fn dice_term_scores_decoded_overlap_and_trains_the_coefficients() -> Result<()> {
+        use candle_core::Var;
+        let dev = Device::Cpu;
+        let (_, m, codec, basis, left) = small_codec_and_left_half(&dev)?;
+        // Target: the left half of the box; one prediction exact, one the right half.
         let right: Vec<f32> = left.iter().map(|v| 1.0 - v).collect();
         let target = Target {
             boxes: vec![[0.5, 0.5, 0.2, 0.3]],
@@ -844,16 +853,9 @@ mod tests {
 
     #[test]
     fn mask_iou_targets_follow_the_decoded_mask() -> Result<()> {
-        use crate::model::dct::{MaskCodec, MaskCodecConfig};
         let dev = Device::Cpu;
-        let (r, m) = (16, 64);
-        let codec = MaskCodec::new(MaskCodecConfig {
-            resolution: r,
-            coefficients: m,
-        });
-        let basis = Tensor::from_vec(codec.basis(), (m, r * r), &dev)?;
+        let (r, m, codec, basis, left) = small_codec_and_left_half(&dev)?;
         // Target: the left half of the box. The box is exact, so box IoU is 1 and only the mask counts.
-        let left: Vec<f32> = (0..r * r).map(|p| f32::from(p % r < r / 2)).collect();
         let left_quarter: Vec<f32> = (0..r * r).map(|p| f32::from(p % r < r / 4)).collect();
         let gt = [0.5f32, 0.5, 0.2, 0.3];
         let target = Target {
