@@ -1051,3 +1051,31 @@ async fn a_monochrome_bin_is_matched_against_grey_photos() {
     }
     store.close().await;
 }
+
+#[tokio::test]
+async fn serve_flags_override_the_checkpoints_operating_point() {
+    let dir = tempfile::tempdir().unwrap();
+    let operating_point = |cfg: ServeConfig| async move {
+        let server = start(cfg).await;
+        let inference = server.state.engine().unwrap().pipeline.inference().clone();
+        server.shutdown().await.unwrap();
+        inference
+    };
+    // Unset: the shipped checkpoint's own inference.json.
+    let shipped = skupatch::inference::config::InferenceConfig::load(&model_dir()).unwrap();
+    let default = operating_point(config(&dir.path().join("a.db"))).await;
+    assert_eq!(default, shipped);
+    let mut cfg = config(&dir.path().join("b.db"));
+    cfg.mask_min_part = Some(1.0);
+    cfg.luma_patches_for_monochrome = Some(!shipped.luma_patches_for_monochrome);
+    let changed = operating_point(cfg).await;
+    assert_eq!(changed.mask_min_part, Some(1.0));
+    assert_eq!(
+        changed.luma_patches_for_monochrome,
+        !shipped.luma_patches_for_monochrome
+    );
+    // 0 keeps every part of a mask.
+    let mut cfg = config(&dir.path().join("c.db"));
+    cfg.mask_min_part = Some(0.0);
+    assert_eq!(operating_point(cfg).await.mask_min_part, None);
+}
