@@ -52,6 +52,17 @@ pub fn model_id(config: &ModelConfig, weights: &[u8]) -> anyhow::Result<String> 
     Ok(format!("{}-{}", config.preset, &digest[..12]))
 }
 
+/// The architecture in `dir`'s `config.json` (a checkpoint or a training run).
+pub fn read_config(dir: &Path) -> anyhow::Result<ModelConfig> {
+    let path = dir.join(CONFIG_FILE);
+    let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+    parse_config(&bytes, &path)
+}
+
+fn parse_config(bytes: &[u8], path: &Path) -> anyhow::Result<ModelConfig> {
+    serde_json::from_slice(bytes).with_context(|| format!("parsing {}", path.display()))
+}
+
 /// Loads a checkpoint dir; f16 weights are cast to f32.
 pub fn load(dir: &Path, device: &Device) -> anyhow::Result<LoadedModel> {
     let config_path = dir.join(CONFIG_FILE);
@@ -60,8 +71,7 @@ pub fn load(dir: &Path, device: &Device) -> anyhow::Result<LoadedModel> {
         .with_context(|| format!("reading {}", config_path.display()))?;
     let weights = std::fs::read(&weights_path)
         .with_context(|| format!("reading {}", weights_path.display()))?;
-    let config: ModelConfig = serde_json::from_slice(&config_json)
-        .with_context(|| format!("parsing {}", config_path.display()))?;
+    let config = parse_config(&config_json, &config_path)?;
     let tensors = candle_core::safetensors::load_buffer(&weights, device)
         .with_context(|| format!("parsing {}", weights_path.display()))?;
     let mut f32_tensors = HashMap::with_capacity(tensors.len());

@@ -278,12 +278,7 @@ impl Trainer {
                 .with_context(|| format!("reading {}", state_path.display()))?;
             let state: TrainState = serde_json::from_str(&text)
                 .with_context(|| format!("parsing {}", state_path.display()))?;
-            let cfg_path = cfg.out_dir.join(checkpoint::CONFIG_FILE);
-            let model_cfg: ModelConfig = serde_json::from_slice(
-                &std::fs::read(&cfg_path)
-                    .with_context(|| format!("reading {}", cfg_path.display()))?,
-            )?;
-            (model_cfg, Some(state))
+            (checkpoint::read_config(&cfg.out_dir)?, Some(state))
         } else {
             (cfg.model_config()?, None)
         };
@@ -913,18 +908,11 @@ impl Progress {
 /// exported model id.
 pub fn export(run_dirs: &[&Path], dest_dir: &Path, dtype: DType) -> Result<String> {
     let run_dir = *run_dirs.first().context("no run to export")?;
-    let read_config = |dir: &Path| -> Result<ModelConfig> {
-        let path = dir.join(checkpoint::CONFIG_FILE);
-        serde_json::from_slice(
-            &std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?,
-        )
-        .with_context(|| format!("parsing {}", path.display()))
-    };
-    let model_cfg = read_config(run_dir)?;
+    let model_cfg = checkpoint::read_config(run_dir)?;
     let shape = serde_json::to_value(&model_cfg)?;
     for other in &run_dirs[1..] {
         ensure!(
-            serde_json::to_value(read_config(other)?)? == shape,
+            serde_json::to_value(checkpoint::read_config(other)?)? == shape,
             "{} is another architecture than {}",
             other.display(),
             run_dir.display()
