@@ -66,7 +66,8 @@ fn host_boxes(boxes: &Tensor) -> Result<HostBoxes> {
     Ok(boxes.detach().to_dtype(DType::F32)?.to_vec3()?)
 }
 
-/// Class targets of positives: 1, or with a power their predicted box's IoU with the instance.
+/// Class targets of positives: 1, or with a power their predicted box's IoU with the instance (the
+/// mask's IoU joins later, [`scale_by_mask_iou`]).
 struct ClassTargets<'a> {
     /// Present exactly when `power > 0`.
     boxes: Option<&'a HostBoxes>,
@@ -303,7 +304,7 @@ pub fn layer_loss(
     if n == 0 {
         return LayerLoss::class_only(class_loss(&layer, cls_t, cls_w, num_gt, cfg)?);
     }
-    let idx_t = Tensor::from_vec(idx.clone(), n, dev)?;
+    let idx_t = Tensor::from_slice(&idx, n, dev)?;
     let (bbox_l1, giou) = box_losses(layer.boxes, &idx_t, tgt_boxes, num_gt)?;
     let pm = layer
         .masks
@@ -317,13 +318,7 @@ pub fn layer_loss(
         Some(b) => {
             let soft = pm.matmul(b)?.clamp(0f32, 1f32)?;
             if soft_targets && cfg.class_mask_iou {
-                let grid = soft.detach().to_vec2::<f32>()?;
-                let cells = b.dim(1)?;
-                for (j, (pred, t)) in grid.iter().zip(tgt_shapes.chunks(cells)).enumerate() {
-                    let q = mask_grid_iou(pred, t).max(MIN_SOFT_TARGET);
-                    let c = &mut cls_t[idx[j] as usize];
-                    *c = (*c * q.powf(cfg.class_iou_power) as f32).max(MIN_SOFT_TARGET as f32);
-                }
+                scale_by_mask_iou(&mut cls_t, &idx, &soft, &tgt_shapes, cfg.class_iou_power)?;
             }
             let ts = Tensor::from_vec(tgt_shapes, (n, b.dim(1)?), dev)?;
             (dice_loss(&soft, &ts)? / num_gt)?
@@ -358,6 +353,25 @@ fn class_loss(
         None => focal,
     };
     Ok((focal.sum_all()? / num_gt)?)
+}
+
+/// Multiplies the class targets of the matched queries `idx` (rows of `decoded`, their masks on the
+/// box grid, `[n, cells]`) by their mask's IoU with the instance's (`shapes`, row by row) to `power`.
+fn scale_by_mask_iou(
+    cls_t: &mut [f32],
+    idx: &[u32],
+    decoded: &Tensor,
+    shapes: &[f32],
+    power: f64,
+) -> Result<()> {
+    let grid = decoded.detach().to_vec2::<f32>()?;
+    let cells = decoded.dim(1)?;
+    for ((pred, t), &q) in grid.iter().zip(shapes.chunks(cells)).zip(idx) {
+        let iou = mask_grid_iou(pred, t).max(MIN_SOFT_TARGET);
+        let c = &mut cls_t[q as usize];
+        *c = (*c * iou.powf(power) as f32).max(MIN_SOFT_TARGET as f32);
+    }
+    Ok(())
 }
 
 /// IoU of two masks on the same box grid, each thresholded at 0.5; two empty masks agree fully.
