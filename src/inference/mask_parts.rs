@@ -14,11 +14,12 @@ struct Segment {
 }
 
 /// `mask` without the parts whose area is below `min_fraction` of its largest part's; the mask
-/// itself when nothing is dropped. `min_fraction` 1 keeps only the largest part (and any as large).
-pub fn keep_main_parts(mask: &Rle, min_fraction: f32) -> Rle {
-    let segments = segments(mask);
+/// itself, not copied, when nothing is dropped. `min_fraction` 1 keeps only the largest part (and
+/// any as large).
+pub fn keep_main_parts(mask: Rle, min_fraction: f32) -> Rle {
+    let segments = segments(&mask);
     if segments.len() < 2 {
-        return mask.clone();
+        return mask;
     }
     let mut parts = UnionFind::new(segments.len());
     // Segments of neighbouring columns touch when their rows overlap or meet at a corner.
@@ -52,7 +53,7 @@ pub fn keep_main_parts(mask: &Rle, min_fraction: f32) -> Rle {
     let min_area = (min_fraction.clamp(0.0, 1.0) as f64 * largest as f64).ceil() as u64;
     let keep = |i: usize, parts: &mut UnionFind| area[parts.find(i)] >= min_area;
     if (0..segments.len()).all(|i| keep(i, &mut parts)) {
-        return mask.clone();
+        return mask;
     }
     let h = mask.height as u64;
     let mut out = RleBuilder::new(mask.height, mask.width);
@@ -178,27 +179,27 @@ mod tests {
             "###....#", //
             "........", //
         ]);
-        let kept = keep_main_parts(&m, 0.5);
+        let kept = keep_main_parts(m.clone(), 0.5);
         assert_eq!(kept.area(), 9);
         assert_eq!(kept.bbox(), [0.0, 0.0, 3.0, 3.0]);
         assert_eq!(m.bbox(), [0.0, 0.0, 8.0, 3.0]);
         // Fraction 0 keeps everything; a single part is returned as it is.
-        assert_eq!(keep_main_parts(&m, 0.0), m);
-        assert_eq!(keep_main_parts(&kept, 1.0), kept);
+        assert_eq!(keep_main_parts(m.clone(), 0.0), m);
+        assert_eq!(keep_main_parts(kept.clone(), 1.0), kept);
     }
 
     #[test]
     fn corner_contact_joins_parts_and_column_wrap_does_not() {
         // Diagonal neighbours are one part (8-connectivity).
         let diagonal = mask(&["#..", ".#.", "..#"]);
-        assert_eq!(keep_main_parts(&diagonal, 1.0), diagonal);
+        assert_eq!(keep_main_parts(diagonal.clone(), 1.0), diagonal);
         // The run from the bottom of column 0 continues at the top of column 1 in the RLE, but the
         // two pixels are not neighbours: two parts of one and three pixels.
         let wrap = mask(&[".#", ".#", "##"]);
         assert_eq!(wrap.counts, vec![2, 4]);
-        assert_eq!(keep_main_parts(&wrap, 1.0), wrap);
+        assert_eq!(keep_main_parts(wrap.clone(), 1.0), wrap);
         let apart = mask(&["..#", "..#", "#.#"]);
-        let kept = keep_main_parts(&apart, 0.5);
+        let kept = keep_main_parts(apart, 0.5);
         assert_eq!(kept, mask(&["..#", "..#", "..#"]));
     }
 
@@ -220,7 +221,7 @@ mod tests {
             for frac in [0.0f32, 0.3, 1.0] {
                 let min = (frac as f64 * largest as f64).ceil() as u64;
                 let want: u64 = areas.iter().filter(|&&a| a >= min).sum();
-                let kept = keep_main_parts(&m, frac);
+                let kept = keep_main_parts(m.clone(), frac);
                 assert_eq!(kept.area(), want, "{h}x{w} frac {frac}");
                 // Only whole parts go: every kept pixel was in the mask.
                 let (a, b) = (m.to_mask(), kept.to_mask());

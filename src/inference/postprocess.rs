@@ -186,7 +186,7 @@ pub fn instances(
             None => paste_mask(&codec.decode(coeffs), r, xyxy, w, h, cfg.mask_threshold),
         };
         let mask = match cfg.mask_min_part {
-            Some(f) => super::mask_parts::keep_main_parts(&mask, f),
+            Some(f) => super::mask_parts::keep_main_parts(mask, f),
             None => mask,
         };
         if mask.area() == 0 {
