@@ -2,16 +2,20 @@
 //! residual blocks DETR wraps it in, the FFN, and 2-D sine position encodings of image tokens.
 //!
 //! candle's fast `softmax_last_dim` / `layer_norm` kernels have no backward pass, so [`softmax`] and
-//! [`Norm`] use them only when no gradient is being tracked (inference) and fall back to the composed,
-//! differentiable form while training.
+//! [`Norm`] use them only when no gradient is being tracked (inference) and our single-node ops with
+//! an explicit backward (`fused`) while training.
 
-use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::VarBuilder;
 
-/// Softmax over the last dimension: fast kernel for inference, differentiable ops for training.
+use crate::model::linear::Linear;
+
+use crate::model::fused;
+
+/// Softmax over the last dimension: candle's kernel for inference, ours with a backward for training.
 pub fn softmax(x: &Tensor) -> Result<Tensor> {
     if x.track_op() {
-        candle_nn::ops::softmax(x, D::Minus1)
+        fused::softmax_last_dim(x)
     } else {
         candle_nn::ops::softmax_last_dim(&x.contiguous()?)
     }
@@ -45,17 +49,14 @@ impl Module for Norm {
                 self.eps as f32,
             );
         }
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let xc = x.broadcast_sub(&mean)?;
-        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        let xn = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        xn.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+        fused::layer_norm(x, &self.weight, &self.bias, self.eps)
     }
 }
 
 /// A linear layer named like PyTorch's (`weight` `[out, in]`, `bias`).
 pub fn linear(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Linear> {
-    candle_nn::linear(in_dim, out_dim, vb)
+    let layer = candle_nn::linear(in_dim, out_dim, vb)?;
+    Ok(Linear::new(layer.weight().clone(), layer.bias().cloned()))
 }
 
 /// Linear layer whose weight and bias start at given constants (zero-init heads, prior-biased logits).
@@ -71,16 +72,9 @@ pub fn linear_const(
     Ok(Linear::new(w, Some(b)))
 }
 
-/// Applies a linear layer to `[.., in]` of any rank (candle's Linear wants rank 2 or 3 for fast paths).
+/// Applies a linear layer to `[.., in]` of any rank (kept for its call sites' readability).
 pub fn apply_linear(layer: &Linear, x: &Tensor) -> Result<Tensor> {
-    let dims = x.dims().to_vec();
-    let last = dims[dims.len() - 1];
-    let rows: usize = dims[..dims.len() - 1].iter().product();
-    let y = layer.forward(&x.reshape((rows, last))?)?;
-    let mut out = dims;
-    let n = out.len();
-    out[n - 1] = y.dim(1)?;
-    y.reshape(out)
+    layer.forward(x)
 }
 
 fn add_pos(x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {

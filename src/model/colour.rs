@@ -7,7 +7,9 @@
 //! output layer starts at zero, so a checkpoint trained without colour tokens starts unchanged.
 
 use candle_core::{Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::model::linear::Linear;
 
 use crate::model::attention::{apply_linear, linear, linear_const};
 

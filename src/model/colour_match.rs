@@ -12,7 +12,9 @@
 //! at zero: a checkpoint trained without colour match starts from the same predictions.
 
 use candle_core::{DType, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::model::linear::Linear;
 
 use crate::model::attention::{apply_linear, linear, linear_const};
 use crate::model::colour::{cell_mean, fit_grid};

@@ -8,7 +8,9 @@
 //!    the next layer's (detached) reference (Deformable-DETR iterative refinement).
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, Linear, VarBuilder};
+use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
+
+use crate::model::linear::Linear;
 
 use crate::model::attention::{linear, AttentionBlock, FeedForward};
 use crate::model::deformable::{DeformableAttention, DeformableInput};

@@ -3,7 +3,9 @@
 //! query attends over them with `Softmax(Q K^T / sqrt(d_h)) V`.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::model::linear::Linear;
 
 use crate::model::attention::{apply_linear, linear, linear_const, softmax, Norm};
 use crate::model::sampling::bilinear_sample;

@@ -2,7 +2,9 @@
 //! the reference box in inverse-sigmoid space) and mask (UQR coefficient vector).
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::model::linear::Linear;
 
 use crate::model::attention::{apply_linear, linear, linear_const};
 use crate::model::sampling::inverse_sigmoid;

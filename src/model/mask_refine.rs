@@ -11,15 +11,18 @@
 //! lets `train --train-only mask_refine` train it alone at a fraction of a full step's cost.
 
 use candle_core::{DType, Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::model::linear::Linear;
 use serde::{Deserialize, Serialize};
 
 use crate::model::attention::{linear, linear_const};
 use crate::model::chunking;
+use crate::model::conv3x3::Conv3x3;
 use crate::model::dct::{MaskCodec, MaskCodecConfig};
 use crate::model::other_instances::{self, other_instances, QueryMasks};
 use crate::model::palette;
-use crate::model::sampling::{bilinear_sample, bilinear_sample_shared, with_f32};
+use crate::model::sampling::{bilinear_sample, bilinear_sample_shared};
 
 /// Variable prefix of the head (`train --train-only` names it).
 pub const PREFIX: &str = "mask_refine";
@@ -230,79 +233,6 @@ struct Picked {
     boxes: Tensor,
     /// `[B*T, M]`
     coeffs: Tensor,
-}
-
-/// 3x3 convolution (zero padding) on channels-last maps `[n, G, G, C]` as one matmul over the nine
-/// shifted copies. candle's CPU conv2d backward (a transposed convolution) took over a second per
-/// training step at these sizes; shifts and a matmul have cheap backward passes.
-#[derive(Clone, Debug)]
-pub struct Conv3x3 {
-    /// `9 * c_in -> c_out`, input order (dy, dx, channel).
-    proj: Linear,
-}
-
-impl Conv3x3 {
-    pub fn new(vb: VarBuilder, c_in: usize, c_out: usize) -> Result<Self> {
-        Ok(Self {
-            proj: linear(vb, 9 * c_in, c_out)?,
-        })
-    }
-
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, h, w, c) = x.dims4()?;
-        if !x.track_op()
-            && !self.proj.weight().track_op()
-            && x.device().is_cpu()
-            && x.dtype() == DType::F32
-        {
-            let cols = im2col(x)?;
-            let out = self.proj.forward(&cols)?;
-            return out.reshape((n, h, w, out.dim(1)?));
-        }
-        let padded = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
-        let mut shifted = Vec::with_capacity(9);
-        for dy in 0..3 {
-            for dx in 0..3 {
-                // Contiguous pieces: candle concatenates non-contiguous ones along an inner axis
-                // element by element (through a transpose), ten times slower.
-                shifted.push(padded.narrow(1, dy, h)?.narrow(2, dx, w)?.contiguous()?);
-            }
-        }
-        let cols = Tensor::cat(&shifted, 3)?.reshape((n * h * w, 9 * c))?;
-        let out = self.proj.forward(&cols)?;
-        out.reshape((n, h, w, out.dim(1)?))
-    }
-}
-
-/// `[n, h, w, c]` -> `[n*h*w, 9c]`: each pixel's 3x3 neighbourhood (zeros outside), (dy, dx, channel)
-/// order, built with one copy per neighbour row (the no-gradient path of [`Conv3x3`]).
-fn im2col(x: &Tensor) -> Result<Tensor> {
-    let (n, h, w, c) = x.dims4()?;
-    let mut cols = vec![0f32; n * h * w * 9 * c];
-    with_f32(x, "im2col", |v| {
-        use rayon::prelude::*;
-        cols.par_chunks_mut(w * 9 * c)
-            .enumerate()
-            .for_each(|(row, dst)| {
-                let (img, y) = (row / h, row % h);
-                for dy in 0..3 {
-                    let Some(sy) = (y + dy).checked_sub(1).filter(|&sy| sy < h) else {
-                        continue;
-                    };
-                    let src = &v[((img * h + sy) * w) * c..((img * h + sy) * w + w) * c];
-                    for x in 0..w {
-                        for dx in 0..3 {
-                            let Some(sx) = (x + dx).checked_sub(1).filter(|&sx| sx < w) else {
-                                continue;
-                            };
-                            let at = x * 9 * c + (dy * 3 + dx) * c;
-                            dst[at..at + c].copy_from_slice(&src[sx * c..(sx + 1) * c]);
-                        }
-                    }
-                }
-            });
-    })?;
-    Tensor::from_vec(cols, (n * h * w, 9 * c), x.device())
 }
 
 #[derive(Clone, Debug)]
@@ -856,45 +786,6 @@ mod tests {
         assert!(p(1, 10, 4) > 0.97 && p(1, 10, 15) > 0.97);
         // Slot 0 is query 1 (left half): left inside, right outside.
         assert!(p(0, 10, 4) > 0.9 && p(0, 10, 15) < 0.1);
-        Ok(())
-    }
-
-    #[test]
-    fn conv3x3_equals_candle_conv2d_on_both_paths() -> Result<()> {
-        let dev = Device::Cpu;
-        let (n, h, w, ci, co) = (2, 5, 7, 3, 4);
-        let vm = VarMap::new();
-        let conv = Conv3x3::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), ci, co)?;
-        let x = Tensor::randn(0f32, 1.0, (n, h, w, ci), &dev)?;
-        // The same weights as a [co, ci, 3, 3] kernel: input order (dy, dx, channel).
-        let kernel = conv
-            .proj
-            .weight()
-            .reshape((co, 3, 3, ci))?
-            .permute((0, 3, 1, 2))?
-            .contiguous()?;
-        let cfg = candle_nn::Conv2dConfig {
-            padding: 1,
-            ..Default::default()
-        };
-        let bias = conv.proj.bias().cloned();
-        let want = candle_nn::Conv2d::new(kernel, bias, cfg)
-            .forward(&x.permute((0, 3, 1, 2))?)?
-            .permute((0, 2, 3, 1))?;
-        // The variables make this the differentiable path...
-        let graph = conv.forward(&x)?;
-        // ...and plain copies of them the no-gradient one.
-        let plain = Conv3x3 {
-            proj: Linear::new(
-                conv.proj.weight().copy()?,
-                conv.proj.bias().map(|b| b.copy()).transpose()?,
-            ),
-        };
-        let fast = plain.forward(&x)?;
-        for got in [&graph, &fast] {
-            let d = (got - &want)?.abs()?.max_all()?.to_scalar::<f32>()?;
-            assert!(d < 1e-5, "{d}");
-        }
         Ok(())
     }
 

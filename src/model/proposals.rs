@@ -9,7 +9,9 @@
 //! learned, image-independent initial queries (plain DETR) barely localise after thousands of steps.
 
 use candle_core::{DType, Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::model::linear::Linear;
 
 use crate::model::attention::{linear, linear_const, Norm};
 use crate::model::encoder::ImageLevel;

@@ -14,7 +14,9 @@
 //! meet the patch's stride-32 tokens at a similar scale.
 
 use candle_core::{Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::model::linear::Linear;
 
 use crate::model::attention::{apply_linear, linear, linear_const};
 

@@ -15,6 +15,7 @@ use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Conv2dConfig, Linear, VarBuilder};
 
 use crate::model::backbone::Backbone;
+use crate::model::fused;
 
 /// Masked-out logits get this added before the softmax (the official value: exp(-100) is exactly 0 in f32
 /// after normalisation, and unlike -inf it cannot produce NaN for a fully masked row).
@@ -137,7 +138,7 @@ impl candle_core::CustomOp2 for FastGeluGrad {
 }
 
 /// LayerNorm over the last dim. candle's fused `ops::layer_norm` has no backward pass, so it is used only
-/// when no gradient can flow through `x` (inference); training takes the composed, differentiable form.
+/// when no gradient can flow through `x` (inference); training takes ours (`fused`), which has one.
 #[derive(Debug, Clone)]
 struct Norm {
     weight: Tensor,
@@ -153,18 +154,18 @@ impl Norm {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if x.track_op() || self.weight.track_op() {
-            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, LN_EPS)
+            fused::layer_norm(x, &self.weight, &self.bias, LN_EPS as f64)
         } else {
             candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, LN_EPS)
         }
     }
 }
 
-/// Softmax over the last dim; fused kernel for inference, differentiable form when tracking gradients
-/// (the fused op has no backward either).
+/// Softmax over the last dim; candle's kernel for inference, ours with a backward when tracking
+/// gradients.
 fn softmax_last(x: &Tensor) -> Result<Tensor> {
     if x.track_op() {
-        candle_nn::ops::softmax(x, D::Minus1)
+        fused::softmax_last_dim(x)
     } else {
         candle_nn::ops::softmax_last_dim(&x.contiguous()?)
     }

@@ -1,0 +1,219 @@
+//! 3x3 convolution (zero padding, stride 1) on channels-last maps `[n, G, G, C]`, the refinement
+//! head's conv stack: the nine shifted neighbourhoods of each pixel side by side (im2col), then one
+//! matmul. candle's CPU conv2d backward (a transposed convolution) took over a second per training
+//! step at these sizes. im2col is one graph node with its own backward (col2im); the reference is the
+//! same layout built from pads, narrows and a concatenation (differentiable through candle, ~30 nodes
+//! and as many full-size gradient buffers), taken for other dtypes and devices and under
+//! `SKUPATCH_REFERENCE_OPS=1`.
+
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, Tensor};
+use candle_nn::VarBuilder;
+use rayon::prelude::*;
+
+use crate::model::attention::linear;
+use crate::model::fused;
+use crate::model::linear::Linear;
+
+#[derive(Clone, Debug)]
+pub struct Conv3x3 {
+    /// `9 * c_in -> c_out`, input order (dy, dx, channel).
+    proj: Linear,
+}
+
+impl Conv3x3 {
+    pub fn new(vb: VarBuilder, c_in: usize, c_out: usize) -> Result<Self> {
+        Ok(Self {
+            proj: linear(vb, 9 * c_in, c_out)?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, h, w, _) = x.dims4()?;
+        let cols = if x.device().is_cpu() && x.dtype() == DType::F32 && !fused::reference_ops() {
+            x.contiguous()?
+                .apply_op1_arc(std::sync::Arc::new(Box::new(Im2col3x3)))?
+        } else {
+            im2col_reference(x)?
+        };
+        let out = self.proj.forward(&cols)?;
+        out.reshape((n, h, w, out.dim(1)?))
+    }
+}
+
+/// `[n, h, w, c]` -> `[n*h*w, 9c]` with candle's differentiable ops.
+fn im2col_reference(x: &Tensor) -> Result<Tensor> {
+    let (n, h, w, c) = x.dims4()?;
+    let padded = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
+    let mut shifted = Vec::with_capacity(9);
+    for dy in 0..3 {
+        for dx in 0..3 {
+            // Contiguous pieces: candle concatenates non-contiguous ones along an inner axis
+            // element by element (through a transpose), ten times slower.
+            shifted.push(padded.narrow(1, dy, h)?.narrow(2, dx, w)?.contiguous()?);
+        }
+    }
+    Tensor::cat(&shifted, 3)?.reshape((n * h * w, 9 * c))
+}
+
+/// The source pixel of neighbour `d` (0..3) of position `p` in a line of `len`, if inside.
+fn neighbour(p: usize, d: usize, len: usize) -> Option<usize> {
+    (p + d).checked_sub(1).filter(|&s| s < len)
+}
+
+/// `[n, h, w, c]` -> `[n*h*w, 9c]`, each pixel's 3x3 neighbourhood in (dy, dx, channel) order, zeros
+/// outside the map.
+struct Im2col3x3;
+
+impl CustomOp1 for Im2col3x3 {
+    fn name(&self) -> &'static str {
+        "im2col-3x3-channels-last"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, h, w, c) = l.shape().dims4()?;
+        let v = match l.contiguous_offsets() {
+            Some((a, b)) => &s.as_slice::<f32>()?[a..b],
+            None => candle_core::bail!("im2col needs a contiguous input"),
+        };
+        let mut cols = vec![0f32; n * h * w * 9 * c];
+        if !cols.is_empty() {
+            // One task per output image row: its w pixels' 9c columns.
+            cols.par_chunks_mut(w * 9 * c)
+                .enumerate()
+                .for_each(|(row, dst)| {
+                    let (img, y) = (row / h, row % h);
+                    for dy in 0..3 {
+                        let Some(sy) = neighbour(y, dy, h) else {
+                            continue;
+                        };
+                        let src = &v[(img * h + sy) * w * c..(img * h + sy + 1) * w * c];
+                        for x in 0..w {
+                            for dx in 0..3 {
+                                let Some(sx) = neighbour(x, dx, w) else {
+                                    continue;
+                                };
+                                let at = x * 9 * c + (dy * 3 + dx) * c;
+                                dst[at..at + c].copy_from_slice(&src[sx * c..(sx + 1) * c]);
+                            }
+                        }
+                    }
+                });
+        }
+        Ok((CpuStorage::F32(cols), Shape::from((n * h * w, 9 * c))))
+    }
+
+    /// col2im: each input pixel gathers the gradient of every column it was copied into.
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        if !x.track_op() {
+            return Ok(None);
+        }
+        let (n, h, w, c) = x.dims4()?;
+        let g = grad
+            .detach()
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let mut dx = vec![0f32; n * h * w * c];
+        if !dx.is_empty() {
+            dx.par_chunks_mut(w * c).enumerate().for_each(|(row, dst)| {
+                let (img, sy) = (row / h, row % h);
+                for dy in 0..3 {
+                    // The output row whose neighbour dy is this input row.
+                    let Some(y) = (sy + 1).checked_sub(dy).filter(|&y| y < h) else {
+                        continue;
+                    };
+                    let cols = &g[(img * h + y) * w * 9 * c..(img * h + y + 1) * w * 9 * c];
+                    for sx in 0..w {
+                        let out = &mut dst[sx * c..(sx + 1) * c];
+                        for ddx in 0..3 {
+                            let Some(x) = (sx + 1).checked_sub(ddx).filter(|&x| x < w) else {
+                                continue;
+                            };
+                            let at = x * 9 * c + (dy * 3 + ddx) * c;
+                            out.iter_mut()
+                                .zip(&cols[at..at + c])
+                                .for_each(|(o, g)| *o += g);
+                        }
+                    }
+                }
+            });
+        }
+        Ok(Some(Tensor::from_vec(dx, (n, h, w, c), x.device())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use candle_nn::VarMap;
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn conv3x3_equals_candle_conv2d_on_both_paths() -> Result<()> {
+        let dev = Device::Cpu;
+        let (n, h, w, ci, co) = (2, 5, 7, 3, 4);
+        let vm = VarMap::new();
+        let conv = Conv3x3::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), ci, co)?;
+        let x = Tensor::randn(0f32, 1.0, (n, h, w, ci), &dev)?;
+        // The same weights as a [co, ci, 3, 3] kernel: input order (dy, dx, channel).
+        let kernel = conv
+            .proj
+            .weight()
+            .reshape((co, 3, 3, ci))?
+            .permute((0, 3, 1, 2))?
+            .contiguous()?;
+        let cfg = candle_nn::Conv2dConfig {
+            padding: 1,
+            ..Default::default()
+        };
+        let bias = conv.proj.bias().cloned();
+        let want = candle_nn::Conv2d::new(kernel, bias, cfg)
+            .forward(&x.permute((0, 3, 1, 2))?)?
+            .permute((0, 2, 3, 1))?;
+        // The variables make this the differentiable path...
+        let graph = conv.forward(&x)?;
+        // ...and plain copies of them the no-gradient one.
+        let plain = Conv3x3 {
+            proj: Linear::new(
+                conv.proj.weight().copy()?,
+                conv.proj.bias().map(|b| b.copy()).transpose()?,
+            ),
+        };
+        let fast = plain.forward(&x)?;
+        for got in [&graph, &fast] {
+            assert!(max_diff(got, &want) < 1e-5);
+        }
+        Ok(())
+    }
+
+    /// The op's columns and col2im gradient against the reference built from candle's ops, on maps
+    /// wider than tall and taller than wide (the edges are where a shift goes wrong).
+    #[test]
+    fn im2col_and_its_gradient_match_the_reference() -> Result<()> {
+        let dev = Device::Cpu;
+        for (n, h, w, c) in [(2, 4, 6, 3), (1, 7, 3, 5), (1, 1, 1, 2)] {
+            let x = Var::randn(0f32, 1.0, (n, h, w, c), &dev)?;
+            let up = Tensor::randn(0f32, 1.0, (n * h * w, 9 * c), &dev)?;
+            let op = x
+                .as_tensor()
+                .apply_op1_arc(std::sync::Arc::new(Box::new(Im2col3x3)))?;
+            let reference = im2col_reference(x.as_tensor())?;
+            assert!(max_diff(&op, &reference) == 0.0);
+            let go = (op * &up)?.sum_all()?.backward()?;
+            let gr = (reference * &up)?.sum_all()?.backward()?;
+            assert!(max_diff(go.get(&x).unwrap(), gr.get(&x).unwrap()) < 1e-5);
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,468 @@
+//! LayerNorm and softmax over the last dimension as single graph nodes with explicit backward passes,
+//! for training. candle's fused kernels for both have no backward, and their composed forms put 5-9
+//! nodes in the graph, each with its own backward, broadcast reduction and gradient buffer
+//! (docs/TRAINING.md, "Speed": reductions and gradient accumulation were 30 % of a training step).
+//! Each op here reads its input once forward and once backward. f32 on the CPU only; anything else
+//! takes the composed path, which is also the reference the tests check these against and what
+//! `SKUPATCH_REFERENCE_OPS=1` selects for a whole process (to time one against the other).
+
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Tensor, D,
+};
+use rayon::prelude::*;
+
+/// Rows handed to one rayon task: enough work to pay for the task.
+const ROWS_PER_TASK: usize = 64;
+
+/// LayerNorm of `x` over its last dimension with `weight` and `bias` (`[d]`), differentiable in all
+/// three.
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    if !fused_applies(x) || weight.dtype() != DType::F32 || bias.dtype() != DType::F32 {
+        return layer_norm_composed(x, weight, bias, eps);
+    }
+    x.contiguous()?.apply_op3_arc(
+        &weight.contiguous()?,
+        &bias.contiguous()?,
+        std::sync::Arc::new(Box::new(LayerNormOp { eps: eps as f32 })),
+    )
+}
+
+/// Softmax of `x` over its last dimension, differentiable.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if !fused_applies(x) {
+        return candle_nn::ops::softmax(x, D::Minus1);
+    }
+    x.contiguous()?
+        .apply_op1_arc(std::sync::Arc::new(Box::new(SoftmaxOp)))
+}
+
+/// `y + bias` over the rows of `y` (`[.., d]`, `bias` `[d]`), differentiable in both. candle's
+/// broadcast add sums the bias gradient with a per-element index division; here it is a row sum.
+pub fn add_bias(y: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if !fused_applies(y) || bias.dtype() != DType::F32 {
+        return y.broadcast_add(bias);
+    }
+    y.contiguous()?.apply_op2_arc(
+        &bias.contiguous()?,
+        std::sync::Arc::new(Box::new(AddBiasOp)),
+    )
+}
+
+/// The differentiable composed LayerNorm (the reference of [`layer_norm`]).
+pub fn layer_norm_composed(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    let mean = x.mean_keepdim(D::Minus1)?;
+    let xc = x.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+    let xn = xc.broadcast_div(&(var + eps)?.sqrt()?)?;
+    xn.broadcast_mul(weight)?.broadcast_add(bias)
+}
+
+fn fused_applies(x: &Tensor) -> bool {
+    matches!(x.device(), Device::Cpu)
+        && x.dtype() == DType::F32
+        && x.rank() >= 1
+        && !reference_ops()
+}
+
+/// `SKUPATCH_REFERENCE_OPS=1`: the composed ops everywhere, read once per process.
+pub(crate) fn reference_ops() -> bool {
+    static REFERENCE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *REFERENCE.get_or_init(|| std::env::var("SKUPATCH_REFERENCE_OPS").is_ok_and(|v| v == "1"))
+}
+
+/// The contiguous f32 data of a storage under its layout.
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let data = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{what}: fused op needs a contiguous input"),
+    }
+}
+
+fn last_dim(shape: &Shape) -> Result<usize> {
+    match shape.dims().last() {
+        Some(&d) if d > 0 => Ok(d),
+        _ => candle_core::bail!("fused op on an empty last dimension {shape:?}"),
+    }
+}
+
+/// A tensor from f32 data, outside the graph (gradients are leaves of the backward pass).
+fn tensor_from(data: Vec<f32>, shape: &Shape) -> Result<Tensor> {
+    Tensor::from_vec(data, shape.clone(), &Device::Cpu)
+}
+
+/// The data of a tensor as a contiguous f32 vector.
+fn f32_data(t: &Tensor) -> Result<Vec<f32>> {
+    t.detach().flatten_all()?.to_vec1::<f32>()
+}
+
+struct LayerNormOp {
+    eps: f32,
+}
+
+/// Mean and reciprocal standard deviation of one row.
+fn row_stats(row: &[f32], eps: f32) -> (f32, f32) {
+    let d = row.len() as f32;
+    let mean = row.iter().sum::<f32>() / d;
+    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "fused-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "layer norm input")?;
+        let w = f32_slice(s2, l2, "layer norm weight")?;
+        let b = f32_slice(s3, l3, "layer norm bias")?;
+        let d = last_dim(l1.shape())?;
+        if w.len() != d || b.len() != d {
+            candle_core::bail!(
+                "layer norm: weight {} / bias {} for rows of {d}",
+                w.len(),
+                b.len()
+            );
+        }
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(d * ROWS_PER_TASK)
+            .zip(x.par_chunks(d * ROWS_PER_TASK))
+            .for_each(|(out, x)| {
+                for (o, row) in out.chunks_mut(d).zip(x.chunks(d)) {
+                    let (mean, rstd) = row_stats(row, self.eps);
+                    for i in 0..d {
+                        o[i] = (row[i] - mean) * rstd * w[i] + b[i];
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = last_dim(x.shape())?;
+        let xs = f32_data(x)?;
+        let w = f32_data(weight)?;
+        let g = f32_data(grad)?;
+        let mut dx = vec![0f32; xs.len()];
+        // Per task: its rows' dx, and its partial sums of dw (g * xhat) and db (g).
+        let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
+            .par_chunks_mut(d * ROWS_PER_TASK)
+            .zip(xs.par_chunks(d * ROWS_PER_TASK))
+            .zip(g.par_chunks(d * ROWS_PER_TASK))
+            .map(|((dx, x), g)| {
+                let mut dw = vec![0f32; d];
+                let mut db = vec![0f32; d];
+                let mut xhat = vec![0f32; d];
+                for ((dx, row), g) in dx.chunks_mut(d).zip(x.chunks(d)).zip(g.chunks(d)) {
+                    let (mean, rstd) = row_stats(row, self.eps);
+                    let (mut mean_gh, mut mean_ghx) = (0f32, 0f32);
+                    for i in 0..d {
+                        xhat[i] = (row[i] - mean) * rstd;
+                        let gh = g[i] * w[i];
+                        mean_gh += gh;
+                        mean_ghx += gh * xhat[i];
+                        dw[i] += g[i] * xhat[i];
+                        db[i] += g[i];
+                    }
+                    mean_gh /= d as f32;
+                    mean_ghx /= d as f32;
+                    for i in 0..d {
+                        dx[i] = rstd * (g[i] * w[i] - mean_gh - xhat[i] * mean_ghx);
+                    }
+                }
+                (dw, db)
+            })
+            .collect();
+        let mut dw = vec![0f32; d];
+        let mut db = vec![0f32; d];
+        for (pw, pb) in &partials {
+            for i in 0..d {
+                dw[i] += pw[i];
+                db[i] += pb[i];
+            }
+        }
+        let dx = x
+            .track_op()
+            .then(|| tensor_from(dx, x.shape()))
+            .transpose()?;
+        let dw = weight
+            .track_op()
+            .then(|| tensor_from(dw, weight.shape()))
+            .transpose()?;
+        let db = bias
+            .track_op()
+            .then(|| tensor_from(db, bias.shape()))
+            .transpose()?;
+        Ok((dx, dw, db))
+    }
+}
+
+struct AddBiasOp;
+
+impl CustomOp2 for AddBiasOp {
+    fn name(&self) -> &'static str {
+        "fused-add-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let y = f32_slice(s1, l1, "bias add input")?;
+        let b = f32_slice(s2, l2, "bias")?;
+        let d = last_dim(l1.shape())?;
+        if b.len() != d {
+            candle_core::bail!("bias add: bias of {} for rows of {d}", b.len());
+        }
+        let mut out = y.to_vec();
+        out.par_chunks_mut(d * ROWS_PER_TASK).for_each(|out| {
+            for row in out.chunks_mut(d) {
+                row.iter_mut().zip(b).for_each(|(o, b)| *o += b);
+            }
+        });
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        y: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = y.track_op().then(|| grad.detach());
+        let db = if bias.track_op() {
+            let d = last_dim(y.shape())?;
+            let g = f32_data(grad)?;
+            Some(tensor_from(column_sums(&g, d), bias.shape())?)
+        } else {
+            None
+        };
+        Ok((dy, db))
+    }
+}
+
+/// Sums of the columns of row-major `[rows, d]` data.
+fn column_sums(data: &[f32], d: usize) -> Vec<f32> {
+    let partials: Vec<Vec<f32>> = data
+        .par_chunks(d * ROWS_PER_TASK * 4)
+        .map(|rows| {
+            let mut acc = vec![0f32; d];
+            for row in rows.chunks(d) {
+                acc.iter_mut().zip(row).for_each(|(a, v)| *a += v);
+            }
+            acc
+        })
+        .collect();
+    let mut sums = vec![0f32; d];
+    for p in &partials {
+        sums.iter_mut().zip(p).for_each(|(s, v)| *s += v);
+    }
+    sums
+}
+
+struct SoftmaxOp;
+
+impl CustomOp1 for SoftmaxOp {
+    fn name(&self) -> &'static str {
+        "fused-softmax"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l, "softmax input")?;
+        let d = last_dim(l.shape())?;
+        let mut out = vec![0f32; x.len()];
+        out.par_chunks_mut(d * ROWS_PER_TASK)
+            .zip(x.par_chunks(d * ROWS_PER_TASK))
+            .for_each(|(out, x)| {
+                for (o, row) in out.chunks_mut(d).zip(x.chunks(d)) {
+                    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    let mut sum = 0f32;
+                    for (o, &v) in o.iter_mut().zip(row) {
+                        *o = (v - max).exp();
+                        sum += *o;
+                    }
+                    let inv = 1.0 / sum;
+                    o.iter_mut().for_each(|o| *o *= inv);
+                }
+            });
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        if !x.track_op() {
+            return Ok(None);
+        }
+        let d = last_dim(x.shape())?;
+        let y = f32_data(res)?;
+        let g = f32_data(grad)?;
+        let mut dx = vec![0f32; y.len()];
+        dx.par_chunks_mut(d * ROWS_PER_TASK)
+            .zip(y.par_chunks(d * ROWS_PER_TASK))
+            .zip(g.par_chunks(d * ROWS_PER_TASK))
+            .for_each(|((dx, y), g)| {
+                for ((dx, y), g) in dx.chunks_mut(d).zip(y.chunks(d)).zip(g.chunks(d)) {
+                    let dot: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
+                    for i in 0..d {
+                        dx[i] = y[i] * (g[i] - dot);
+                    }
+                }
+            });
+        Ok(Some(tensor_from(dx, x.shape())?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Var;
+
+    fn random(shape: &[usize], seed: u64) -> Tensor {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::SmallRng::seed_from_u64(seed);
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.random_range(-2.0..2.0)).collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    /// Forward values and the gradients of x, weight and bias against the composed reference, on
+    /// a non-contiguous input with an uneven last dimension and more rows than one task holds.
+    #[test]
+    fn layer_norm_matches_the_composed_reference() {
+        let x = Var::from_tensor(&random(&[37, 3, 130], 1).transpose(0, 1).unwrap()).unwrap();
+        let w = Var::from_tensor(&random(&[130], 2)).unwrap();
+        let b = Var::from_tensor(&random(&[130], 3)).unwrap();
+        let up = random(&[3, 37, 130], 4);
+        let fused = layer_norm(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5).unwrap();
+        let composed =
+            layer_norm_composed(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5).unwrap();
+        assert!(max_diff(&fused, &composed) < 1e-4);
+        let gf = (fused * &up)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gc = (composed * &up)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for v in [&x, &w, &b] {
+            let (f, c) = (gf.get(v).unwrap(), gc.get(v).unwrap());
+            let scale = c
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(max_diff(f, c) < 1e-4 * scale.max(1.0), "{:?}", v.shape());
+        }
+    }
+
+    /// A frozen weight and bias get no gradient; the input still does.
+    #[test]
+    fn layer_norm_leaves_frozen_parameters_alone() {
+        let x = Var::from_tensor(&random(&[5, 8], 5)).unwrap();
+        let (w, b) = (random(&[8], 6), random(&[8], 7));
+        let y = layer_norm(x.as_tensor(), &w, &b, 1e-5).unwrap();
+        let grads = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(grads.get(&w).is_none() && grads.get(&b).is_none());
+        assert_eq!(grads.get(&x).unwrap().dims(), &[5, 8]);
+    }
+
+    #[test]
+    fn softmax_matches_the_composed_reference() {
+        let x = Var::from_tensor(&(random(&[70, 4, 33], 8) * 4.0).unwrap()).unwrap();
+        let up = random(&[70, 4, 33], 9);
+        let fused = softmax_last_dim(x.as_tensor()).unwrap();
+        let composed = candle_nn::ops::softmax(x.as_tensor(), D::Minus1).unwrap();
+        assert!(max_diff(&fused, &composed) < 1e-6);
+        let rows = fused.sum(D::Minus1).unwrap();
+        assert!(max_diff(&rows, &Tensor::ones_like(&rows).unwrap()) < 1e-5);
+        let gf = (fused * &up)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gc = (composed * &up)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(max_diff(gf.get(&x).unwrap(), gc.get(&x).unwrap()) < 1e-5);
+    }
+
+    #[test]
+    fn add_bias_matches_broadcast_add() {
+        let y = Var::from_tensor(&random(&[300, 2, 24], 11).transpose(0, 1).unwrap()).unwrap();
+        let b = Var::from_tensor(&random(&[24], 12)).unwrap();
+        let up = random(&[2, 300, 24], 13);
+        let fused = add_bias(y.as_tensor(), b.as_tensor()).unwrap();
+        let composed = y.as_tensor().broadcast_add(b.as_tensor()).unwrap();
+        assert!(max_diff(&fused, &composed) < 1e-6);
+        let gf = (fused * &up)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gc = (composed * &up)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        assert!(max_diff(gf.get(&y).unwrap(), gc.get(&y).unwrap()) < 1e-6);
+        assert!(max_diff(gf.get(&b).unwrap(), gc.get(&b).unwrap()) < 1e-3);
+    }
+
+    /// Other dtypes take the composed path rather than failing.
+    #[test]
+    fn f64_inputs_take_the_composed_path() {
+        let x = random(&[4, 6], 10).to_dtype(DType::F64).unwrap();
+        let w = Tensor::ones(6, DType::F64, &Device::Cpu).unwrap();
+        let b = Tensor::zeros(6, DType::F64, &Device::Cpu).unwrap();
+        let y = layer_norm(&x, &w, &b, 1e-5).unwrap();
+        let mean = y.mean_all().unwrap().to_scalar::<f64>().unwrap();
+        assert!(mean.abs() < 1e-6);
+        let s = softmax_last_dim(&x).unwrap().sum_all().unwrap();
+        assert!((s.to_scalar::<f64>().unwrap() - 4.0).abs() < 1e-9);
+    }
+}
