@@ -40,6 +40,21 @@ impl Conv3x3 {
     }
 }
 
+/// A 3x3 convolution with a PyTorch-layout kernel (`[c_out, c_in, 3, 3]`, as candle's `Conv2d` keeps
+/// it) on a channels-last map `[n, h, w, c_in]` -> `[n, h, w, c_out]`, for training: the kernel is
+/// laid out for the im2col columns on every call (it is small, and a variable changes every step).
+pub fn conv3x3_with_kernel(x: &Tensor, kernel: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let (c_out, c_in, kh, kw) = kernel.dims4()?;
+    if (kh, kw) != (3, 3) {
+        candle_core::bail!("conv3x3 with a {kh}x{kw} kernel");
+    }
+    let proj = Linear::new(
+        kernel.permute((0, 2, 3, 1))?.reshape((c_out, 9 * c_in))?,
+        bias.cloned(),
+    );
+    Conv3x3 { proj }.forward(x)
+}
+
 /// `[n, h, w, c]` -> `[n*h*w, 9c]` with candle's differentiable ops.
 fn im2col_reference(x: &Tensor) -> Result<Tensor> {
     let (n, h, w, c) = x.dims4()?;
@@ -194,6 +209,30 @@ mod tests {
         for got in [&graph, &fast] {
             assert!(max_diff(got, &want) < 1e-5);
         }
+        Ok(())
+    }
+
+    /// The channels-last convolution with a PyTorch-layout kernel equals candle's conv2d, values
+    /// and the kernel's gradient.
+    #[test]
+    fn a_pytorch_layout_kernel_gives_candles_conv2d() -> Result<()> {
+        let dev = Device::Cpu;
+        let kernel = Var::randn(0f32, 1.0, (4, 3, 3, 3), &dev)?;
+        let bias = Tensor::randn(0f32, 1.0, 4, &dev)?;
+        let x = Tensor::randn(0f32, 1.0, (2, 3, 5, 6), &dev)?;
+        let cfg = candle_nn::Conv2dConfig {
+            padding: 1,
+            ..Default::default()
+        };
+        let want = candle_nn::Conv2d::new(kernel.as_tensor().clone(), Some(bias.clone()), cfg)
+            .forward(&x)?;
+        let got = conv3x3_with_kernel(&x.permute((0, 2, 3, 1))?, kernel.as_tensor(), Some(&bias))?
+            .permute((0, 3, 1, 2))?;
+        assert!(max_diff(&got, &want) < 1e-5);
+        let up = Tensor::randn(0f32, 1.0, want.dims(), &dev)?;
+        let gw = (want * &up)?.sum_all()?.backward()?;
+        let gg = (got * &up)?.sum_all()?.backward()?;
+        assert!(max_diff(gw.get(&kernel).unwrap(), gg.get(&kernel).unwrap()) < 1e-4);
         Ok(())
     }
 

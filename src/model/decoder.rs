@@ -13,6 +13,7 @@ use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 use crate::model::linear::Linear;
 
 use crate::model::attention::{linear, AttentionBlock, FeedForward};
+use crate::model::conv3x3::conv3x3_with_kernel;
 use crate::model::deformable::{DeformableAttention, DeformableInput};
 use crate::model::encoder::ImageLevel;
 use crate::model::heads::{Heads, LayerOutput};
@@ -45,6 +46,14 @@ impl Bottleneck {
         let (b, n, _) = x.dims3()?;
         let y = self.reduce.forward(x)?.relu()?;
         let c = y.dim(2)?;
+        if y.track_op() || self.conv.weight().track_op() {
+            // Training: the tokens are a channels-last map already, and our 3x3 convolution has a
+            // cheaper backward than candle's conv2d (a transposed convolution).
+            let y = y.reshape((b, h, w, c))?;
+            let y = conv3x3_with_kernel(&y, self.conv.weight(), self.conv.bias())?.relu()?;
+            let y = self.expand.forward(&y.reshape((b, n, c))?)?;
+            return (x + y)?.relu();
+        }
         let y = y.transpose(1, 2)?.reshape((b, c, h, w))?;
         let y = self.conv.forward(&y)?.relu()?;
         // contiguous: candle's batched matmul mis-reads a transposed lhs.
