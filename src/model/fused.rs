@@ -1,10 +1,10 @@
-//! LayerNorm and softmax over the last dimension as single graph nodes with explicit backward passes,
-//! for training. candle's fused kernels for both have no backward, and their composed forms put 5-9
-//! nodes in the graph, each with its own backward, broadcast reduction and gradient buffer
-//! (docs/TRAINING.md, "Speed": reductions and gradient accumulation were 30 % of a training step).
-//! Each op here reads its input once forward and once backward. f32 on the CPU only; anything else
-//! takes the composed path, which is also the reference the tests check these against and what
-//! `SKUPATCH_REFERENCE_OPS=1` selects for a whole process (to time one against the other).
+//! LayerNorm, softmax (both over the last dimension) and bias addition as single graph nodes with
+//! explicit backward passes, for training. candle's fused kernels for the first two have no backward,
+//! and the composed forms put 2-9 nodes in the graph, each with its own backward, gradient buffer
+//! and, for a broadcast, a slow strided reduction (docs/TRAINING.md, "Training ops with their own
+//! backward"). f32 on the CPU only; anything else takes the composed path, which is also the
+//! reference the tests check these against and what `SKUPATCH_REFERENCE_OPS=1` selects for a whole
+//! process (to time one against the other).
 
 use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Device, Layout, Result, Shape, Tensor, D,
