@@ -30,8 +30,7 @@ impl Conv3x3 {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (n, h, w, _) = x.dims4()?;
         let cols = if x.device().is_cpu() && x.dtype() == DType::F32 && !fused::reference_ops() {
-            x.contiguous()?
-                .apply_op1_arc(std::sync::Arc::new(Box::new(Im2col3x3)))?
+            im2col(x)?
         } else {
             im2col_reference(x)?
         };
@@ -55,8 +54,14 @@ pub fn conv3x3_with_kernel(x: &Tensor, kernel: &Tensor, bias: Option<&Tensor>) -
     Conv3x3 { proj }.forward(x)
 }
 
-/// `[n, h, w, c]` -> `[n*h*w, 9c]` with candle's differentiable ops.
-fn im2col_reference(x: &Tensor) -> Result<Tensor> {
+/// `[n, h, w, c]` -> `[n*h*w, 9c]` as one node with a col2im backward (f32 on the CPU).
+pub fn im2col(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op1_arc(std::sync::Arc::new(Box::new(Im2col3x3)))
+}
+
+/// `[n, h, w, c]` -> `[n*h*w, 9c]` with candle's differentiable ops (the reference of [`im2col`]).
+pub fn im2col_reference(x: &Tensor) -> Result<Tensor> {
     let (n, h, w, c) = x.dims4()?;
     let padded = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
     let mut shifted = Vec::with_capacity(9);

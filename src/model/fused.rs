@@ -11,6 +11,9 @@ use candle_core::{
 };
 use rayon::prelude::*;
 
+use crate::model::kernels::depthwise::f32_slice;
+use crate::model::sampling::with_f32;
+
 /// Rows handed to one rayon task: enough work to pay for the task.
 const ROWS_PER_TASK: usize = 64;
 
@@ -70,15 +73,6 @@ pub(crate) fn reference_ops() -> bool {
     *REFERENCE.get_or_init(|| std::env::var("SKUPATCH_REFERENCE_OPS").is_ok_and(|v| v == "1"))
 }
 
-/// The contiguous f32 data of a storage under its layout.
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let data = s.as_slice::<f32>()?;
-    match l.contiguous_offsets() {
-        Some((start, end)) => Ok(&data[start..end]),
-        None => candle_core::bail!("{what}: fused op needs a contiguous input"),
-    }
-}
-
 fn last_dim(shape: &Shape) -> Result<usize> {
     match shape.dims().last() {
         Some(&d) if d > 0 => Ok(d),
@@ -91,11 +85,6 @@ fn tensor_from(data: Vec<f32>, shape: &Shape) -> Result<Tensor> {
     Tensor::from_vec(data, shape.clone(), &Device::Cpu)
 }
 
-/// The data of a tensor as a contiguous f32 vector.
-fn f32_data(t: &Tensor) -> Result<Vec<f32>> {
-    t.detach().flatten_all()?.to_vec1::<f32>()
-}
-
 struct LayerNormOp {
     eps: f32,
 }
@@ -106,6 +95,65 @@ fn row_stats(row: &[f32], eps: f32) -> (f32, f32) {
     let mean = row.iter().sum::<f32>() / d;
     let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / d;
     (mean, 1.0 / (var + eps).sqrt())
+}
+
+impl LayerNormOp {
+    /// dx, dw, db of rows of `d` (`x`, `g` `[rows, d]`, `w` `[d]`).
+    fn backward(
+        &self,
+        xs: &[f32],
+        w: &[f32],
+        g: &[f32],
+        d: usize,
+    ) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
+        if w.len() != d || xs.len() != g.len() {
+            candle_core::bail!(
+                "layer norm backward: {} inputs, {} gradients, weight {}",
+                xs.len(),
+                g.len(),
+                w.len()
+            );
+        }
+        let mut dx = vec![0f32; xs.len()];
+        // Per task: its rows' dx, and its partial sums of dw (g * xhat) and db (g).
+        let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
+            .par_chunks_mut(d * ROWS_PER_TASK)
+            .zip(xs.par_chunks(d * ROWS_PER_TASK))
+            .zip(g.par_chunks(d * ROWS_PER_TASK))
+            .map(|((dx, x), g)| {
+                let mut dw = vec![0f32; d];
+                let mut db = vec![0f32; d];
+                let mut xhat = vec![0f32; d];
+                for ((dx, row), g) in dx.chunks_mut(d).zip(x.chunks(d)).zip(g.chunks(d)) {
+                    let (mean, rstd) = row_stats(row, self.eps);
+                    let (mut mean_gh, mut mean_ghx) = (0f32, 0f32);
+                    for i in 0..d {
+                        xhat[i] = (row[i] - mean) * rstd;
+                        let gh = g[i] * w[i];
+                        mean_gh += gh;
+                        mean_ghx += gh * xhat[i];
+                        dw[i] += g[i] * xhat[i];
+                        db[i] += g[i];
+                    }
+                    mean_gh /= d as f32;
+                    mean_ghx /= d as f32;
+                    for i in 0..d {
+                        dx[i] = rstd * (g[i] * w[i] - mean_gh - xhat[i] * mean_ghx);
+                    }
+                }
+                (dw, db)
+            })
+            .collect();
+        let mut dw = vec![0f32; d];
+        let mut db = vec![0f32; d];
+        for (pw, pb) in &partials {
+            for i in 0..d {
+                dw[i] += pw[i];
+                db[i] += pb[i];
+            }
+        }
+        Ok((dx, dw, db))
+    }
 }
 
 impl CustomOp3 for LayerNormOp {
@@ -156,47 +204,11 @@ impl CustomOp3 for LayerNormOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let d = last_dim(x.shape())?;
-        let xs = f32_data(x)?;
-        let w = f32_data(weight)?;
-        let g = f32_data(grad)?;
-        let mut dx = vec![0f32; xs.len()];
-        // Per task: its rows' dx, and its partial sums of dw (g * xhat) and db (g).
-        let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
-            .par_chunks_mut(d * ROWS_PER_TASK)
-            .zip(xs.par_chunks(d * ROWS_PER_TASK))
-            .zip(g.par_chunks(d * ROWS_PER_TASK))
-            .map(|((dx, x), g)| {
-                let mut dw = vec![0f32; d];
-                let mut db = vec![0f32; d];
-                let mut xhat = vec![0f32; d];
-                for ((dx, row), g) in dx.chunks_mut(d).zip(x.chunks(d)).zip(g.chunks(d)) {
-                    let (mean, rstd) = row_stats(row, self.eps);
-                    let (mut mean_gh, mut mean_ghx) = (0f32, 0f32);
-                    for i in 0..d {
-                        xhat[i] = (row[i] - mean) * rstd;
-                        let gh = g[i] * w[i];
-                        mean_gh += gh;
-                        mean_ghx += gh * xhat[i];
-                        dw[i] += g[i] * xhat[i];
-                        db[i] += g[i];
-                    }
-                    mean_gh /= d as f32;
-                    mean_ghx /= d as f32;
-                    for i in 0..d {
-                        dx[i] = rstd * (g[i] * w[i] - mean_gh - xhat[i] * mean_ghx);
-                    }
-                }
-                (dw, db)
-            })
-            .collect();
-        let mut dw = vec![0f32; d];
-        let mut db = vec![0f32; d];
-        for (pw, pb) in &partials {
-            for i in 0..d {
-                dw[i] += pw[i];
-                db[i] += pb[i];
-            }
-        }
+        let (dx, dw, db) = with_f32(x, "layer norm input", |xs| {
+            with_f32(weight, "layer norm weight", |w| {
+                with_f32(grad, "layer norm gradient", |g| self.backward(xs, w, g, d))?
+            })?
+        })??;
         let dx = x
             .track_op()
             .then(|| tensor_from(dx, x.shape()))
@@ -233,12 +245,16 @@ impl CustomOp2 for AddBiasOp {
         if b.len() != d {
             candle_core::bail!("bias add: bias of {} for rows of {d}", b.len());
         }
-        let mut out = y.to_vec();
-        out.par_chunks_mut(d * ROWS_PER_TASK).for_each(|out| {
-            for row in out.chunks_mut(d) {
-                row.iter_mut().zip(b).for_each(|(o, b)| *o += b);
-            }
-        });
+        let mut out = vec![0f32; y.len()];
+        out.par_chunks_mut(d * ROWS_PER_TASK)
+            .zip(y.par_chunks(d * ROWS_PER_TASK))
+            .for_each(|(out, y)| {
+                for (o, y) in out.chunks_mut(d).zip(y.chunks(d)) {
+                    for i in 0..d {
+                        o[i] = y[i] + b[i];
+                    }
+                }
+            });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -252,8 +268,8 @@ impl CustomOp2 for AddBiasOp {
         let dy = y.track_op().then(|| grad.detach());
         let db = if bias.track_op() {
             let d = last_dim(y.shape())?;
-            let g = f32_data(grad)?;
-            Some(tensor_from(column_sums(&g, d), bias.shape())?)
+            let sums = with_f32(grad, "bias gradient", |g| column_sums(g, d))?;
+            Some(tensor_from(sums, bias.shape())?)
         } else {
             None
         };
@@ -313,20 +329,23 @@ impl CustomOp1 for SoftmaxOp {
             return Ok(None);
         }
         let d = last_dim(x.shape())?;
-        let y = f32_data(res)?;
-        let g = f32_data(grad)?;
-        let mut dx = vec![0f32; y.len()];
-        dx.par_chunks_mut(d * ROWS_PER_TASK)
-            .zip(y.par_chunks(d * ROWS_PER_TASK))
-            .zip(g.par_chunks(d * ROWS_PER_TASK))
-            .for_each(|((dx, y), g)| {
-                for ((dx, y), g) in dx.chunks_mut(d).zip(y.chunks(d)).zip(g.chunks(d)) {
-                    let dot: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
-                    for i in 0..d {
-                        dx[i] = y[i] * (g[i] - dot);
-                    }
-                }
-            });
+        let dx = with_f32(res, "softmax output", |y| {
+            with_f32(grad, "softmax gradient", |g| {
+                let mut dx = vec![0f32; y.len()];
+                dx.par_chunks_mut(d * ROWS_PER_TASK)
+                    .zip(y.par_chunks(d * ROWS_PER_TASK))
+                    .zip(g.par_chunks(d * ROWS_PER_TASK))
+                    .for_each(|((dx, y), g)| {
+                        for ((dx, y), g) in dx.chunks_mut(d).zip(y.chunks(d)).zip(g.chunks(d)) {
+                            let dot: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
+                            for i in 0..d {
+                                dx[i] = y[i] * (g[i] - dot);
+                            }
+                        }
+                    });
+                dx
+            })
+        })??;
         Ok(Some(tensor_from(dx, x.shape())?))
     }
 }
