@@ -14,8 +14,14 @@ use rayon::prelude::*;
 use crate::model::kernels::depthwise::f32_slice;
 use crate::model::sampling::with_f32;
 
-/// Rows handed to one rayon task: enough work to pay for the task.
-const ROWS_PER_TASK: usize = 64;
+/// Elements handed to one rayon task at least: enough work to pay for the task (at 8K elements a
+/// task, the bias addition's tasks cost more than its additions).
+const TASK_ELEMENTS: usize = 1 << 16;
+
+/// Elements of one rayon task for rows of `d`: whole rows, at least [`TASK_ELEMENTS`].
+fn task_len(d: usize) -> usize {
+    TASK_ELEMENTS.div_ceil(d) * d
+}
 
 /// LayerNorm of `x` over its last dimension with `weight` and `bias` (`[d]`), differentiable in all
 /// three.
@@ -117,9 +123,9 @@ impl LayerNormOp {
         let mut dx = vec![0f32; xs.len()];
         // Per task: its rows' dx, and its partial sums of dw (g * xhat) and db (g).
         let partials: Vec<(Vec<f32>, Vec<f32>)> = dx
-            .par_chunks_mut(d * ROWS_PER_TASK)
-            .zip(xs.par_chunks(d * ROWS_PER_TASK))
-            .zip(g.par_chunks(d * ROWS_PER_TASK))
+            .par_chunks_mut(task_len(d))
+            .zip(xs.par_chunks(task_len(d)))
+            .zip(g.par_chunks(task_len(d)))
             .map(|((dx, x), g)| {
                 let mut dw = vec![0f32; d];
                 let mut db = vec![0f32; d];
@@ -182,8 +188,8 @@ impl CustomOp3 for LayerNormOp {
             );
         }
         let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(d * ROWS_PER_TASK)
-            .zip(x.par_chunks(d * ROWS_PER_TASK))
+        out.par_chunks_mut(task_len(d))
+            .zip(x.par_chunks(task_len(d)))
             .for_each(|(out, x)| {
                 for (o, row) in out.chunks_mut(d).zip(x.chunks(d)) {
                     let (mean, rstd) = row_stats(row, self.eps);
@@ -245,16 +251,21 @@ impl CustomOp2 for AddBiasOp {
         if b.len() != d {
             candle_core::bail!("bias add: bias of {} for rows of {d}", b.len());
         }
-        let mut out = vec![0f32; y.len()];
-        out.par_chunks_mut(d * ROWS_PER_TASK)
-            .zip(y.par_chunks(d * ROWS_PER_TASK))
+        // Written once, without zeroing first: a zeroed buffer made this slower than candle's add.
+        let mut out: Vec<f32> = Vec::with_capacity(y.len());
+        out.spare_capacity_mut()[..y.len()]
+            .par_chunks_mut(task_len(d))
+            .zip(y.par_chunks(task_len(d)))
             .for_each(|(out, y)| {
                 for (o, y) in out.chunks_mut(d).zip(y.chunks(d)) {
                     for i in 0..d {
-                        o[i] = y[i] + b[i];
+                        o[i].write(y[i] + b[i]);
                     }
                 }
             });
+        // SAFETY: the chunks above cover all y.len() elements (the same length as `y`'s), each
+        // written once.
+        unsafe { out.set_len(y.len()) };
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -280,7 +291,7 @@ impl CustomOp2 for AddBiasOp {
 /// Sums of the columns of row-major `[rows, d]` data.
 fn column_sums(data: &[f32], d: usize) -> Vec<f32> {
     let partials: Vec<Vec<f32>> = data
-        .par_chunks(d * ROWS_PER_TASK * 4)
+        .par_chunks(task_len(d))
         .map(|rows| {
             let mut acc = vec![0f32; d];
             for row in rows.chunks(d) {
@@ -307,8 +318,8 @@ impl CustomOp1 for SoftmaxOp {
         let x = f32_slice(s, l, "softmax input")?;
         let d = last_dim(l.shape())?;
         let mut out = vec![0f32; x.len()];
-        out.par_chunks_mut(d * ROWS_PER_TASK)
-            .zip(x.par_chunks(d * ROWS_PER_TASK))
+        out.par_chunks_mut(task_len(d))
+            .zip(x.par_chunks(task_len(d)))
             .for_each(|(out, x)| {
                 for (o, row) in out.chunks_mut(d).zip(x.chunks(d)) {
                     let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
@@ -332,9 +343,9 @@ impl CustomOp1 for SoftmaxOp {
         let dx = with_f32(res, "softmax output", |y| {
             with_f32(grad, "softmax gradient", |g| {
                 let mut dx = vec![0f32; y.len()];
-                dx.par_chunks_mut(d * ROWS_PER_TASK)
-                    .zip(y.par_chunks(d * ROWS_PER_TASK))
-                    .zip(g.par_chunks(d * ROWS_PER_TASK))
+                dx.par_chunks_mut(task_len(d))
+                    .zip(y.par_chunks(task_len(d)))
+                    .zip(g.par_chunks(task_len(d)))
                     .for_each(|((dx, y), g)| {
                         for ((dx, y), g) in dx.chunks_mut(d).zip(y.chunks(d)).zip(g.chunks(d)) {
                             let dot: f32 = y.iter().zip(g).map(|(y, g)| y * g).sum();
