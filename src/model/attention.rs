@@ -8,9 +8,8 @@
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::linear::Linear;
-
 use crate::model::fused;
+use crate::model::linear::Linear;
 
 /// Softmax over the last dimension: candle's kernel for inference, ours with a backward for training.
 pub fn softmax(x: &Tensor) -> Result<Tensor> {

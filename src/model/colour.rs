@@ -9,9 +9,8 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::linear::Linear;
-
 use crate::model::attention::{apply_linear, linear, linear_const};
+use crate::model::linear::Linear;
 
 /// Per token: mean R, G, B and their standard deviations.
 const FEATURES: usize = 6;

@@ -14,10 +14,9 @@
 use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::linear::Linear;
-
 use crate::model::attention::{apply_linear, linear, linear_const};
 use crate::model::colour::{cell_mean, fit_grid};
+use crate::model::linear::Linear;
 use crate::model::palette::{chroma, sq_dist};
 
 /// Per token: min RGB distance, min chromaticity distance, two soft counts of near chromaticities,

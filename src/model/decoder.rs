@@ -10,13 +10,12 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
-use crate::model::linear::Linear;
-
 use crate::model::attention::{linear, AttentionBlock, FeedForward};
 use crate::model::conv3x3::conv3x3_with_kernel;
 use crate::model::deformable::{DeformableAttention, DeformableInput};
 use crate::model::encoder::ImageLevel;
 use crate::model::heads::{Heads, LayerOutput};
+use crate::model::linear::Linear;
 use crate::model::sampling::resize_bilinear;
 
 /// ResNet bottleneck on tokens: `relu(x + 1x1(relu(3x3(relu(1x1(x))))))`, width d/4 inside.

@@ -5,9 +5,8 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::linear::Linear;
-
 use crate::model::attention::{apply_linear, linear, linear_const, softmax, Norm};
+use crate::model::linear::Linear;
 use crate::model::sampling::bilinear_sample;
 
 #[derive(Clone, Debug)]

@@ -4,9 +4,8 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::linear::Linear;
-
 use crate::model::attention::{apply_linear, linear, linear_const};
+use crate::model::linear::Linear;
 use crate::model::sampling::inverse_sigmoid;
 
 /// Class logit bias: sigmoid(-4.6) ≈ 0.01, the focal-loss prior (few queries are objects at first).

@@ -12,14 +12,13 @@
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
-
-use crate::model::linear::Linear;
 use serde::{Deserialize, Serialize};
 
 use crate::model::attention::{linear, linear_const};
 use crate::model::chunking;
 use crate::model::conv3x3::Conv3x3;
 use crate::model::dct::{MaskCodec, MaskCodecConfig};
+use crate::model::linear::Linear;
 use crate::model::other_instances::{self, other_instances, QueryMasks};
 use crate::model::palette;
 use crate::model::sampling::{bilinear_sample, bilinear_sample_shared};

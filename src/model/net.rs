@@ -7,8 +7,6 @@ use std::sync::{Arc, Mutex};
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
-use crate::model::linear::Linear;
-
 use crate::model::attention::{linear, sine_position_encoding, Norm};
 use crate::model::backbone::Backbone;
 use crate::model::batch_halves;
@@ -20,6 +18,7 @@ use crate::model::decoder::{Decoder, DecoderConfig, DecoderInput};
 pub use crate::model::embedding::PatchEmbedding;
 use crate::model::encoder::{Encoder, EncoderLayerConfig, EncoderState, ImageLevel};
 use crate::model::forward_options::ForwardOptions;
+use crate::model::linear::Linear;
 use crate::model::mask_refine::{self, MaskRefiner, RefineInput};
 use crate::model::n_to_1::NToOne;
 pub use crate::model::predictions::Predictions;

@@ -11,11 +11,10 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::linear::Linear;
-
 use crate::model::attention::{linear, linear_const, Norm};
 use crate::model::encoder::ImageLevel;
 use crate::model::heads::{Mlp, CLASS_PRIOR_BIAS};
+use crate::model::linear::Linear;
 use crate::model::sampling::inverse_sigmoid;
 
 /// Side of the finest level's anchor box, relative to the canvas; it doubles per coarser level.

@@ -16,9 +16,8 @@
 use candle_core::{Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::model::linear::Linear;
-
 use crate::model::attention::{apply_linear, linear, linear_const};
+use crate::model::linear::Linear;
 
 /// Width of the shared space in which similarities are measured.
 pub const SIMILARITY_DIM: usize = 64;
