@@ -71,11 +71,6 @@ pub fn linear_const(
     Ok(Linear::new(w, Some(b)))
 }
 
-/// Applies a linear layer to `[.., in]` of any rank (kept for its call sites' readability).
-pub fn apply_linear(layer: &Linear, x: &Tensor) -> Result<Tensor> {
-    layer.forward(x)
-}
-
 fn add_pos(x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
     match pos {
         Some(p) => x.broadcast_add(p),
@@ -132,10 +127,10 @@ impl MultiHeadAttention {
             return self.forward(x, x, pos, pos);
         };
         let d = x.dim(2)?;
-        let both = apply_linear(qk, &add_pos(x, pos)?)?; // [B, N, 2d]
+        let both = qk.forward(&add_pos(x, pos)?)?; // [B, N, 2d]
         let q = self.split_heads(&both.narrow(2, 0, d)?)?;
         let k = self.split_heads(&both.narrow(2, d, d)?)?;
-        let v = self.split_heads(&apply_linear(&self.v, x)?)?;
+        let v = self.split_heads(&self.v.forward(x)?)?;
         self.attend(&q, &k, &v, x.dims3()?)
     }
 
@@ -150,7 +145,7 @@ impl MultiHeadAttention {
         let scale = 1.0 / (self.head_dim as f64).sqrt();
         let attn = softmax(&(q.matmul(&k.t()?)? * scale)?)?;
         let o = attn.matmul(v)?.transpose(1, 2)?.reshape((b, nq, d))?;
-        apply_linear(&self.out, &o)
+        self.out.forward(&o)
     }
 
     /// `q_in` `[B, Nq, d]`, `kv_in` `[B, Nk, d]`; positions (broadcastable to them) are added to the
@@ -178,8 +173,8 @@ impl MultiHeadAttention {
     pub fn keys_values(&self, kv_in: &Tensor, pos_k: Option<&Tensor>) -> Result<KeysValues> {
         // 2-D GEMMs over all B*N tokens (candle's Linear runs a batched matmul per item for 3-D).
         Ok(KeysValues {
-            k: self.split_heads(&apply_linear(&self.k, &add_pos(kv_in, pos_k)?)?)?,
-            v: self.split_heads(&apply_linear(&self.v, kv_in)?)?,
+            k: self.split_heads(&self.k.forward(&add_pos(kv_in, pos_k)?)?)?,
+            v: self.split_heads(&self.v.forward(kv_in)?)?,
         })
     }
 
@@ -190,7 +185,7 @@ impl MultiHeadAttention {
         pos_q: Option<&Tensor>,
         kv: &KeysValues,
     ) -> Result<Tensor> {
-        let q = self.split_heads(&apply_linear(&self.q, &add_pos(q_in, pos_q)?)?)?;
+        let q = self.split_heads(&self.q.forward(&add_pos(q_in, pos_q)?)?)?;
         self.attend(&q, &kv.k, &kv.v, q_in.dims3()?)
     }
 }
@@ -270,7 +265,7 @@ impl FeedForward {
 
 impl Module for FeedForward {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = apply_linear(&self.fc2, &apply_linear(&self.fc1, x)?.relu()?)?;
+        let y = self.fc2.forward(&self.fc1.forward(x)?.relu()?)?;
         self.norm.forward(&(x + y)?)
     }
 }

@@ -9,7 +9,7 @@
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::attention::{apply_linear, linear, linear_const};
+use crate::model::attention::{linear, linear_const};
 use crate::model::linear::Linear;
 
 /// Per token: mean R, G, B and their standard deviations.
@@ -67,7 +67,7 @@ impl ColourTokens {
             .reshape((b, FEATURES, h * w))?
             .transpose(1, 2)?
             .contiguous()?;
-        let e = apply_linear(&lc.out, &apply_linear(&lc.hidden, &f)?.relu()?)?;
+        let e = lc.out.forward(&lc.hidden.forward(&f)?.relu()?)?;
         map + e.transpose(1, 2)?.reshape((b, d, h, w))?
     }
 }

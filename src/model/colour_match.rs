@@ -14,7 +14,7 @@
 use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::attention::{apply_linear, linear, linear_const};
+use crate::model::attention::{linear, linear_const};
 use crate::model::colour::{cell_mean, fit_grid};
 use crate::model::linear::Linear;
 use crate::model::palette::{chroma, sq_dist};
@@ -140,7 +140,7 @@ impl ColourMatch {
             .map(|(c, p)| Self::features(c, p))
             .collect::<Result<Vec<_>>>()?;
         let f = Tensor::stack(&f, 0)?;
-        let delta = apply_linear(&self.out, &apply_linear(&self.hidden, &f)?.relu()?)?;
+        let delta = self.out.forward(&self.hidden.forward(&f)?.relu()?)?;
         tokens + delta
     }
 }

@@ -5,7 +5,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::attention::{apply_linear, linear, linear_const, softmax, Norm};
+use crate::model::attention::{linear, linear_const, softmax, Norm};
 use crate::model::linear::Linear;
 use crate::model::sampling::bilinear_sample;
 
@@ -74,7 +74,7 @@ impl DeformableAttention {
 
         // Sampling locations: centre + (pattern + offset) / D * size / 2, so the points start inside
         // the reference box and scale with it.
-        let off = apply_linear(&self.offsets, &query)?.reshape((b, k, hh, dp, 2))?;
+        let off = self.offsets.forward(&query)?.reshape((b, k, hh, dp, 2))?;
         let off = off.broadcast_add(&self.base.unsqueeze(0)?.unsqueeze(0)?)?;
         let centre = x.reference.narrow(2, 0, 2)?.reshape((b, k, 1, 1, 2))?;
         let size = x.reference.narrow(2, 2, 2)?.reshape((b, k, 1, 1, 2))?;
@@ -84,7 +84,9 @@ impl DeformableAttention {
         let loc = loc.permute((0, 2, 1, 3, 4))?.reshape((b * hh, k * dp, 2))?;
 
         // Keys and values of every image token, split per head so each head samples its channels.
-        let kv = apply_linear(&self.kv, x.image)?
+        let kv = self
+            .kv
+            .forward(x.image)?
             .reshape((b, n, 2, hh, dh))?
             .permute((0, 3, 1, 2, 4))?
             .reshape((b * hh, n, 2 * dh))?;
@@ -92,7 +94,9 @@ impl DeformableAttention {
         let keys = sampled.narrow(4, 0, dh)?;
         let values = sampled.narrow(4, dh, dh)?;
 
-        let q = apply_linear(&self.q, &query)?
+        let q = self
+            .q
+            .forward(&query)?
             .reshape((b, k, hh, dh))?
             .transpose(1, 2)?
             .unsqueeze(3)?; // [B,H,K,1,dh]
@@ -100,7 +104,7 @@ impl DeformableAttention {
         let attn = softmax(&logits)?.unsqueeze(4)?;
         let o = values.broadcast_mul(&attn)?.sum(3)?; // [B,H,K,dh]
         let o = o.transpose(1, 2)?.reshape((b, k, d))?;
-        let y = apply_linear(&self.out, &o)?;
+        let y = self.out.forward(&o)?;
         self.norm.forward(&(x.objects + y)?)
     }
 }

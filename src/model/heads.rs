@@ -4,7 +4,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::attention::{apply_linear, linear, linear_const};
+use crate::model::attention::{linear, linear_const};
 use crate::model::linear::Linear;
 use crate::model::sampling::inverse_sigmoid;
 
@@ -43,7 +43,7 @@ impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut x = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
-            x = apply_linear(l, &x)?;
+            x = l.forward(&x)?;
             if i + 1 < self.layers.len() {
                 x = x.relu()?;
             }

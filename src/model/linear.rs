@@ -30,6 +30,13 @@ impl Linear {
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Linear::forward(self, x)
+    }
+}
+
+impl Linear {
+    /// `x` `[.., in]` of any rank -> `[.., out]` (an inherent method, so callers need no trait import).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
         let Some((&k, lead)) = dims.split_last() else {
             candle_core::bail!("linear layer on a scalar");
@@ -59,6 +66,8 @@ impl Module for Linear {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::fused::tests::grads_of;
+    use crate::model::kernels::depthwise::tests::max_abs_diff as max_diff;
     use candle_core::{Device, Var};
 
     /// Values and gradients equal candle's `Linear` on a strided rank-3 input.
@@ -73,22 +82,12 @@ mod tests {
         let theirs = candle_nn::Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone()));
         let (yo, yt) = (ours.forward(&xt).unwrap(), theirs.forward(&xt).unwrap());
         assert_eq!(yo.dims(), &[3, 4, 5]);
-        let diff = |a: &Tensor, b: &Tensor| {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-        };
-        assert!(diff(&yo, &yt) < 1e-5);
+        assert!(max_diff(&yo, &yt) < 1e-5);
         let up = Tensor::randn(0f32, 1.0, (3, 4, 5), &dev).unwrap();
-        let go = (yo * &up).unwrap().sum_all().unwrap().backward().unwrap();
-        let gt = (yt * &up).unwrap().sum_all().unwrap().backward().unwrap();
+        let go = grads_of(yo, &up);
+        let gt = grads_of(yt, &up);
         for v in [&w, &b, &x] {
-            assert!(diff(go.get(v).unwrap(), gt.get(v).unwrap()) < 1e-4);
+            assert!(max_diff(go.get(v).unwrap(), gt.get(v).unwrap()) < 1e-4);
         }
     }
 }

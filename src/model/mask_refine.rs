@@ -10,7 +10,7 @@
 //! All inputs are detached: the head learns on top of the network without moving it, which is what
 //! lets `train --train-only mask_refine` train it alone at a fraction of a full step's cost.
 
-use candle_core::{DType, Module, Result, Tensor};
+use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 

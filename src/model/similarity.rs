@@ -16,7 +16,7 @@
 use candle_core::{Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::model::attention::{apply_linear, linear, linear_const};
+use crate::model::attention::{linear, linear_const};
 use crate::model::linear::Linear;
 
 /// Width of the shared space in which similarities are measured.
@@ -59,7 +59,7 @@ impl SimilarityPrior {
         patch
             .iter()
             .map(|p| {
-                l2_normalize(&apply_linear(&self.proj, p)?)?
+                l2_normalize(&self.proj.forward(p)?)?
                     .transpose(1, 2)?
                     .contiguous()
             })
@@ -70,7 +70,7 @@ impl SimilarityPrior {
     /// Per-token features `[B, T, 2 * levels]`: max and mean cosine similarity of each image token
     /// `[B, T, d]` to the patch tokens of each level.
     pub fn features(&self, image: &Tensor, keys: &PatchKeys) -> Result<Tensor> {
-        let q = l2_normalize(&apply_linear(&self.proj, image)?)?;
+        let q = l2_normalize(&self.proj.forward(image)?)?;
         let mut feats = Vec::with_capacity(2 * keys.0.len());
         for k in &keys.0 {
             let s = q.matmul(k)?;
@@ -83,7 +83,7 @@ impl SimilarityPrior {
     /// `image` tokens plus the prior's embedding of their similarity features.
     pub fn forward(&self, image: &Tensor, keys: &PatchKeys) -> Result<Tensor> {
         let f = self.features(image, keys)?;
-        let delta = apply_linear(&self.out, &apply_linear(&self.hidden, &f)?.relu()?)?;
+        let delta = self.out.forward(&self.hidden.forward(&f)?.relu()?)?;
         image + delta
     }
 }
