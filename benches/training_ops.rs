@@ -65,7 +65,7 @@ fn main() -> Result<()> {
     row(
         "LayerNorm [12288, 128]",
         fwd_bwd(iters, &tokens, |x| {
-            fused::layer_norm_composed(x, w.as_tensor(), b.as_tensor(), 1e-5)
+            candle_nn::ops::layer_norm_slow(x, w.as_tensor(), b.as_tensor(), 1e-5)
         }),
         fwd_bwd(iters, &tokens, |x| {
             fused::layer_norm(x, w.as_tensor(), b.as_tensor(), 1e-5)

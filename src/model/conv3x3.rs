@@ -1,18 +1,19 @@
 //! 3x3 convolution (zero padding, stride 1) on channels-last maps `[n, G, G, C]`, the refinement
 //! head's conv stack: the nine shifted neighbourhoods of each pixel side by side (im2col), then one
-//! matmul. candle's CPU conv2d backward (a transposed convolution) took over a second per training
-//! step at these sizes. im2col is one graph node with its own backward (col2im); the reference is the
-//! same layout built from pads, narrows and a concatenation (differentiable through candle, ~30 nodes
-//! and as many full-size gradient buffers), taken for other dtypes and devices and under
-//! `SKUPATCH_REFERENCE_OPS=1`.
+//! matmul. candle's CPU conv2d backward is a transposed convolution, slow at these sizes
+//! (docs/TRAINING.md, "Speed"). im2col is one graph node with its own backward (col2im); the
+//! reference builds the same columns from pads, narrows and a concatenation (differentiable through
+//! candle, one gradient buffer per node), taken where the single-node ops do not apply
+//! (`fused::fused_applies`).
 
-use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
 use crate::model::attention::linear;
 use crate::model::fused;
 use crate::model::linear::Linear;
+use crate::model::sampling::with_f32;
 
 #[derive(Clone, Debug)]
 pub struct Conv3x3 {
@@ -29,7 +30,7 @@ impl Conv3x3 {
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (n, h, w, _) = x.dims4()?;
-        let cols = if x.device().is_cpu() && x.dtype() == DType::F32 && !fused::reference_ops() {
+        let cols = if fused::fused_applies(x) {
             im2col(x)?
         } else {
             im2col_reference(x)?
@@ -122,62 +123,54 @@ impl CustomOp1 for Im2col3x3 {
         Ok((CpuStorage::F32(cols), Shape::from((n * h * w, 9 * c))))
     }
 
-    /// col2im: each input pixel gathers the gradient of every column it was copied into.
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         if !x.track_op() {
             return Ok(None);
         }
         let (n, h, w, c) = x.dims4()?;
-        let g = grad
-            .detach()
-            .contiguous()?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        let mut dx = vec![0f32; n * h * w * c];
-        if !dx.is_empty() {
-            dx.par_chunks_mut(w * c).enumerate().for_each(|(row, dst)| {
-                let (img, sy) = (row / h, row % h);
-                for dy in 0..3 {
-                    // The output row whose neighbour dy is this input row.
-                    let Some(y) = (sy + 1).checked_sub(dy).filter(|&y| y < h) else {
-                        continue;
-                    };
-                    let cols = &g[(img * h + y) * w * 9 * c..(img * h + y + 1) * w * 9 * c];
-                    for sx in 0..w {
-                        let out = &mut dst[sx * c..(sx + 1) * c];
-                        for ddx in 0..3 {
-                            let Some(x) = (sx + 1).checked_sub(ddx).filter(|&x| x < w) else {
-                                continue;
-                            };
-                            let at = x * 9 * c + (dy * 3 + ddx) * c;
-                            out.iter_mut()
-                                .zip(&cols[at..at + c])
-                                .for_each(|(o, g)| *o += g);
-                        }
-                    }
-                }
-            });
-        }
+        let dx = with_f32(grad, "im2col gradient", |g| col2im(g, (n, h, w, c)))?;
         Ok(Some(Tensor::from_vec(dx, (n, h, w, c), x.device())?))
     }
+}
+
+/// The gradient of `[n, h, w, c]` from its columns' gradient `g` (`[n*h*w, 9c]`, [`Im2col3x3`]'s
+/// layout): each input pixel gathers every column it was copied into.
+fn col2im(g: &[f32], (n, h, w, c): (usize, usize, usize, usize)) -> Vec<f32> {
+    let mut dx = vec![0f32; n * h * w * c];
+    if !dx.is_empty() {
+        dx.par_chunks_mut(w * c).enumerate().for_each(|(row, dst)| {
+            let (img, sy) = (row / h, row % h);
+            for dy in 0..3 {
+                // The output row whose neighbour dy is this input row.
+                let Some(y) = (sy + 1).checked_sub(dy).filter(|&y| y < h) else {
+                    continue;
+                };
+                let cols = &g[(img * h + y) * w * 9 * c..(img * h + y + 1) * w * 9 * c];
+                for sx in 0..w {
+                    let out = &mut dst[sx * c..(sx + 1) * c];
+                    for ddx in 0..3 {
+                        let Some(x) = (sx + 1).checked_sub(ddx).filter(|&x| x < w) else {
+                            continue;
+                        };
+                        let at = x * 9 * c + (dy * 3 + ddx) * c;
+                        out.iter_mut()
+                            .zip(&cols[at..at + c])
+                            .for_each(|(o, g)| *o += g);
+                    }
+                }
+            }
+        });
+    }
+    dx
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Var};
+    use crate::model::fused::tests::grads_of;
+    use crate::model::kernels::depthwise::tests::max_abs_diff as max_diff;
+    use candle_core::{DType, Device, Module, Var};
     use candle_nn::VarMap;
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
 
     #[test]
     fn conv3x3_equals_candle_conv2d_on_both_paths() -> Result<()> {
@@ -235,8 +228,8 @@ mod tests {
             .permute((0, 3, 1, 2))?;
         assert!(max_diff(&got, &want) < 1e-5);
         let up = Tensor::randn(0f32, 1.0, want.dims(), &dev)?;
-        let gw = (want * &up)?.sum_all()?.backward()?;
-        let gg = (got * &up)?.sum_all()?.backward()?;
+        let gw = grads_of(want, &up);
+        let gg = grads_of(got, &up);
         assert!(max_diff(gw.get(&kernel).unwrap(), gg.get(&kernel).unwrap()) < 1e-4);
         Ok(())
     }
@@ -254,8 +247,8 @@ mod tests {
                 .apply_op1_arc(std::sync::Arc::new(Box::new(Im2col3x3)))?;
             let reference = im2col_reference(x.as_tensor())?;
             assert!(max_diff(&op, &reference) == 0.0);
-            let go = (op * &up)?.sum_all()?.backward()?;
-            let gr = (reference * &up)?.sum_all()?.backward()?;
+            let go = grads_of(op, &up);
+            let gr = grads_of(reference, &up);
             assert!(max_diff(go.get(&x).unwrap(), gr.get(&x).unwrap()) < 1e-5);
         }
         Ok(())

@@ -14,8 +14,8 @@ use rayon::prelude::*;
 use crate::model::kernels::depthwise::f32_slice;
 use crate::model::sampling::with_f32;
 
-/// Elements handed to one rayon task at least: enough work to pay for the task (at 8K elements a
-/// task, the bias addition's tasks cost more than its additions).
+/// Elements handed to one rayon task at least: these ops do little work per element, so a task
+/// must hold many to pay for itself.
 const TASK_ELEMENTS: usize = 1 << 16;
 
 /// Elements of one rayon task for rows of `d`: whole rows, at least [`TASK_ELEMENTS`].
@@ -27,7 +27,7 @@ fn task_len(d: usize) -> usize {
 /// three.
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
     if !fused_applies(x) || weight.dtype() != DType::F32 || bias.dtype() != DType::F32 {
-        return layer_norm_composed(x, weight, bias, eps);
+        return candle_nn::ops::layer_norm_slow(x, weight, bias, eps as f32);
     }
     x.contiguous()?.apply_op3_arc(
         &weight.contiguous()?,
@@ -57,16 +57,8 @@ pub fn add_bias(y: &Tensor, bias: &Tensor) -> Result<Tensor> {
     )
 }
 
-/// The differentiable composed LayerNorm (the reference of [`layer_norm`]).
-pub fn layer_norm_composed(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let xc = x.broadcast_sub(&mean)?;
-    let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-    let xn = xc.broadcast_div(&(var + eps)?.sqrt()?)?;
-    xn.broadcast_mul(weight)?.broadcast_add(bias)
-}
-
-fn fused_applies(x: &Tensor) -> bool {
+/// Whether the single-node ops take `x`: f32 on the CPU, unless the reference ops are asked for.
+pub(crate) fn fused_applies(x: &Tensor) -> bool {
     matches!(x.device(), Device::Cpu)
         && x.dtype() == DType::F32
         && x.rank() >= 1
@@ -74,7 +66,7 @@ fn fused_applies(x: &Tensor) -> bool {
 }
 
 /// `SKUPATCH_REFERENCE_OPS=1`: the composed ops everywhere, read once per process.
-pub(crate) fn reference_ops() -> bool {
+fn reference_ops() -> bool {
     static REFERENCE: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
     *REFERENCE.get_or_init(|| std::env::var("SKUPATCH_REFERENCE_OPS").is_ok_and(|v| v == "1"))
 }
@@ -251,7 +243,7 @@ impl CustomOp2 for AddBiasOp {
         if b.len() != d {
             candle_core::bail!("bias add: bias of {} for rows of {d}", b.len());
         }
-        // Written once, without zeroing first: a zeroed buffer made this slower than candle's add.
+        // Written once: zeroing the buffer first would be a second pass over it.
         let mut out: Vec<f32> = Vec::with_capacity(y.len());
         out.spare_capacity_mut()[..y.len()]
             .par_chunks_mut(task_len(d))
@@ -362,8 +354,10 @@ impl CustomOp1 for SoftmaxOp {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
+    use crate::model::kernels::depthwise::tests::max_abs_diff as max_diff;
+    use candle_core::backprop::GradStore;
     use candle_core::Var;
 
     fn random(shape: &[usize], seed: u64) -> Tensor {
@@ -374,43 +368,27 @@ mod tests {
         Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
     }
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
+    /// The gradients of `sum(y * up)`: what a loss with upstream gradient `up` gives `y`'s inputs.
+    pub(crate) fn grads_of(y: Tensor, up: &Tensor) -> GradStore {
+        (y * up).unwrap().sum_all().unwrap().backward().unwrap()
     }
 
-    /// Forward values and the gradients of x, weight and bias against the composed reference, on
+    /// Forward values and the gradients of x, weight and bias against candle's composed LayerNorm, on
     /// a non-contiguous input with an uneven last dimension and more rows than one task holds.
     #[test]
     fn layer_norm_matches_the_composed_reference() {
-        let x = Var::from_tensor(&random(&[37, 3, 130], 1).transpose(0, 1).unwrap()).unwrap();
+        let x = Var::from_tensor(&random(&[700, 3, 130], 1).transpose(0, 1).unwrap()).unwrap();
+        assert!(x.elem_count() > 2 * task_len(130));
         let w = Var::from_tensor(&random(&[130], 2)).unwrap();
         let b = Var::from_tensor(&random(&[130], 3)).unwrap();
-        let up = random(&[3, 37, 130], 4);
+        let up = random(&[3, 700, 130], 4);
         let fused = layer_norm(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5).unwrap();
         let composed =
-            layer_norm_composed(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5).unwrap();
+            candle_nn::ops::layer_norm_slow(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5)
+                .unwrap();
         assert!(max_diff(&fused, &composed) < 1e-4);
-        let gf = (fused * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let gc = (composed * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let gf = grads_of(fused, &up);
+        let gc = grads_of(composed, &up);
         for v in [&x, &w, &b] {
             let (f, c) = (gf.get(v).unwrap(), gc.get(v).unwrap());
             let scale = c
@@ -444,41 +422,23 @@ mod tests {
         assert!(max_diff(&fused, &composed) < 1e-6);
         let rows = fused.sum(D::Minus1).unwrap();
         assert!(max_diff(&rows, &Tensor::ones_like(&rows).unwrap()) < 1e-5);
-        let gf = (fused * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let gc = (composed * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let gf = grads_of(fused, &up);
+        let gc = grads_of(composed, &up);
         assert!(max_diff(gf.get(&x).unwrap(), gc.get(&x).unwrap()) < 1e-5);
     }
 
     #[test]
     fn add_bias_matches_broadcast_add() {
-        let y = Var::from_tensor(&random(&[300, 2, 24], 11).transpose(0, 1).unwrap()).unwrap();
+        let y = Var::from_tensor(&random(&[3000, 2, 24], 11).transpose(0, 1).unwrap()).unwrap();
+        // Several tasks, so their partial bias sums are merged.
+        assert!(y.elem_count() > 2 * task_len(24));
         let b = Var::from_tensor(&random(&[24], 12)).unwrap();
-        let up = random(&[2, 300, 24], 13);
+        let up = random(&[2, 3000, 24], 13);
         let fused = add_bias(y.as_tensor(), b.as_tensor()).unwrap();
         let composed = y.as_tensor().broadcast_add(b.as_tensor()).unwrap();
         assert!(max_diff(&fused, &composed) < 1e-6);
-        let gf = (fused * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let gc = (composed * &up)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let gf = grads_of(fused, &up);
+        let gc = grads_of(composed, &up);
         assert!(max_diff(gf.get(&y).unwrap(), gc.get(&y).unwrap()) < 1e-6);
         assert!(max_diff(gf.get(&b).unwrap(), gc.get(&b).unwrap()) < 1e-3);
     }
