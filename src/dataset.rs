@@ -42,6 +42,10 @@ pub struct CocoAnnotation {
     pub area: f32,
     #[serde(default)]
     pub iscrowd: u8,
+    /// Visible share of the item (its mask over the pixels it would cover with nothing on top), as
+    /// the shared dev set writes it; `synth` writes it, other datasets may not.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub visible_fraction: Option<f32>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

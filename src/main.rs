@@ -69,6 +69,10 @@ struct SynthArgs {
     /// separate such items from the floor); 0 leaves scenes exactly as before the option.
     #[arg(long, default_value_t = 0.0)]
     camouflage_fraction: f32,
+    /// Share of hard scenes whose items are dropped into one to three heaps (many lie partly under
+    /// others) instead of spread over the floor; 0 leaves scenes exactly as before the option.
+    #[arg(long, default_value_t = 0.0)]
+    heap_fraction: f32,
     /// Real photos to use as packaging artwork (scripts/fetch_pretrained.sh puts some in pretrained/photos).
     #[arg(long)]
     photos: Option<PathBuf>,
@@ -265,6 +269,7 @@ fn synth(a: SynthArgs) -> Result<()> {
         height: a.height,
         hard_fraction: a.hard_fraction,
         camouflage_fraction: a.camouflage_fraction,
+        heap_fraction: a.heap_fraction,
         photos_dir: a.photos,
         art_dir: a.art_dir,
         art_share: a.art_share,

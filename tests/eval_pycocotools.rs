@@ -197,6 +197,7 @@ fn build(s: &Scenario) -> Problem {
                 bbox: r.bbox(),
                 area: r.area() as f32,
                 iscrowd: iscrowd as u8,
+                visible_fraction: None,
             });
             // Crowd regions get detections too (which must then be ignored); others may be missed.
             if rng.random_bool(s.detect_prob) {

@@ -329,6 +329,61 @@ fn camouflage_totes_take_an_items_colour_and_leave_other_scenes_alone() {
     );
 }
 
+/// Share of a dataset's instances (crowd ones included) less than `below` visible.
+fn share_hidden(dir: &Path, below: f32) -> f32 {
+    let ds = DatasetDir::open(dir).unwrap();
+    let v: Vec<f32> = ds
+        .coco
+        .annotations
+        .iter()
+        .map(|a| a.visible_fraction.expect("synth writes visible_fraction"))
+        .collect();
+    assert!(v.iter().all(|f| *f > 0.0 && *f <= 1.0), "{v:?}");
+    v.iter().filter(|&&f| f < below).count() as f32 / v.len() as f32
+}
+
+/// Heaps (`--heap-fraction`): the same seed gives the same bytes, masks stay exact and disjoint,
+/// heaped scenes hide clearly more of their items, and a share of 0.5 leaves the other scenes as they
+/// were.
+#[test]
+fn heaped_scenes_hide_more_items_and_leave_other_scenes_alone() {
+    let dirs: Vec<_> = (0..4).map(|_| tempfile::tempdir().unwrap()).collect();
+    let plain = SynthConfig {
+        hard_fraction: 1.0,
+        ..small(dirs[0].path(), Split::Test, 9)
+    };
+    let with = |i: usize, heap_fraction: f32| SynthConfig {
+        out_dir: dirs[i].path().to_path_buf(),
+        heap_fraction,
+        ..plain.clone()
+    };
+    generate(&plain).unwrap();
+    generate(&with(1, 0.5)).unwrap();
+    generate(&with(2, 1.0)).unwrap();
+    generate(&with(3, 1.0)).unwrap();
+    let bytes = |i: usize, name: &str| std::fs::read(dirs[i].path().join(name)).unwrap();
+    assert_eq!(bytes(2, "annotations.json"), bytes(3, "annotations.json"));
+    let heaped = DatasetDir::open(dirs[2].path()).unwrap();
+    let cat_ids: BTreeSet<u64> = heaped.coco.categories.iter().map(|c| c.id).collect();
+    assert_exact_disjoint_masks(&heaped, &cat_ids);
+    let image = |i: usize, k: usize| bytes(i, &format!("images/test_{k:06}.png"));
+    let same = (0..plain.scenes)
+        .filter(|&k| image(0, k) == image(1, k))
+        .count();
+    assert!(
+        (3..=9).contains(&same),
+        "{same} of 12 scenes unchanged at heap fraction 0.5"
+    );
+    let (before, after) = (
+        share_hidden(dirs[0].path(), 0.8),
+        share_hidden(dirs[2].path(), 0.8),
+    );
+    assert!(
+        after > before + 0.1,
+        "instances under 80 % visible: {after:.2} heaped, {before:.2} spread"
+    );
+}
+
 #[test]
 fn bad_config_is_an_error_not_a_panic() {
     let tmp = tempfile::tempdir().unwrap();
@@ -347,6 +402,10 @@ fn bad_config_is_an_error_not_a_panic() {
         },
         SynthConfig {
             camouflage_fraction: -0.1,
+            ..small(tmp.path(), Split::Train, 0)
+        },
+        SynthConfig {
+            heap_fraction: 1.5,
             ..small(tmp.path(), Split::Train, 0)
         },
         SynthConfig {

@@ -104,6 +104,7 @@ fn write_dataset(root: &Path) -> Result<()> {
                 area: rle.area() as f32,
                 // Scene 4's second object is a crowd region.
                 iscrowd: u8::from(s == 4 && k == 1),
+                visible_fraction: None,
             });
             ann_id += 1;
         }

@@ -58,6 +58,7 @@ fn add_gt(ds: &mut CocoDataset, image_id: u64, category_id: u64, b: [u32; 4], is
         bbox: fbox(b),
         area: (b[2] * b[3]) as f32,
         iscrowd,
+        visible_fraction: None,
     });
 }
 

@@ -93,6 +93,9 @@ pub struct SynthConfig {
     /// Share of scenes whose tote is the colour of their lead SKU's packaging (0 leaves every other
     /// scene exactly as without the option).
     pub camouflage_fraction: f32,
+    /// Share of hard scenes whose items are dropped into heaps rather than spread over the floor (0
+    /// leaves every scene exactly as without the option).
+    pub heap_fraction: f32,
     /// Instances hidden more than this share are marked `iscrowd` (ignored by evaluation).
     pub crowd_hidden_fraction: f32,
     /// Patch long side range, pixels.
@@ -126,6 +129,7 @@ impl Default for SynthConfig {
             photos_dir: None,
             lookalike_fraction: 0.25,
             camouflage_fraction: 0.0,
+            heap_fraction: 0.0,
             crowd_hidden_fraction: 0.7,
             patch_min_size: 96,
             patch_max_size: 160,
@@ -177,6 +181,7 @@ impl SynthConfig {
             ("art_share", self.art_share),
             ("realism", self.realism),
             ("grayscale_fraction", self.grayscale_fraction),
+            ("heap_fraction", self.heap_fraction),
         ] {
             ensure!((0.0..=1.0).contains(&v), "{name} must be within [0, 1]");
         }
@@ -224,6 +229,8 @@ const CAMOUFLAGE_STEP: f64 = std::f64::consts::SQRT_2 - 1.0;
 /// The steps of realistic scenes (and SKUs) and of monochrome cameras among them.
 const REALISM_STEP: f64 = 0.754_877_666; // 1 / plastic number
 const GRAYSCALE_STEP: f64 = 0.569_840_291;
+/// The step of heaped scenes among the hard ones.
+const HEAP_STEP: f64 = 0.438_283_725;
 
 fn write_png(img: &RgbImage, path: &Path) -> Result<()> {
     use image::codecs::png::{CompressionType, FilterType, PngEncoder};
@@ -248,6 +255,7 @@ struct EncodedInstance {
     bbox: [f32; 4],
     area: f32,
     iscrowd: u8,
+    visible_fraction: f32,
 }
 
 /// Generates the dataset into `cfg.out_dir` (created if needed; existing files are overwritten).
@@ -330,6 +338,7 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthSummary> {
                 camouflage: in_share(i, CAMOUFLAGE_STEP, cfg.camouflage_fraction),
                 realistic: in_share(i, REALISM_STEP, cfg.realism),
                 grayscale: in_share(i, GRAYSCALE_STEP, cfg.grayscale_fraction),
+                heaped: in_share(i, HEAP_STEP, cfg.heap_fraction),
             };
             let sc = scene::render(&spec, &mut rng)?;
             let file_name = format!("{}_{:06}.png", cfg.split.prefix(), i);
@@ -339,7 +348,10 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthSummary> {
                 .iter()
                 .map(|inst| {
                     let rle = Rle::from_mask(&inst.mask, cfg.height, cfg.width);
-                    let hidden = 1.0 - inst.visible as f32 / inst.unoccluded.max(1) as f32;
+                    // A tilted view scales the unoccluded count by its mean area ratio, so it can come out a
+                    // little under the visible one.
+                    let visible_fraction =
+                        (inst.visible as f32 / inst.unoccluded.max(1) as f32).min(1.0);
                     EncodedInstance {
                         category_id: skus[inst.sku].category_id,
                         segmentation: CocoRle {
@@ -348,7 +360,8 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthSummary> {
                         },
                         bbox: rle.bbox(),
                         area: rle.area() as f32,
-                        iscrowd: (hidden > cfg.crowd_hidden_fraction) as u8,
+                        iscrowd: (1.0 - visible_fraction > cfg.crowd_hidden_fraction) as u8,
+                        visible_fraction,
                     }
                 })
                 .collect();
@@ -384,6 +397,7 @@ pub fn generate(cfg: &SynthConfig) -> Result<SynthSummary> {
                 bbox: inst.bbox,
                 area: inst.area,
                 iscrowd: inst.iscrowd,
+                visible_fraction: Some(inst.visible_fraction),
             });
         }
         coco.images.push(image);

@@ -1,6 +1,6 @@
 //! One bin scene: which SKUs go in (targets, look-alikes, distractors), where each instance lies (easy:
-//! a few items apart; hard: many, packed in rows, overlapping and stacked), drawing in stacking order,
-//! and the visible mask of every instance after occlusion.
+//! a few items apart; hard: many, packed in rows, overlapping and stacked, or dropped into heaps),
+//! drawing in stacking order, and the visible mask of every instance after occlusion.
 
 use anyhow::Result;
 use image::RgbImage;
@@ -45,6 +45,9 @@ pub struct SceneSpec<'a> {
     pub realistic: bool,
     /// A monochrome camera (realistic scenes only).
     pub grayscale: bool,
+    /// Hard scenes only: the items dropped into one to three heaps instead of spread over the floor,
+    /// so that many lie partly under others (`synth --heap-fraction`).
+    pub heaped: bool,
 }
 
 /// One instance in the finished image.
@@ -173,13 +176,17 @@ fn place<R: Rng>(
             rng.random_range(floor.y0 + m..=floor.y1 - m),
         )
     };
+    let heaps = (hard && spec.heaped).then(|| Heaps::draw(spec, items, floor, zoom, rng));
     // Hard scenes: some targets packed side by side in a row, as stock is put away.
     let mut row: Option<(f32, f32, f32, usize)> = None;
     for (k, &sku) in items.iter().enumerate() {
         let sk = &spec.skus[sku];
         let scale = zoom * rng.random_range(0.93..1.07);
         let radius = (sk.half[0] * sk.half[1]).sqrt() * 1.15 * scale;
-        let (cx, cy, angle) = if hard {
+        let (cx, cy, angle) = if let Some(heaps) = &heaps {
+            let (x, y) = heaps.position(floor, radius, rng);
+            (x, y, random_angle(rng))
+        } else if hard {
             let same_as_prev = k > 0 && items[k - 1] == sku;
             match row {
                 Some((x, y, a, prev)) if same_as_prev && prev == sku && rng.random_bool(0.7) => {
@@ -244,6 +251,63 @@ fn place<R: Rng>(
         });
     }
     placed
+}
+
+/// Where the items of a heaped scene go: one to three heap centres on the floor, each item near one of
+/// them (a Gaussian spread of about an item's size, so that neighbours overlap by a third to a half).
+struct Heaps {
+    centres: Vec<(f32, f32)>,
+    spread: f32,
+}
+
+impl Heaps {
+    fn draw<R: Rng>(
+        spec: &SceneSpec,
+        items: &[usize],
+        floor: &bin::Floor,
+        zoom: f32,
+        rng: &mut R,
+    ) -> Heaps {
+        let mean_radius = items
+            .iter()
+            .map(|&k| (spec.skus[k].half[0] * spec.skus[k].half[1]).sqrt() * zoom)
+            .sum::<f32>()
+            / items.len().max(1) as f32;
+        let n = rng.random_range(1..=3usize);
+        let margin = (1.5 * mean_radius)
+            .min((floor.x1 - floor.x0) * 0.3)
+            .min((floor.y1 - floor.y0) * 0.3);
+        let centres = (0..n)
+            .map(|_| {
+                (
+                    rng.random_range(floor.x0 + margin..=floor.x1 - margin),
+                    rng.random_range(floor.y0 + margin..=floor.y1 - margin),
+                )
+            })
+            .collect();
+        // Fewer heaps hold more items each, so they spread wider.
+        let per_heap = items.len() as f32 / n as f32;
+        Heaps {
+            centres,
+            spread: mean_radius * rng.random_range(0.55..0.85) * per_heap.sqrt(),
+        }
+    }
+
+    /// A point near one of the centres, kept on the floor.
+    fn position<R: Rng>(&self, floor: &bin::Floor, radius: f32, rng: &mut R) -> (f32, f32) {
+        let (x, y) = self.centres[rng.random_range(0..self.centres.len())];
+        // Box-Muller: two independent standard normals.
+        let u: f32 = rng.random_range(f32::EPSILON..1.0);
+        let t: f32 = rng.random_range(0.0..std::f32::consts::TAU);
+        let r = (-2.0 * u.ln()).sqrt() * self.spread;
+        let m = (radius * 0.5)
+            .min((floor.x1 - floor.x0) * 0.45)
+            .min((floor.y1 - floor.y0) * 0.45);
+        (
+            (x + r * t.cos()).clamp(floor.x0 + m, floor.x1 - m),
+            (y + r * t.sin()).clamp(floor.y0 + m, floor.y1 - m),
+        )
+    }
 }
 
 pub fn render<R: Rng>(spec: &SceneSpec, rng: &mut R) -> Result<Scene> {
