@@ -168,9 +168,7 @@ fn place<R: Rng>(
     } * s;
     let mut placed: Vec<Placed> = Vec::new();
     let in_floor = |rng: &mut R, r: f32| {
-        let m = (r * 0.5)
-            .min((floor.x1 - floor.x0) * 0.45)
-            .min((floor.y1 - floor.y0) * 0.45);
+        let m = floor_margin(floor, r);
         (
             rng.random_range(floor.x0 + m..=floor.x1 - m),
             rng.random_range(floor.y0 + m..=floor.y1 - m),
@@ -253,6 +251,13 @@ fn place<R: Rng>(
     placed
 }
 
+/// How far inside the floor's edges an item of `radius` is centred.
+fn floor_margin(floor: &bin::Floor, radius: f32) -> f32 {
+    (radius * 0.5)
+        .min((floor.x1 - floor.x0) * 0.45)
+        .min((floor.y1 - floor.y0) * 0.45)
+}
+
 /// Where the items of a heaped scene go: one to three heap centres on the floor, each item near one of
 /// them (a Gaussian spread of about an item's size, so that neighbours overlap by a third to a half).
 struct Heaps {
@@ -296,13 +301,11 @@ impl Heaps {
     /// A point near one of the centres, kept on the floor.
     fn position<R: Rng>(&self, floor: &bin::Floor, radius: f32, rng: &mut R) -> (f32, f32) {
         let (x, y) = self.centres[rng.random_range(0..self.centres.len())];
-        // Box-Muller: two independent standard normals.
+        // An isotropic 2-D Gaussian offset: Box-Muller's radius and a uniform angle.
         let u: f32 = rng.random_range(f32::EPSILON..1.0);
         let t: f32 = rng.random_range(0.0..std::f32::consts::TAU);
         let r = (-2.0 * u.ln()).sqrt() * self.spread;
-        let m = (radius * 0.5)
-            .min((floor.x1 - floor.x0) * 0.45)
-            .min((floor.y1 - floor.y0) * 0.45);
+        let m = floor_margin(floor, radius);
         (
             (x + r * t.cos()).clamp(floor.x0 + m, floor.x1 - m),
             (y + r * t.sin()).clamp(floor.y0 + m, floor.y1 - m),
