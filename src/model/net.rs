@@ -225,7 +225,16 @@ impl SkuPatchNet {
             decoder,
             mask_refine: cfg
                 .mask_refine
-                .map(|r| MaskRefiner::new(vb.pp(mask_refine::PREFIX), r, d, channels[0], cfg.mask))
+                .map(|r| {
+                    MaskRefiner::new(
+                        vb.pp(mask_refine::PREFIX),
+                        r,
+                        d,
+                        channels[0],
+                        2 * cfg.num_levels,
+                        cfg.mask,
+                    )
+                })
                 .transpose()?,
             n_to_1: NToOne::new(vb.pp("n_to_1"), d, cfg.heads, cfg.num_levels)?,
             pos_cache: Arc::default(),
@@ -517,13 +526,15 @@ impl SkuPatchNet {
     }
 
     /// The items' pyramid maps -> image tokens per level: the patch-similarity prior and the colour
-    /// match against each item's palette applied, with their position encodings.
+    /// match against each item's palette applied, with their position encodings; and, for a
+    /// refinement head that reads them, the prior's similarity features of the finest level
+    /// `[B, h*w, 2 * levels]`.
     fn image_levels(
         &self,
         maps: &[Tensor],
         scene: &SceneColours,
         items: &Items,
-    ) -> Result<Vec<ImageLevel>> {
+    ) -> Result<(Vec<ImageLevel>, Option<Tensor>)> {
         let d = self.cfg.d_model;
         let b = items.scene_of.len();
         let device = maps[0].device();
@@ -532,7 +543,13 @@ impl SkuPatchNet {
             .as_ref()
             .map(|p| p.keys(items.patch))
             .transpose()?;
-        maps.iter()
+        let keep_finest = self
+            .mask_refine
+            .as_ref()
+            .is_some_and(|r| r.config().similarity);
+        let mut finest = None;
+        let levels = maps
+            .iter()
             .enumerate()
             .map(|(l, m)| {
                 let (_, _, h, w) = m.dims4()?;
@@ -541,7 +558,13 @@ impl SkuPatchNet {
                     .broadcast_add(&self.level_embed.get(l)?)?;
                 let mut tokens = m.reshape((b, d, h * w))?.transpose(1, 2)?.contiguous()?;
                 if let (Some(prior), Some(keys)) = (&self.similarity, &keys) {
-                    tokens = prior.forward(&tokens, keys)?;
+                    if l == 0 && keep_finest {
+                        let (t, f) = prior.forward_with_features(&tokens, keys)?;
+                        tokens = t;
+                        finest = Some(f);
+                    } else {
+                        tokens = prior.forward(&tokens, keys)?;
+                    }
                 }
                 if let (Some(cm), Some(means)) = (&self.colour_match, scene.means.get(l)) {
                     let cells = ColourMatch::cells(means, h, w)?;
@@ -554,7 +577,8 @@ impl SkuPatchNet {
                 }
                 Ok(ImageLevel { tokens, h, w, pos })
             })
-            .collect()
+            .collect::<Result<Vec<_>>>()?;
+        Ok((levels, finest))
     }
 
     /// Two-stage selection (the top-scored encoder tokens seed the queries) or the learned reference
@@ -612,7 +636,7 @@ impl SkuPatchNet {
             patch: &patch,
             palettes: &palettes,
         };
-        let image = crate::stage!("image tokens", {
+        let (image, similarity) = crate::stage!("image tokens", {
             let maps = per_item(&features.maps, scene_of, s)?;
             self.image_levels(&maps, &features.colours, &items)
         })?;
@@ -665,6 +689,7 @@ impl SkuPatchNet {
                     head.forward(&RefineInput {
                         fine: &out.fused[0],
                         fine_hw: (state.image[0].h, state.image[0].w),
+                        similarity: similarity.as_ref(),
                         trunk: &px.trunk,
                         image: &px.image,
                         raw: &px.raw,
