@@ -849,7 +849,6 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
             expand: 1.2,
             palette: true,
             others: true,
-            similarity: true,
         }),
         ..ModelConfig::tiny()
     };

@@ -608,7 +608,6 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
             expand: 1.2,
             palette: true,
             others: true,
-            similarity: true,
         }),
         ..test_model()
     });

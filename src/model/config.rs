@@ -227,12 +227,6 @@ impl ModelConfig {
                         .into(),
                 );
             }
-            if r.similarity && !self.similarity_prior {
-                return Err(
-                    "mask_refine.similarity reads the patch-similarity prior: it needs similarity_prior"
-                        .into(),
-                );
-            }
         }
         Ok(())
     }

@@ -46,12 +46,6 @@ pub struct MaskRefineConfig {
     /// inputs: the cue that splits two touching instances of one SKU. Absent in older heads: off.
     #[serde(default)]
     pub others: bool,
-    /// The patch-similarity prior's features of the finest level ([`crate::model::similarity`]:
-    /// max and mean cosine similarity of the image token to the SKU's patch tokens, per patch level)
-    /// as more inputs: which cells look like the SKU, the cue that cuts an occluding item of another
-    /// look out of the mask. Needs a network with the prior. Absent in older heads: off.
-    #[serde(default)]
-    pub similarity: bool,
 }
 
 impl Default for MaskRefineConfig {
@@ -64,7 +58,6 @@ impl Default for MaskRefineConfig {
             // Stages 10 and 11 (`--preset cpu --mask-refine`) ran without it; configs/cpu_stage12.json
             // turns it on.
             others: false,
-            similarity: false,
         }
     }
 }
@@ -92,9 +85,6 @@ pub struct RefineInput<'a> {
     /// `[B, h*w, d]` fused finest pyramid level after the decoder.
     pub fine: &'a Tensor,
     pub fine_hw: (usize, usize),
-    /// `[B, h*w, F]` the similarity prior's features at the finest level, on the same grid as
-    /// `fine` (read by a head with `similarity` on).
-    pub similarity: Option<&'a Tensor>,
     /// Per scene (item i looks at scene `scene_of[i]`): `[S, C_t, H_t, W_t]` finest trunk map.
     pub trunk: &'a Tensor,
     /// `[S, 3, H, W]` the normalised input canvas.
@@ -258,8 +248,6 @@ pub struct MaskRefiner {
     palette_proj: Option<Linear>,
     /// Other-instance features -> `channels`, added to `mix`; zero at first, like `palette_proj`.
     others_proj: Option<Linear>,
-    /// Similarity-prior features -> `channels`, added to `mix`; zero at first, like `palette_proj`.
-    similarity_proj: Option<Linear>,
     /// `[M, R*R]` the DCT decoder, for the other queries' masks (heads with `others`).
     mask_basis: Option<(Tensor, usize)>,
     convs: Vec<Conv3x3>,
@@ -295,14 +283,11 @@ fn grid_basis(
 }
 
 impl MaskRefiner {
-    /// `similarity_features`: the width of the similarity prior's features (2 per patch level), read
-    /// when `cfg.similarity` is on.
     pub fn new(
         vb: VarBuilder,
         cfg: MaskRefineConfig,
         dim: usize,
         trunk_channels: usize,
-        similarity_features: usize,
         mask: MaskCodecConfig,
     ) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::msg)?;
@@ -334,17 +319,6 @@ impl MaskRefiner {
                 Some(linear_const(
                     vb.pp("others_proj"),
                     other_instances::FEATURES,
-                    c,
-                    0.0,
-                    0.0,
-                )?)
-            } else {
-                None
-            },
-            similarity_proj: if cfg.similarity {
-                Some(linear_const(
-                    vb.pp("similarity_proj"),
-                    similarity_features,
                     c,
                     0.0,
                     0.0,
@@ -502,11 +476,9 @@ impl MaskRefiner {
         }
         let parts = chunking::in_pieces(b, chunking::REFINE_ITEMS_PER_PASS, |start, len| {
             let rows = |t: &Tensor| t.narrow(0, start, len);
-            let similarity = x.similarity.map(rows).transpose()?;
             let part = RefineInput {
                 fine: &rows(x.fine)?,
                 fine_hw: x.fine_hw,
-                similarity: similarity.as_ref(),
                 trunk: x.trunk,
                 image: x.image,
                 raw: x.raw,
@@ -669,16 +641,6 @@ impl MaskRefiner {
             Some(_) => Some(self.others_input(x, &picked, t, &points)?),
             None => None,
         };
-        let similarity = match (&self.similarity_proj, x.similarity) {
-            (Some(_), Some(f)) => {
-                let width = f.dim(2)?;
-                Some(bilinear_sample(&f.detach(), fh, fw, &points)?.reshape((n, g * g, width))?)
-            }
-            (Some(_), None) => candle_core::bail!(
-                "mask refinement: this head reads the similarity prior, which the network lacks"
-            ),
-            (None, _) => None,
-        };
         let deltas = chunking::in_pieces(n, chunking::REFINE_QUERIES_PER_CONV, |start, len| {
             let part = stacked.narrow(0, start, len)?;
             let mut h = self.mix.forward(&part)?;
@@ -687,9 +649,6 @@ impl MaskRefiner {
             }
             if let (Some(proj), Some(o)) = (&self.others_proj, &others) {
                 h = (h + proj.forward(&o.narrow(0, start, len)?)?)?;
-            }
-            if let (Some(proj), Some(f)) = (&self.similarity_proj, &similarity) {
-                h = (h + proj.forward(&f.narrow(0, start, len)?)?)?;
             }
             let mut h = h.relu()?.reshape((len, g, g, c))?;
             for conv in &self.convs {
@@ -715,20 +674,9 @@ mod tests {
     use candle_core::Device;
     use candle_nn::VarMap;
 
-    /// The similarity prior's width in these tests (three patch levels).
-    const SIMILARITY_FEATURES: usize = 6;
-
     fn head(vm: &VarMap, cfg: MaskRefineConfig) -> MaskRefiner {
         let vb = VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu);
-        MaskRefiner::new(
-            vb,
-            cfg,
-            16,
-            8,
-            SIMILARITY_FEATURES,
-            MaskCodecConfig::default(),
-        )
-        .unwrap()
+        MaskRefiner::new(vb, cfg, 16, 8, MaskCodecConfig::default()).unwrap()
     }
 
     #[test]
@@ -754,7 +702,6 @@ mod tests {
         let out = h.forward(&RefineInput {
             fine: &Tensor::zeros((1, 36, 16), DType::F32, &dev)?,
             fine_hw: (6, 6),
-            similarity: None,
             trunk: &Tensor::zeros((1, 8, 12, 12), DType::F32, &dev)?,
             image: &Tensor::zeros((1, 3, 48, 48), DType::F32, &dev)?,
             raw: &Tensor::zeros((1, 3, 48, 48), DType::F32, &dev)?,
@@ -773,20 +720,15 @@ mod tests {
 
     #[test]
     fn untrained_head_is_the_dct_mask_on_the_enlarged_region() -> Result<()> {
-        // With and without the palette, other-instance and similarity inputs (the first refinement
-        // checkpoints have none of them).
-        for (palette, others, similarity) in [
-            (false, false, false),
-            (true, false, false),
-            (true, true, false),
-            (true, true, true),
-        ] {
-            untrained_head_case(palette, others, similarity)?;
+        // With and without the palette and other-instance inputs (the first refinement checkpoints
+        // have neither).
+        for (palette, others) in [(false, false), (true, false), (true, true)] {
+            untrained_head_case(palette, others)?;
         }
         Ok(())
     }
 
-    fn untrained_head_case(palette: bool, others: bool, similarity: bool) -> Result<()> {
+    fn untrained_head_case(palette: bool, others: bool) -> Result<()> {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let cfg = MaskRefineConfig {
@@ -795,14 +737,12 @@ mod tests {
             expand: 1.25,
             palette,
             others,
-            similarity,
         };
         let h = head(&vm, cfg);
         assert_eq!(
             vm.all_vars().len(),
-            14 + 2 * usize::from(palette) + 2 * usize::from(others) + 2 * usize::from(similarity)
+            14 + 2 * usize::from(palette) + 2 * usize::from(others)
         );
-        let prior = Tensor::rand(-1f32, 1.0, (1, 36, SIMILARITY_FEATURES), &dev)?;
         let codec = MaskCodec::new(MaskCodecConfig::default());
         // Query 0: the whole box; query 1: its left half.
         let full = codec.encode(&vec![1.0; 64 * 64]);
@@ -817,7 +757,6 @@ mod tests {
         let out = h.forward(&RefineInput {
             fine: &Tensor::randn(0f32, 1.0, (1, 36, 16), &dev)?,
             fine_hw: (6, 6),
-            similarity: Some(&prior),
             trunk: &Tensor::randn(0f32, 1.0, (1, 8, 12, 12), &dev)?,
             image: &Tensor::randn(0f32, 1.0, (1, 3, 48, 48), &dev)?,
             raw: &Tensor::rand(0f32, 255.0, (1, 3, 48, 48), &dev)?,
@@ -846,71 +785,6 @@ mod tests {
         assert!(p(1, 10, 4) > 0.97 && p(1, 10, 15) > 0.97);
         // Slot 0 is query 1 (left half): left inside, right outside.
         assert!(p(0, 10, 4) > 0.9 && p(0, 10, 15) < 0.1);
-        Ok(())
-    }
-
-    /// A head that reads the similarity prior refuses to run without it, and once its projection
-    /// has weights the prior moves the masks.
-    #[test]
-    fn similarity_input_is_required_and_reaches_the_mask() -> Result<()> {
-        let dev = Device::Cpu;
-        let vm = VarMap::new();
-        let h = head(
-            &vm,
-            MaskRefineConfig {
-                grid: 8,
-                channels: 4,
-                similarity: true,
-                ..Default::default()
-            },
-        );
-        for (name, var) in vm.data().lock().unwrap().iter() {
-            if name.starts_with("similarity_proj.weight") || name.starts_with("out.weight") {
-                var.set(&var.ones_like()?)?;
-            }
-        }
-        let codec = MaskCodec::new(MaskCodecConfig::default());
-        let coeffs = Tensor::from_vec(codec.encode(&vec![1.0; 64 * 64]), (1, 1, 256), &dev)?;
-        let (fine, trunk) = (
-            Tensor::randn(0f32, 1.0, (1, 36, 16), &dev)?,
-            Tensor::randn(0f32, 1.0, (1, 8, 12, 12), &dev)?,
-        );
-        let (image, raw) = (
-            Tensor::randn(0f32, 1.0, (1, 3, 48, 48), &dev)?,
-            Tensor::rand(0f32, 255.0, (1, 3, 48, 48), &dev)?,
-        );
-        let palettes = [Tensor::rand(0f32, 1.0, (5, 3), &dev)?];
-        let objects = Tensor::randn(0f32, 1.0, (1, 1, 16), &dev)?;
-        let boxes = Tensor::from_slice(&[0.5f32, 0.5, 0.4, 0.4], (1, 1, 4), &dev)?;
-        let scores = Tensor::from_slice(&[0.9f32], (1, 1), &dev)?;
-        let query = Tensor::from_slice(&[0u32], (1, 1), &dev)?;
-        let run = |similarity: Option<&Tensor>| {
-            h.forward(&RefineInput {
-                fine: &fine,
-                fine_hw: (6, 6),
-                similarity,
-                trunk: &trunk,
-                image: &image,
-                raw: &raw,
-                scene_of: &[0],
-                palettes: &palettes,
-                objects: &objects,
-                boxes: &boxes,
-                coeffs: &coeffs,
-                scores: &scores,
-                query: &query,
-                min_score: 0.0,
-            })
-        };
-        let err = run(None).unwrap_err().to_string();
-        assert!(err.contains("similarity prior"), "{err}");
-        let low = Tensor::full(-1f32, (1, 36, SIMILARITY_FEATURES), &dev)?;
-        let high = Tensor::full(1f32, (1, 36, SIMILARITY_FEATURES), &dev)?;
-        let diff = (run(Some(&high))?.logits - run(Some(&low))?.logits)?
-            .abs()?
-            .max_all()?
-            .to_scalar::<f32>()?;
-        assert!(diff > 0.1, "similarity moved the logits by {diff}");
         Ok(())
     }
 

@@ -225,16 +225,7 @@ impl SkuPatchNet {
             decoder,
             mask_refine: cfg
                 .mask_refine
-                .map(|r| {
-                    MaskRefiner::new(
-                        vb.pp(mask_refine::PREFIX),
-                        r,
-                        d,
-                        channels[0],
-                        2 * cfg.num_levels,
-                        cfg.mask,
-                    )
-                })
+                .map(|r| MaskRefiner::new(vb.pp(mask_refine::PREFIX), r, d, channels[0], cfg.mask))
                 .transpose()?,
             n_to_1: NToOne::new(vb.pp("n_to_1"), d, cfg.heads, cfg.num_levels)?,
             pos_cache: Arc::default(),
@@ -526,15 +517,13 @@ impl SkuPatchNet {
     }
 
     /// The items' pyramid maps -> image tokens per level: the patch-similarity prior and the colour
-    /// match against each item's palette applied, with their position encodings; and, for a
-    /// refinement head that reads them, the prior's similarity features of the finest level
-    /// `[B, h*w, 2 * levels]`.
+    /// match against each item's palette applied, with their position encodings.
     fn image_levels(
         &self,
         maps: &[Tensor],
         scene: &SceneColours,
         items: &Items,
-    ) -> Result<(Vec<ImageLevel>, Option<Tensor>)> {
+    ) -> Result<Vec<ImageLevel>> {
         let d = self.cfg.d_model;
         let b = items.scene_of.len();
         let device = maps[0].device();
@@ -543,13 +532,7 @@ impl SkuPatchNet {
             .as_ref()
             .map(|p| p.keys(items.patch))
             .transpose()?;
-        let keep_finest = self
-            .mask_refine
-            .as_ref()
-            .is_some_and(|r| r.config().similarity);
-        let mut finest = None;
-        let levels = maps
-            .iter()
+        maps.iter()
             .enumerate()
             .map(|(l, m)| {
                 let (_, _, h, w) = m.dims4()?;
@@ -558,13 +541,7 @@ impl SkuPatchNet {
                     .broadcast_add(&self.level_embed.get(l)?)?;
                 let mut tokens = m.reshape((b, d, h * w))?.transpose(1, 2)?.contiguous()?;
                 if let (Some(prior), Some(keys)) = (&self.similarity, &keys) {
-                    if l == 0 && keep_finest {
-                        let (t, f) = prior.forward_with_features(&tokens, keys)?;
-                        tokens = t;
-                        finest = Some(f);
-                    } else {
-                        tokens = prior.forward(&tokens, keys)?;
-                    }
+                    tokens = prior.forward(&tokens, keys)?;
                 }
                 if let (Some(cm), Some(means)) = (&self.colour_match, scene.means.get(l)) {
                     let cells = ColourMatch::cells(means, h, w)?;
@@ -577,8 +554,7 @@ impl SkuPatchNet {
                 }
                 Ok(ImageLevel { tokens, h, w, pos })
             })
-            .collect::<Result<Vec<_>>>()?;
-        Ok((levels, finest))
+            .collect()
     }
 
     /// Two-stage selection (the top-scored encoder tokens seed the queries) or the learned reference
@@ -636,7 +612,7 @@ impl SkuPatchNet {
             patch: &patch,
             palettes: &palettes,
         };
-        let (image, similarity) = crate::stage!("image tokens", {
+        let image = crate::stage!("image tokens", {
             let maps = per_item(&features.maps, scene_of, s)?;
             self.image_levels(&maps, &features.colours, &items)
         })?;
@@ -689,7 +665,6 @@ impl SkuPatchNet {
                     head.forward(&RefineInput {
                         fine: &out.fused[0],
                         fine_hw: (state.image[0].h, state.image[0].w),
-                        similarity: similarity.as_ref(),
                         trunk: &px.trunk,
                         image: &px.image,
                         raw: &px.raw,

@@ -82,19 +82,9 @@ impl SimilarityPrior {
 
     /// `image` tokens plus the prior's embedding of their similarity features.
     pub fn forward(&self, image: &Tensor, keys: &PatchKeys) -> Result<Tensor> {
-        Ok(self.forward_with_features(image, keys)?.0)
-    }
-
-    /// [`Self::forward`] and the similarity features it embedded ([`Self::features`]), for a reader
-    /// that wants them per position (the mask refinement head).
-    pub fn forward_with_features(
-        &self,
-        image: &Tensor,
-        keys: &PatchKeys,
-    ) -> Result<(Tensor, Tensor)> {
         let f = self.features(image, keys)?;
         let delta = self.out.forward(&self.hidden.forward(&f)?.relu()?)?;
-        Ok(((image + delta)?, f))
+        image + delta
     }
 }
 
