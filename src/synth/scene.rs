@@ -259,7 +259,8 @@ fn floor_margin(floor: &bin::Floor, radius: f32) -> f32 {
 }
 
 /// Where the items of a heaped scene go: one to three heap centres on the floor, each item near one of
-/// them (a Gaussian spread of about an item's size, so that neighbours overlap by a third to a half).
+/// them (a Gaussian spread that grows with the items' size and the heap's item count; the visible
+/// fractions it gives are in docs/DATA.md).
 struct Heaps {
     centres: Vec<(f32, f32)>,
     spread: f32,
