@@ -167,20 +167,14 @@ fn place<R: Rng>(
         rng.random_range(0.85..1.3)
     } * s;
     let mut placed: Vec<Placed> = Vec::new();
-    let in_floor = |rng: &mut R, r: f32| {
-        let m = floor_margin(floor, r);
-        (
-            rng.random_range(floor.x0 + m..=floor.x1 - m),
-            rng.random_range(floor.y0 + m..=floor.y1 - m),
-        )
-    };
+    let in_floor = |rng: &mut R, r: f32| point_on_floor(floor, floor_margin(floor, r), rng);
     let heaps = (hard && spec.heaped).then(|| Heaps::draw(spec, items, floor, zoom, rng));
     // Hard scenes: some targets packed side by side in a row, as stock is put away.
     let mut row: Option<(f32, f32, f32, usize)> = None;
     for (k, &sku) in items.iter().enumerate() {
         let sk = &spec.skus[sku];
         let scale = zoom * rng.random_range(0.93..1.07);
-        let radius = (sk.half[0] * sk.half[1]).sqrt() * 1.15 * scale;
+        let radius = footprint(sk) * 1.15 * scale;
         let (cx, cy, angle) = if let Some(heaps) = &heaps {
             let (x, y) = heaps.position(floor, radius, rng);
             (x, y, random_angle(rng))
@@ -251,6 +245,19 @@ fn place<R: Rng>(
     placed
 }
 
+/// An item's size at scale 1: the geometric mean of its half extents.
+fn footprint(sku: &Sku) -> f32 {
+    (sku.half[0] * sku.half[1]).sqrt()
+}
+
+/// A uniform point on the floor at least `margin` inside its edges.
+fn point_on_floor<R: Rng>(floor: &bin::Floor, margin: f32, rng: &mut R) -> (f32, f32) {
+    (
+        rng.random_range(floor.x0 + margin..=floor.x1 - margin),
+        rng.random_range(floor.y0 + margin..=floor.y1 - margin),
+    )
+}
+
 /// How far inside the floor's edges an item of `radius` is centred.
 fn floor_margin(floor: &bin::Floor, radius: f32) -> f32 {
     (radius * 0.5)
@@ -276,21 +283,14 @@ impl Heaps {
     ) -> Heaps {
         let mean_radius = items
             .iter()
-            .map(|&k| (spec.skus[k].half[0] * spec.skus[k].half[1]).sqrt() * zoom)
+            .map(|&k| footprint(&spec.skus[k]) * zoom)
             .sum::<f32>()
             / items.len().max(1) as f32;
         let n = rng.random_range(1..=3usize);
         let margin = (1.5 * mean_radius)
             .min((floor.x1 - floor.x0) * 0.3)
             .min((floor.y1 - floor.y0) * 0.3);
-        let centres = (0..n)
-            .map(|_| {
-                (
-                    rng.random_range(floor.x0 + margin..=floor.x1 - margin),
-                    rng.random_range(floor.y0 + margin..=floor.y1 - margin),
-                )
-            })
-            .collect();
+        let centres = (0..n).map(|_| point_on_floor(floor, margin, rng)).collect();
         // Fewer heaps hold more items each, so they spread wider.
         let per_heap = items.len() as f32 / n as f32;
         Heaps {
