@@ -103,8 +103,8 @@ fn main() -> Result<()> {
     let grid = Var::randn(0f32, 1.0, (40, 32, 32, 32), &dev)?;
     row(
         "im2col 3x3 [40, 32, 32, 32]",
-        fwd_bwd(iters, &grid, conv3x3::im2col_reference),
-        fwd_bwd(iters, &grid, conv3x3::im2col),
+        fwd_bwd(iters, &grid, |x| conv3x3::im2col_reference(x, 1)),
+        fwd_bwd(iters, &grid, |x| conv3x3::im2col(x, 1)),
     );
     Ok(())
 }

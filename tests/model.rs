@@ -849,6 +849,8 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
             expand: 1.2,
             palette: true,
             others: true,
+            // The dilated context convs' taps reach across the whole 8-cell grid.
+            context: 2,
         }),
         ..ModelConfig::tiny()
     };

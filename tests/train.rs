@@ -608,6 +608,7 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
             expand: 1.2,
             palette: true,
             others: true,
+            context: 1,
         }),
         ..test_model()
     });

@@ -1,5 +1,5 @@
-//! 3x3 convolution (zero padding, stride 1) on channels-last maps `[n, G, G, C]`, the refinement
-//! head's conv stack: the nine shifted neighbourhoods of each pixel side by side (im2col), then one
+//! 3x3 convolution (zero padding, stride 1, optional dilation) on channels-last maps `[n, G, G, C]`,
+//! the refinement head's conv stack: the nine shifted neighbourhoods of each pixel side by side (im2col), then one
 //! matmul. candle's CPU conv2d backward is a transposed convolution, slow at these sizes
 //! (docs/TRAINING.md, "Speed"). im2col is one graph node with its own backward (col2im); the
 //! reference builds the same columns from pads, narrows and a concatenation (differentiable through
@@ -19,21 +19,40 @@ use crate::model::sampling::with_f32;
 pub struct Conv3x3 {
     /// `9 * c_in -> c_out`, input order (dy, dx, channel).
     proj: Linear,
+    /// Taps `dilation` pixels apart (1: a plain 3x3), padding as wide, so the map keeps its size.
+    dilation: usize,
 }
 
 impl Conv3x3 {
     pub fn new(vb: VarBuilder, c_in: usize, c_out: usize) -> Result<Self> {
         Ok(Self {
             proj: linear(vb, 9 * c_in, c_out)?,
+            dilation: 1,
+        })
+    }
+
+    /// A dilated convolution whose weights start at zero (a residual branch that begins as nothing).
+    pub fn dilated_zero(
+        vb: VarBuilder,
+        c_in: usize,
+        c_out: usize,
+        dilation: usize,
+    ) -> Result<Self> {
+        if dilation == 0 {
+            candle_core::bail!("conv3x3: dilation must be positive");
+        }
+        Ok(Self {
+            proj: crate::model::attention::linear_const(vb, 9 * c_in, c_out, 0.0, 0.0)?,
+            dilation,
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (n, h, w, _) = x.dims4()?;
         let cols = if fused::fused_applies(x) {
-            im2col(x)?
+            im2col(x, self.dilation)?
         } else {
-            im2col_reference(x)?
+            im2col_reference(x, self.dilation)?
         };
         let out = self.proj.forward(&cols)?;
         out.reshape((n, h, w, out.dim(1)?))
@@ -52,38 +71,47 @@ pub fn conv3x3_with_kernel(x: &Tensor, kernel: &Tensor, bias: Option<&Tensor>) -
         kernel.permute((0, 2, 3, 1))?.reshape((c_out, 9 * c_in))?,
         bias.cloned(),
     );
-    Conv3x3 { proj }.forward(x)
+    Conv3x3 { proj, dilation: 1 }.forward(x)
 }
 
 /// `[n, h, w, c]` -> `[n*h*w, 9c]` as one node with a col2im backward (f32 on the CPU).
-pub fn im2col(x: &Tensor) -> Result<Tensor> {
+pub fn im2col(x: &Tensor, dilation: usize) -> Result<Tensor> {
     x.contiguous()?
-        .apply_op1_arc(std::sync::Arc::new(Box::new(Im2col3x3)))
+        .apply_op1_arc(std::sync::Arc::new(Box::new(Im2col3x3 { dilation })))
 }
 
 /// `[n, h, w, c]` -> `[n*h*w, 9c]` with candle's differentiable ops (the reference of [`im2col`]).
-pub fn im2col_reference(x: &Tensor) -> Result<Tensor> {
+pub fn im2col_reference(x: &Tensor, dilation: usize) -> Result<Tensor> {
     let (n, h, w, c) = x.dims4()?;
-    let padded = x.pad_with_zeros(1, 1, 1)?.pad_with_zeros(2, 1, 1)?;
+    let d = dilation;
+    let padded = x.pad_with_zeros(1, d, d)?.pad_with_zeros(2, d, d)?;
     let mut shifted = Vec::with_capacity(9);
     for dy in 0..3 {
         for dx in 0..3 {
             // Contiguous pieces: candle concatenates non-contiguous ones along an inner axis
             // element by element (through a transpose), ten times slower.
-            shifted.push(padded.narrow(1, dy, h)?.narrow(2, dx, w)?.contiguous()?);
+            shifted.push(
+                padded
+                    .narrow(1, dy * d, h)?
+                    .narrow(2, dx * d, w)?
+                    .contiguous()?,
+            );
         }
     }
     Tensor::cat(&shifted, 3)?.reshape((n * h * w, 9 * c))
 }
 
-/// The source pixel of neighbour `d` (0..3) of position `p` in a line of `len`, if inside.
-fn neighbour(p: usize, d: usize, len: usize) -> Option<usize> {
-    (p + d).checked_sub(1).filter(|&s| s < len)
+/// The source pixel of neighbour `d` (0..3) of position `p` in a line of `len`, taps `dil` apart, if
+/// inside.
+fn neighbour(p: usize, d: usize, len: usize, dil: usize) -> Option<usize> {
+    (p + d * dil).checked_sub(dil).filter(|&s| s < len)
 }
 
-/// `[n, h, w, c]` -> `[n*h*w, 9c]`, each pixel's 3x3 neighbourhood in (dy, dx, channel) order, zeros
-/// outside the map.
-struct Im2col3x3;
+/// `[n, h, w, c]` -> `[n*h*w, 9c]`, each pixel's 3x3 neighbourhood (taps `dilation` apart) in
+/// (dy, dx, channel) order, zeros outside the map.
+struct Im2col3x3 {
+    dilation: usize,
+}
 
 impl CustomOp1 for Im2col3x3 {
     fn name(&self) -> &'static str {
@@ -96,6 +124,7 @@ impl CustomOp1 for Im2col3x3 {
             Some((a, b)) => &s.as_slice::<f32>()?[a..b],
             None => candle_core::bail!("im2col needs a contiguous input"),
         };
+        let dil = self.dilation;
         let mut cols = vec![0f32; n * h * w * 9 * c];
         if !cols.is_empty() {
             // One task per output image row: its w pixels' 9c columns.
@@ -104,13 +133,13 @@ impl CustomOp1 for Im2col3x3 {
                 .for_each(|(row, dst)| {
                     let (img, y) = (row / h, row % h);
                     for dy in 0..3 {
-                        let Some(sy) = neighbour(y, dy, h) else {
+                        let Some(sy) = neighbour(y, dy, h, dil) else {
                             continue;
                         };
                         let src = &v[(img * h + sy) * w * c..(img * h + sy + 1) * w * c];
                         for x in 0..w {
                             for dx in 0..3 {
-                                let Some(sx) = neighbour(x, dx, w) else {
+                                let Some(sx) = neighbour(x, dx, w, dil) else {
                                     continue;
                                 };
                                 let at = x * 9 * c + (dy * 3 + dx) * c;
@@ -128,28 +157,29 @@ impl CustomOp1 for Im2col3x3 {
             return Ok(None);
         }
         let (n, h, w, c) = x.dims4()?;
-        let dx = with_f32(grad, "im2col gradient", |g| col2im(g, (n, h, w, c)))?;
+        let dil = self.dilation;
+        let dx = with_f32(grad, "im2col gradient", |g| col2im(g, (n, h, w, c), dil))?;
         Ok(Some(Tensor::from_vec(dx, (n, h, w, c), x.device())?))
     }
 }
 
 /// The gradient of `[n, h, w, c]` from its columns' gradient `g` (`[n*h*w, 9c]`, [`Im2col3x3`]'s
-/// layout): each input pixel gathers every column it was copied into.
-fn col2im(g: &[f32], (n, h, w, c): (usize, usize, usize, usize)) -> Vec<f32> {
+/// layout, taps `dil` apart): each input pixel gathers every column it was copied into.
+fn col2im(g: &[f32], (n, h, w, c): (usize, usize, usize, usize), dil: usize) -> Vec<f32> {
     let mut dx = vec![0f32; n * h * w * c];
     if !dx.is_empty() {
         dx.par_chunks_mut(w * c).enumerate().for_each(|(row, dst)| {
             let (img, sy) = (row / h, row % h);
             for dy in 0..3 {
                 // The output row whose neighbour dy is this input row.
-                let Some(y) = (sy + 1).checked_sub(dy).filter(|&y| y < h) else {
+                let Some(y) = (sy + dil).checked_sub(dy * dil).filter(|&y| y < h) else {
                     continue;
                 };
                 let cols = &g[(img * h + y) * w * 9 * c..(img * h + y + 1) * w * 9 * c];
                 for sx in 0..w {
                     let out = &mut dst[sx * c..(sx + 1) * c];
                     for ddx in 0..3 {
-                        let Some(x) = (sx + 1).checked_sub(ddx).filter(|&x| x < w) else {
+                        let Some(x) = (sx + dil).checked_sub(ddx * dil).filter(|&x| x < w) else {
                             continue;
                         };
                         let at = x * 9 * c + (dy * 3 + ddx) * c;
@@ -202,10 +232,53 @@ mod tests {
                 conv.proj.weight().copy()?,
                 conv.proj.bias().map(|b| b.copy()).transpose()?,
             ),
+            dilation: 1,
         };
         let fast = plain.forward(&x)?;
         for got in [&graph, &fast] {
             assert!(max_diff(got, &want) < 1e-5);
+        }
+        Ok(())
+    }
+
+    /// A dilated convolution equals candle's conv2d with the same dilation and padding, on both
+    /// paths, and starts at zero.
+    #[test]
+    fn dilated_conv_equals_candle_conv2d() -> Result<()> {
+        let dev = Device::Cpu;
+        let (n, h, w, ci, co) = (2, 9, 11, 3, 4);
+        let x = Tensor::randn(0f32, 1.0, (n, h, w, ci), &dev)?;
+        for dilation in [2, 4] {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+            let zero = Conv3x3::dilated_zero(vb.pp("z"), ci, co, dilation)?;
+            assert_eq!(zero.forward(&x)?.abs()?.sum_all()?.to_scalar::<f32>()?, 0.0);
+            let weight = Tensor::randn(0f32, 1.0, (co, 9 * ci), &dev)?;
+            let bias = Tensor::randn(0f32, 1.0, co, &dev)?;
+            let kernel = weight
+                .reshape((co, 3, 3, ci))?
+                .permute((0, 3, 1, 2))?
+                .contiguous()?;
+            let cfg = candle_nn::Conv2dConfig {
+                padding: dilation,
+                dilation,
+                ..Default::default()
+            };
+            let want = candle_nn::Conv2d::new(kernel, Some(bias.clone()), cfg)
+                .forward(&x.permute((0, 3, 1, 2))?)?
+                .permute((0, 2, 3, 1))?;
+            let conv = Conv3x3 {
+                proj: Linear::new(weight.clone(), Some(bias.clone())),
+                dilation,
+            };
+            // The reference columns through the same projection.
+            let reference = conv
+                .proj
+                .forward(&im2col_reference(&x, dilation)?)?
+                .reshape((n, h, w, co))?;
+            for got in [conv.forward(&x)?, reference] {
+                assert!(max_diff(&got, &want) < 1e-4);
+            }
         }
         Ok(())
     }
@@ -239,13 +312,20 @@ mod tests {
     #[test]
     fn im2col_and_its_gradient_match_the_reference() -> Result<()> {
         let dev = Device::Cpu;
-        for (n, h, w, c) in [(2, 4, 6, 3), (1, 7, 3, 5), (1, 1, 1, 2)] {
+        for ((n, h, w, c), dilation) in [
+            ((2, 4, 6, 3), 1),
+            ((1, 7, 3, 5), 1),
+            ((1, 1, 1, 2), 1),
+            ((2, 9, 6, 3), 2),
+            ((1, 11, 13, 2), 4),
+            ((1, 3, 3, 2), 8),
+        ] {
             let x = Var::randn(0f32, 1.0, (n, h, w, c), &dev)?;
             let up = Tensor::randn(0f32, 1.0, (n * h * w, 9 * c), &dev)?;
             let op = x
                 .as_tensor()
-                .apply_op1_arc(std::sync::Arc::new(Box::new(Im2col3x3)))?;
-            let reference = im2col_reference(x.as_tensor())?;
+                .apply_op1_arc(std::sync::Arc::new(Box::new(Im2col3x3 { dilation })))?;
+            let reference = im2col_reference(x.as_tensor(), dilation)?;
             assert!(max_diff(&op, &reference) == 0.0);
             let go = grads_of(op, &up);
             let gr = grads_of(reference, &up);

@@ -26,6 +26,9 @@ use crate::model::sampling::{bilinear_sample, bilinear_sample_shared};
 /// Variable prefix of the head (`train --train-only` names it).
 pub const PREFIX: &str = "mask_refine";
 
+/// Context convs beyond this would dilate past any grid the config allows.
+const MAX_CONTEXT: usize = 6;
+
 /// Soft masks are clamped to this margin before the logit, so an empty or full DCT cell stays finite.
 const LOGIT_EPS: f64 = 1e-2;
 
@@ -46,6 +49,11 @@ pub struct MaskRefineConfig {
     /// inputs: the cue that splits two touching instances of one SKU. Absent in older heads: off.
     #[serde(default)]
     pub others: bool,
+    /// Residual 3x3 convs after the stack, dilated 2, 4, 8, ...: the context that says which of two
+    /// overlapping items lies on top, wider than the plain stack's 5 x 5 cells. Each starts at zero,
+    /// so a head trained without them starts from its own predictions. Absent in older heads: 0.
+    #[serde(default)]
+    pub context: usize,
 }
 
 impl Default for MaskRefineConfig {
@@ -58,6 +66,7 @@ impl Default for MaskRefineConfig {
             // Stages 10 and 11 (`--preset cpu --mask-refine`) ran without it; configs/cpu_stage12.json
             // turns it on.
             others: false,
+            context: 0,
         }
     }
 }
@@ -68,6 +77,12 @@ impl MaskRefineConfig {
             return Err(format!(
                 "mask_refine: grid {} must be in 4..=128, channels positive",
                 self.grid
+            ));
+        }
+        if self.context > MAX_CONTEXT {
+            return Err(format!(
+                "mask_refine: context {} must be at most {MAX_CONTEXT} dilated convs",
+                self.context
             ));
         }
         if !(self.expand >= 1.0 && self.expand <= 2.0) {
@@ -251,6 +266,8 @@ pub struct MaskRefiner {
     /// `[M, R*R]` the DCT decoder, for the other queries' masks (heads with `others`).
     mask_basis: Option<(Tensor, usize)>,
     convs: Vec<Conv3x3>,
+    /// Residual dilated convs after `convs` (config `context`).
+    context: Vec<Conv3x3>,
     /// `c -> 1`, zero at first (the head starts as the DCT mask).
     out: Linear,
     /// `[M, G*G]` DCT decoder sampled at the grid cells: coefficients -> the DCT mask on this head's
@@ -297,6 +314,9 @@ impl MaskRefiner {
         let convs = (0..2)
             .map(|i| Conv3x3::new(vb.pp(format!("conv.{i}")), c, c))
             .collect::<Result<_>>()?;
+        let context = (0..cfg.context)
+            .map(|i| Conv3x3::dilated_zero(vb.pp(format!("context.{i}")), c, c, 2 << i))
+            .collect::<Result<_>>()?;
         let codec = MaskCodec::new(mask);
         Ok(Self {
             cfg,
@@ -334,6 +354,7 @@ impl MaskRefiner {
                 None
             },
             convs,
+            context,
             out: linear_const(vb.pp("out"), c, 1, 0.0, 0.0)?,
             grid_basis: grid_basis(&codec, cfg.grid, cfg.expand, vb.device())?,
             cell_offsets: Tensor::from_vec(
@@ -654,6 +675,9 @@ impl MaskRefiner {
             for conv in &self.convs {
                 h = conv.forward(&h)?.relu()?;
             }
+            for conv in &self.context {
+                h = (&h + conv.forward(&h)?)?.relu()?;
+            }
             self.out.forward(&h.reshape((len * g * g, c))?)
         })?;
         let delta = Tensor::cat(&deltas, 0)?;
@@ -722,13 +746,19 @@ mod tests {
     fn untrained_head_is_the_dct_mask_on_the_enlarged_region() -> Result<()> {
         // With and without the palette and other-instance inputs (the first refinement checkpoints
         // have neither).
-        for (palette, others) in [(false, false), (true, false), (true, true)] {
-            untrained_head_case(palette, others)?;
+        // And with context convs, which start at zero.
+        for (palette, others, context) in [
+            (false, false, 0),
+            (true, false, 0),
+            (true, true, 0),
+            (true, true, 3),
+        ] {
+            untrained_head_case(palette, others, context)?;
         }
         Ok(())
     }
 
-    fn untrained_head_case(palette: bool, others: bool) -> Result<()> {
+    fn untrained_head_case(palette: bool, others: bool, context: usize) -> Result<()> {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let cfg = MaskRefineConfig {
@@ -737,11 +767,12 @@ mod tests {
             expand: 1.25,
             palette,
             others,
+            context,
         };
         let h = head(&vm, cfg);
         assert_eq!(
             vm.all_vars().len(),
-            14 + 2 * usize::from(palette) + 2 * usize::from(others)
+            14 + 2 * usize::from(palette) + 2 * usize::from(others) + 2 * context
         );
         let codec = MaskCodec::new(MaskCodecConfig::default());
         // Query 0: the whole box; query 1: its left half.
@@ -805,6 +836,10 @@ mod tests {
             },
             MaskRefineConfig {
                 expand: f32::NAN,
+                ..Default::default()
+            },
+            MaskRefineConfig {
+                context: 7,
                 ..Default::default()
             },
         ] {
