@@ -30,11 +30,9 @@ fn scores_of(
     scoring::scores(pred, score, colour_rescore.as_ref(), rows).unwrap()
 }
 
-/// A small trunk for fast tests: average pooling to strides 8/16/32 and a 1x1 conv per level, and
-/// a stride-4 map the same way.
+/// A small trunk for fast tests: average pooling to strides 8/16/32 and a 1x1 conv per level.
 struct StandIn {
     convs: Vec<candle_nn::Conv2d>,
-    stride4: candle_nn::Conv2d,
 }
 
 impl StandIn {
@@ -44,8 +42,7 @@ impl StandIn {
             .enumerate()
             .map(|(i, &c)| candle_nn::conv2d(3, c, 1, Default::default(), vb.pp(i)))
             .collect::<Result<_>>()?;
-        let stride4 = candle_nn::conv2d(3, 6, 1, Default::default(), vb.pp("s4"))?;
-        Ok(Self { convs, stride4 })
+        Ok(Self { convs })
     }
 }
 
@@ -56,13 +53,6 @@ impl Backbone for StandIn {
             .zip(&self.convs)
             .map(|(&s, conv)| conv.forward(&x.avg_pool2d(s)?)?.relu())
             .collect()
-    }
-    fn forward_with_stride4(&self, x: &Tensor) -> Result<(Vec<Tensor>, Option<Tensor>)> {
-        let fine = self.stride4.forward(&x.avg_pool2d(4)?)?.relu()?;
-        Ok((self.forward(x)?, Some(fine)))
-    }
-    fn stride4_channels(&self) -> Option<usize> {
-        Some(6)
     }
     fn out_channels(&self) -> Vec<usize> {
         vec![8, 12, 16]
@@ -861,7 +851,6 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
             others: true,
             // The dilated context convs' taps reach across the whole 8-cell grid.
             context: 2,
-            stride4: true,
         }),
         ..ModelConfig::tiny()
     };

@@ -609,7 +609,6 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
             palette: true,
             others: true,
             context: 1,
-            stride4: true,
         }),
         ..test_model()
     });

@@ -11,15 +11,6 @@ pub trait Backbone: Send + Sync {
     fn out_channels(&self) -> Vec<usize>;
     /// Stride (in input pixels) of each returned level, finest first.
     fn strides(&self) -> Vec<usize>;
-    /// [`Backbone::forward`]'s levels and the trunk's stride-4 map, for a mask head that reads edges
-    /// finer than the first level; a trunk without one returns `None` beside them.
-    fn forward_with_stride4(&self, x: &Tensor) -> Result<(Vec<Tensor>, Option<Tensor>)> {
-        Ok((self.forward(x)?, None))
-    }
-    /// Channels of that stride-4 map, if the trunk has one.
-    fn stride4_channels(&self) -> Option<usize> {
-        None
-    }
     /// Maps raw RGB values in [0, 255] (`[B, 3, H, W]`, f32) to the input this trunk was trained on.
     fn normalize(&self, rgb: &Tensor) -> Result<Tensor>;
 }

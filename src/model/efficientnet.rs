@@ -45,9 +45,6 @@ const STAGES: [Stage; 7] = [
 /// Stages whose last block output is returned by `forward_features` (strides 8, 16, 32).
 const FEATURE_STAGES: [usize; 3] = [2, 4, 6];
 
-/// The stage whose output is the stride-4 map (24 channels).
-const STRIDE4_STAGE: usize = 1;
-
 /// A convolution with its batch norm folded in: `y = conv(x, weight) + bias`.
 #[derive(Debug, Clone)]
 struct FoldedConv {
@@ -270,16 +267,6 @@ impl Backbone for EfficientNetLite0 {
         self.forward_features(x)
     }
 
-    fn forward_with_stride4(&self, x: &Tensor) -> Result<(Vec<Tensor>, Option<Tensor>)> {
-        let outs = self.run_stages(x)?;
-        let levels = FEATURE_STAGES.iter().map(|&i| outs[i].clone()).collect();
-        Ok((levels, Some(outs[STRIDE4_STAGE].clone())))
-    }
-
-    fn stride4_channels(&self) -> Option<usize> {
-        Some(STAGES[STRIDE4_STAGE].channels)
-    }
-
     fn out_channels(&self) -> Vec<usize> {
         FEATURE_STAGES.iter().map(|&i| STAGES[i].channels).collect()
     }
@@ -329,14 +316,6 @@ mod tests {
             for ((f, c), s) in feats.iter().zip([40, 112, 320]).zip([8, 16, 32]) {
                 assert_eq!(f.dims(), &[2, c, h.div_ceil(s), w.div_ceil(s)]);
             }
-            // The same levels with the stride-4 map beside them.
-            let (levels, fine) = model.forward_with_stride4(&x).unwrap();
-            assert_eq!(levels.len(), 3);
-            for (a, b) in levels.iter().zip(&feats) {
-                assert_eq!(a.dims(), b.dims());
-            }
-            assert_eq!(model.stride4_channels(), Some(24));
-            assert_eq!(fine.unwrap().dims(), &[2, 24, h.div_ceil(4), w.div_ceil(4)]);
         }
         let x = Tensor::zeros((1, 3, 32, 32), DType::F32, &Device::Cpu).unwrap();
         assert!(

@@ -54,19 +54,6 @@ pub struct MaskRefineConfig {
     /// so a head trained without them starts from its own predictions. Absent in older heads: 0.
     #[serde(default)]
     pub context: usize,
-    /// The trunk's stride-4 map as one more input (zero at first, like the palette's): edges finer
-    /// than the stride-8 map's. Needs a trunk that has one (EfficientNet-Lite0). Absent in older
-    /// heads: off.
-    #[serde(default)]
-    pub stride4: bool,
-}
-
-/// Channels of the trunk maps the head reads.
-#[derive(Clone, Copy, Debug)]
-pub struct TrunkChannels {
-    pub stride8: usize,
-    /// `None`: the trunk has no stride-4 map.
-    pub stride4: Option<usize>,
 }
 
 impl Default for MaskRefineConfig {
@@ -80,7 +67,6 @@ impl Default for MaskRefineConfig {
             // turns it on.
             others: false,
             context: 0,
-            stride4: false,
         }
     }
 }
@@ -116,8 +102,6 @@ pub struct RefineInput<'a> {
     pub fine_hw: (usize, usize),
     /// Per scene (item i looks at scene `scene_of[i]`): `[S, C_t, H_t, W_t]` finest trunk map.
     pub trunk: &'a Tensor,
-    /// Per scene `[S, C4, H4, W4]` the trunk's stride-4 map (read by a head with `stride4` on).
-    pub trunk4: Option<&'a Tensor>,
     /// `[S, 3, H, W]` the normalised input canvas.
     pub image: &'a Tensor,
     /// `[S, 3, H, W]` the same canvas, raw 0..255.
@@ -279,8 +263,6 @@ pub struct MaskRefiner {
     palette_proj: Option<Linear>,
     /// Other-instance features -> `channels`, added to `mix`; zero at first, like `palette_proj`.
     others_proj: Option<Linear>,
-    /// Stride-4 trunk features -> `channels`, added to `mix`; zero at first, like `palette_proj`.
-    trunk4_proj: Option<Linear>,
     /// `[M, R*R]` the DCT decoder, for the other queries' masks (heads with `others`).
     mask_basis: Option<(Tensor, usize)>,
     convs: Vec<Conv3x3>,
@@ -322,23 +304,10 @@ impl MaskRefiner {
         vb: VarBuilder,
         cfg: MaskRefineConfig,
         dim: usize,
-        trunk: TrunkChannels,
+        trunk_channels: usize,
         mask: MaskCodecConfig,
     ) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::msg)?;
-        let trunk4_proj = match (cfg.stride4, trunk.stride4) {
-            (false, _) => None,
-            (true, Some(c4)) => Some(linear_const(
-                vb.pp("trunk4_proj"),
-                c4,
-                cfg.channels,
-                0.0,
-                0.0,
-            )?),
-            (true, None) => candle_core::bail!(
-                "mask_refine.stride4 reads the trunk's stride-4 map, and this trunk has none"
-            ),
-        };
         let c = cfg.channels;
         // Fine features, trunk features, RGB, DCT logit.
         let c_in = 2 * c + 3 + 1;
@@ -353,8 +322,7 @@ impl MaskRefiner {
             cfg,
             fine_proj: linear(vb.pp("fine_proj"), dim, c)?,
             gate: linear(vb.pp("gate"), dim, c)?,
-            trunk_proj: linear(vb.pp("trunk_proj"), trunk.stride8, c)?,
-            trunk4_proj,
+            trunk_proj: linear(vb.pp("trunk_proj"), trunk_channels, c)?,
             mix: linear(vb.pp("mix"), c_in, c)?,
             palette_proj: if cfg.palette {
                 Some(linear_const(
@@ -533,7 +501,6 @@ impl MaskRefiner {
                 fine: &rows(x.fine)?,
                 fine_hw: x.fine_hw,
                 trunk: x.trunk,
-                trunk4: x.trunk4,
                 image: x.image,
                 raw: x.raw,
                 scene_of: x.scene_of.get(start..start + len).unwrap_or(&[]),
@@ -672,17 +639,6 @@ impl MaskRefiner {
         let (_, _, th, tw) = x.trunk.dims4()?;
         let trunk = bilinear_sample_shared(&x.trunk.detach(), th, tw, &points, x.scene_of)?;
         let trunk = self.trunk_proj.forward(&trunk)?.reshape((n, g * g, c))?;
-        let trunk4 = match (&self.trunk4_proj, x.trunk4) {
-            (Some(_), Some(t4)) => {
-                let (_, _, h4, w4) = t4.dims4()?;
-                let s = bilinear_sample_shared(&t4.detach(), h4, w4, &points, x.scene_of)?;
-                Some(s.reshape((n, g * g, s.dim(2)?))?)
-            }
-            (Some(_), None) => {
-                candle_core::bail!("mask refinement: this head reads the stride-4 trunk map")
-            }
-            _ => None,
-        };
         let (_, _, ih, iw) = x.image.dims4()?;
         let rgb = bilinear_sample_shared(&x.image.detach(), ih, iw, &points, x.scene_of)?
             .reshape((n, g * g, 3))?;
@@ -715,9 +671,6 @@ impl MaskRefiner {
             if let (Some(proj), Some(o)) = (&self.others_proj, &others) {
                 h = (h + proj.forward(&o.narrow(0, start, len)?)?)?;
             }
-            if let (Some(proj), Some(f)) = (&self.trunk4_proj, &trunk4) {
-                h = (h + proj.forward(&f.narrow(0, start, len)?)?)?;
-            }
             let mut h = h.relu()?.reshape((len, g, g, c))?;
             for conv in &self.convs {
                 h = conv.forward(&h)?.relu()?;
@@ -747,11 +700,7 @@ mod tests {
 
     fn head(vm: &VarMap, cfg: MaskRefineConfig) -> MaskRefiner {
         let vb = VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu);
-        let trunk = TrunkChannels {
-            stride8: 8,
-            stride4: Some(6),
-        };
-        MaskRefiner::new(vb, cfg, 16, trunk, MaskCodecConfig::default()).unwrap()
+        MaskRefiner::new(vb, cfg, 16, 8, MaskCodecConfig::default()).unwrap()
     }
 
     #[test]
@@ -778,7 +727,6 @@ mod tests {
             fine: &Tensor::zeros((1, 36, 16), DType::F32, &dev)?,
             fine_hw: (6, 6),
             trunk: &Tensor::zeros((1, 8, 12, 12), DType::F32, &dev)?,
-            trunk4: None,
             image: &Tensor::zeros((1, 3, 48, 48), DType::F32, &dev)?,
             raw: &Tensor::zeros((1, 3, 48, 48), DType::F32, &dev)?,
             scene_of: &[0],
@@ -798,25 +746,19 @@ mod tests {
     fn untrained_head_is_the_dct_mask_on_the_enlarged_region() -> Result<()> {
         // With and without the palette and other-instance inputs (the first refinement checkpoints
         // have neither).
-        // And with context convs and the stride-4 input, which start at zero.
-        for (palette, others, context, stride4) in [
-            (false, false, 0, false),
-            (true, false, 0, false),
-            (true, true, 0, false),
-            (true, true, 3, false),
-            (true, true, 0, true),
+        // And with context convs, which start at zero.
+        for (palette, others, context) in [
+            (false, false, 0),
+            (true, false, 0),
+            (true, true, 0),
+            (true, true, 3),
         ] {
-            untrained_head_case(palette, others, context, stride4)?;
+            untrained_head_case(palette, others, context)?;
         }
         Ok(())
     }
 
-    fn untrained_head_case(
-        palette: bool,
-        others: bool,
-        context: usize,
-        stride4: bool,
-    ) -> Result<()> {
+    fn untrained_head_case(palette: bool, others: bool, context: usize) -> Result<()> {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let cfg = MaskRefineConfig {
@@ -826,15 +768,11 @@ mod tests {
             palette,
             others,
             context,
-            stride4,
         };
         let h = head(&vm, cfg);
         assert_eq!(
             vm.all_vars().len(),
-            14 + 2 * usize::from(palette)
-                + 2 * usize::from(others)
-                + 2 * context
-                + 2 * usize::from(stride4)
+            14 + 2 * usize::from(palette) + 2 * usize::from(others) + 2 * context
         );
         let codec = MaskCodec::new(MaskCodecConfig::default());
         // Query 0: the whole box; query 1: its left half.
@@ -851,7 +789,6 @@ mod tests {
             fine: &Tensor::randn(0f32, 1.0, (1, 36, 16), &dev)?,
             fine_hw: (6, 6),
             trunk: &Tensor::randn(0f32, 1.0, (1, 8, 12, 12), &dev)?,
-            trunk4: Some(&Tensor::randn(0f32, 1.0, (1, 6, 24, 24), &dev)?),
             image: &Tensor::randn(0f32, 1.0, (1, 3, 48, 48), &dev)?,
             raw: &Tensor::rand(0f32, 255.0, (1, 3, 48, 48), &dev)?,
             scene_of: &[0],
@@ -909,18 +846,5 @@ mod tests {
             assert!(cfg.validate().is_err(), "{cfg:?}");
         }
         MaskRefineConfig::default().validate().unwrap();
-        // A head that reads the stride-4 map on a trunk without one.
-        let vm = VarMap::new();
-        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-        let cfg = MaskRefineConfig {
-            stride4: true,
-            ..Default::default()
-        };
-        let trunk = TrunkChannels {
-            stride8: 8,
-            stride4: None,
-        };
-        let err = MaskRefiner::new(vb, cfg, 16, trunk, MaskCodecConfig::default()).unwrap_err();
-        assert!(err.to_string().contains("stride-4"), "{err}");
     }
 }

@@ -19,7 +19,7 @@ pub use crate::model::embedding::PatchEmbedding;
 use crate::model::encoder::{Encoder, EncoderLayerConfig, EncoderState, ImageLevel};
 use crate::model::forward_options::ForwardOptions;
 use crate::model::linear::Linear;
-use crate::model::mask_refine::{self, MaskRefiner, RefineInput, TrunkChannels};
+use crate::model::mask_refine::{self, MaskRefiner, RefineInput};
 use crate::model::n_to_1::NToOne;
 pub use crate::model::predictions::Predictions;
 use crate::model::proposals::{ProposalHead, ProposalOutput};
@@ -42,8 +42,6 @@ struct Pixels {
     raw: Tensor,
     /// `[S, C, h, w]` finest trunk map.
     trunk: Tensor,
-    /// `[S, C4, h4, w4]` the trunk's stride-4 map, for a head that reads it.
-    trunk4: Option<Tensor>,
 }
 
 pub struct SkuPatchNet {
@@ -227,13 +225,7 @@ impl SkuPatchNet {
             decoder,
             mask_refine: cfg
                 .mask_refine
-                .map(|r| {
-                    let trunk = TrunkChannels {
-                        stride8: channels[0],
-                        stride4: backbone.stride4_channels(),
-                    };
-                    MaskRefiner::new(vb.pp(mask_refine::PREFIX), r, d, trunk, cfg.mask)
-                })
+                .map(|r| MaskRefiner::new(vb.pp(mask_refine::PREFIX), r, d, channels[0], cfg.mask))
                 .transpose()?,
             n_to_1: NToOne::new(vb.pp("n_to_1"), d, cfg.heads, cfg.num_levels)?,
             pos_cache: Arc::default(),
@@ -246,36 +238,23 @@ impl SkuPatchNet {
         &self.cfg
     }
 
-    /// Whether the refinement head reads the trunk's stride-4 map.
-    fn wants_stride4(&self) -> bool {
-        self.cfg.mask_refine.is_some_and(|r| r.stride4)
-    }
-
     pub fn backbone(&self) -> &dyn Backbone {
         self.backbone.as_ref()
     }
 
-    /// The trunk over a batch, [`chunking::TRUNK_PIXELS_PER_CALL`] input pixels per call: its levels,
-    /// and its stride-4 map when `stride4` is asked for.
-    fn trunk_in_chunks(&self, x: &Tensor, stride4: bool) -> Result<(Vec<Tensor>, Option<Tensor>)> {
+    /// The trunk over a batch, [`chunking::TRUNK_PIXELS_PER_CALL`] input pixels per call.
+    fn trunk_in_chunks(&self, x: &Tensor) -> Result<Vec<Tensor>> {
         let (n, _, h, w) = x.dims4()?;
         let per_call = (chunking::TRUNK_PIXELS_PER_CALL / (h * w).max(1)).max(1);
-        let run = |x: &Tensor| -> Result<(Vec<Tensor>, Option<Tensor>)> {
-            if stride4 {
-                self.backbone.forward_with_stride4(x)
-            } else {
-                Ok((self.backbone.forward(x)?, None))
-            }
-        };
         if n <= per_call {
-            return run(x);
+            return self.backbone.forward(x);
         }
-        let parts = chunking::in_pieces(n, per_call, |start, len| run(&x.narrow(0, start, len)?))?;
-        let levels = (0..parts[0].0.len())
-            .map(|l| Tensor::cat(&parts.iter().map(|p| &p.0[l]).collect::<Vec<_>>(), 0))
-            .collect::<Result<_>>()?;
-        let fine: Option<Vec<&Tensor>> = parts.iter().map(|p| p.1.as_ref()).collect();
-        Ok((levels, fine.map(|f| Tensor::cat(&f, 0)).transpose()?))
+        let parts = chunking::in_pieces(n, per_call, |start, len| {
+            self.backbone.forward(&x.narrow(0, start, len)?)
+        })?;
+        (0..parts[0].len())
+            .map(|l| Tensor::cat(&parts.iter().map(|p| &p[l]).collect::<Vec<_>>(), 0))
+            .collect()
     }
 
     /// Raw 0..255 images `[B, 3, H, W]` -> pyramid maps `[B, d, h_l, w_l]`, finest first, plus the
@@ -296,12 +275,9 @@ impl SkuPatchNet {
         };
         let (feats, colour_pools) = crate::stage!(
             "trunk",
-            rayon::join(
-                || self.trunk_in_chunks(&x, self.wants_stride4()),
-                colour_pools
-            )
+            rayon::join(|| self.trunk_in_chunks(&x), colour_pools)
         );
-        let ((mut feats, trunk4), colour_pools) = (feats?, colour_pools?);
+        let (mut feats, colour_pools) = (feats?, colour_pools?);
         let _span = tracing::trace_span!(target: stage_times::TARGET, "pyramid").entered();
         if !self.cfg.train_backbone {
             feats = feats.iter().map(|f| f.detach()).collect();
@@ -339,7 +315,6 @@ impl SkuPatchNet {
             image: x.detach(),
             raw: images.detach(),
             trunk: feats[0].detach(),
-            trunk4: trunk4.map(|t| t.detach()),
         });
         Ok((out, pixels))
     }
@@ -691,7 +666,6 @@ impl SkuPatchNet {
                         fine: &out.fused[0],
                         fine_hw: (state.image[0].h, state.image[0].w),
                         trunk: &px.trunk,
-                        trunk4: px.trunk4.as_ref(),
                         image: &px.image,
                         raw: &px.raw,
                         scene_of,
