@@ -1,16 +1,16 @@
-//! 3x3 convolution (zero padding, stride 1, optional dilation) on channels-last maps `[n, G, G, C]`,
-//! the refinement head's conv stack: the nine shifted neighbourhoods of each pixel side by side (im2col), then one
-//! matmul. candle's CPU conv2d backward is a transposed convolution, slow at these sizes
-//! (docs/TRAINING.md, "Speed"). im2col is one graph node with its own backward (col2im); the
-//! reference builds the same columns from pads, narrows and a concatenation (differentiable through
-//! candle, one gradient buffer per node), taken where the single-node ops do not apply
-//! (`fused::fused_applies`).
+//! 3x3 convolution (zero padding, stride 1, optional dilation) on channels-last maps
+//! `[n, G, G, C]`, the refinement head's conv stack: the nine shifted neighbourhoods of each pixel
+//! side by side (im2col), then one matmul. candle's CPU conv2d backward is a transposed convolution,
+//! slow at these sizes (docs/TRAINING.md, "Speed"). im2col is one graph node with its own backward
+//! (col2im); the reference builds the same columns from pads, narrows and a concatenation
+//! (differentiable through candle, one gradient buffer per node), taken where the single-node ops do
+//! not apply (`fused::fused_applies`).
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use crate::model::attention::linear;
+use crate::model::attention::{linear, linear_const};
 use crate::model::fused;
 use crate::model::linear::Linear;
 use crate::model::sampling::with_f32;
@@ -42,7 +42,7 @@ impl Conv3x3 {
             candle_core::bail!("conv3x3: dilation must be positive");
         }
         Ok(Self {
-            proj: crate::model::attention::linear_const(vb, 9 * c_in, c_out, 0.0, 0.0)?,
+            proj: linear_const(vb, 9 * c_in, c_out, 0.0, 0.0)?,
             dilation,
         })
     }
@@ -241,8 +241,8 @@ mod tests {
         Ok(())
     }
 
-    /// A dilated convolution equals candle's conv2d with the same dilation and padding, on both
-    /// paths, and starts at zero.
+    /// A dilated convolution equals candle's conv2d with the same dilation and padding, through the
+    /// single-node columns and through the reference ones, and a zero-initialised one outputs zero.
     #[test]
     fn dilated_conv_equals_candle_conv2d() -> Result<()> {
         let dev = Device::Cpu;
