@@ -851,6 +851,7 @@ fn refinement_head_refines_the_top_scored_queries_in_any_batch() {
             others: true,
             // The dilated context convs' taps reach across the whole 8-cell grid.
             context: 2,
+            context_pool: false,
         }),
         ..ModelConfig::tiny()
     };

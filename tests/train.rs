@@ -609,6 +609,7 @@ fn train_only_mask_refine_moves_the_head_and_nothing_else() -> Result<()> {
             palette: true,
             others: true,
             context: 1,
+            context_pool: true,
         }),
         ..test_model()
     });

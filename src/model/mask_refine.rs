@@ -54,6 +54,10 @@ pub struct MaskRefineConfig {
     /// so a head trained without them starts from its own predictions. Absent in older heads: 0.
     #[serde(default)]
     pub context: usize,
+    /// The context convs on the grid pooled 2 x 2 (dilated 1, 2, 4, ...; their correction upsampled
+    /// back): about the same reach for a quarter of the work. Needs an even grid. Absent: off.
+    #[serde(default)]
+    pub context_pool: bool,
 }
 
 impl Default for MaskRefineConfig {
@@ -67,6 +71,7 @@ impl Default for MaskRefineConfig {
             // turns it on.
             others: false,
             context: 0,
+            context_pool: false,
         }
     }
 }
@@ -76,6 +81,12 @@ impl MaskRefineConfig {
         if self.grid < 4 || self.grid > 128 || self.channels == 0 {
             return Err(format!(
                 "mask_refine: grid {} must be in 4..=128, channels positive",
+                self.grid
+            ));
+        }
+        if self.context_pool && !self.grid.is_multiple_of(2) {
+            return Err(format!(
+                "mask_refine: context_pool halves the grid, and grid {} is odd",
                 self.grid
             ));
         }
@@ -315,7 +326,11 @@ impl MaskRefiner {
             .map(|i| Conv3x3::new(vb.pp(format!("conv.{i}")), c, c))
             .collect::<Result<_>>()?;
         let context = (0..cfg.context)
-            .map(|i| Conv3x3::dilated_zero(vb.pp(format!("context.{i}")), c, c, 2 << i))
+            .map(|i| {
+                // On the pooled grid a cell is two wide: dilations 1, 2, 4 reach as 2, 4, 8 do.
+                let dilation = if cfg.context_pool { 1 << i } else { 2 << i };
+                Conv3x3::dilated_zero(vb.pp(format!("context.{i}")), c, c, dilation)
+            })
             .collect::<Result<_>>()?;
         let codec = MaskCodec::new(mask);
         Ok(Self {
@@ -369,6 +384,32 @@ impl MaskRefiner {
 
     pub fn config(&self) -> MaskRefineConfig {
         self.cfg
+    }
+
+    /// The context convs on `h` (`[n, G, G, c]`, non-negative), each `relu(x + conv(x))`; with
+    /// `context_pool` on the 2 x 2 mean of `h`, their change upsampled back and added to `h`. Zero
+    /// convs leave `h` as it is either way.
+    fn with_context(&self, h: &Tensor) -> Result<Tensor> {
+        if !self.cfg.context_pool {
+            let mut h = h.clone();
+            for conv in &self.context {
+                h = (&h + conv.forward(&h)?)?.relu()?;
+            }
+            return Ok(h);
+        }
+        let (n, g, _, c) = h.dims4()?;
+        let half = g / 2;
+        let pooled = (h.reshape((n, half, 2, half, 2, c))?.sum(4)?.sum(2)? * 0.25)?;
+        let mut x = pooled.clone();
+        for conv in &self.context {
+            x = (&x + conv.forward(&x)?)?.relu()?;
+        }
+        let change = (x - pooled)?
+            .reshape((n, half, 1, half, 1, c))?
+            .broadcast_as((n, half, 2, half, 2, c))?
+            .contiguous()?
+            .reshape((n, g, g, c))?;
+        (h + change)?.relu()
     }
 
     /// `[n, G*G, palette::DISTANCES]` palette features at the grid points (no gradient: colours only).
@@ -675,8 +716,8 @@ impl MaskRefiner {
             for conv in &self.convs {
                 h = conv.forward(&h)?.relu()?;
             }
-            for conv in &self.context {
-                h = (&h + conv.forward(&h)?)?.relu()?;
+            if !self.context.is_empty() {
+                h = self.with_context(&h)?;
             }
             self.out.forward(&h.reshape((len * g * g, c))?)
         })?;
@@ -746,19 +787,25 @@ mod tests {
     fn untrained_head_is_the_dct_mask_on_the_enlarged_region() -> Result<()> {
         // With and without the palette and other-instance inputs (the first refinement checkpoints
         // have neither).
-        // And with context convs, which start at zero.
-        for (palette, others, context) in [
-            (false, false, 0),
-            (true, false, 0),
-            (true, true, 0),
-            (true, true, 3),
+        // And with context convs, full size or pooled, which start at zero.
+        for (palette, others, context, context_pool) in [
+            (false, false, 0, false),
+            (true, false, 0, false),
+            (true, true, 0, false),
+            (true, true, 3, false),
+            (true, true, 3, true),
         ] {
-            untrained_head_case(palette, others, context)?;
+            untrained_head_case(palette, others, context, context_pool)?;
         }
         Ok(())
     }
 
-    fn untrained_head_case(palette: bool, others: bool, context: usize) -> Result<()> {
+    fn untrained_head_case(
+        palette: bool,
+        others: bool,
+        context: usize,
+        context_pool: bool,
+    ) -> Result<()> {
         let dev = Device::Cpu;
         let vm = VarMap::new();
         let cfg = MaskRefineConfig {
@@ -768,6 +815,7 @@ mod tests {
             palette,
             others,
             context,
+            context_pool,
         };
         let h = head(&vm, cfg);
         assert_eq!(
@@ -819,6 +867,43 @@ mod tests {
         Ok(())
     }
 
+    /// The pooled context equals the same convs run by hand on candle's NCHW 2 x 2 average pool and
+    /// nearest upsampling, with weights that are not zero.
+    #[test]
+    fn pooled_context_is_pool_convs_upsample() -> Result<()> {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let cfg = MaskRefineConfig {
+            grid: 8,
+            channels: 4,
+            context: 2,
+            context_pool: true,
+            ..Default::default()
+        };
+        let h = head(&vm, cfg);
+        for (name, v) in vm.data().lock().unwrap().iter() {
+            if name.starts_with("context.") {
+                v.set(&Tensor::randn(0f32, 0.3, v.dims(), &dev)?)?;
+            }
+        }
+        let x = Tensor::rand(0f32, 1.0, (3, 8, 8, 4), &dev)?;
+        let got = h.with_context(&x)?;
+        let nchw = x.permute((0, 3, 1, 2))?;
+        let pooled = nchw.avg_pool2d(2)?.permute((0, 2, 3, 1))?.contiguous()?;
+        let mut y = pooled.clone();
+        for conv in &h.context {
+            y = (&y + conv.forward(&y)?)?.relu()?;
+        }
+        let up = (y - &pooled)?
+            .permute((0, 3, 1, 2))?
+            .upsample_nearest2d(8, 8)?
+            .permute((0, 2, 3, 1))?;
+        let want = (x + up)?.relu()?;
+        let diff = (got - want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-5, "{diff}");
+        Ok(())
+    }
+
     #[test]
     fn bad_sizes_are_refused() {
         for cfg in [
@@ -840,6 +925,12 @@ mod tests {
             },
             MaskRefineConfig {
                 context: 7,
+                ..Default::default()
+            },
+            MaskRefineConfig {
+                grid: 31,
+                context: 1,
+                context_pool: true,
                 ..Default::default()
             },
         ] {
