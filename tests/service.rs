@@ -938,18 +938,35 @@ async fn deadlines_cancellation_and_queue_limits() {
     let mut cancel_client = seg.clone();
     let req = segment_req(img.clone(), &sku_refs);
     let h = tokio::spawn(async move { cancel_client.segment(req).await });
-    tokio::time::sleep(Duration::from_millis(5)).await;
+    // The call's items, wherever they are: reserved (arrived, decoding), queued, or being computed.
+    let engine = server.state.engine().unwrap();
+    let in_flight = || {
+        server.state.admission.reserved()
+            + engine.batcher.queue_depth()
+            + engine.batcher.computing()
+    };
+    // Abort only once the server has the call: aborted before it arrives, it may still reach the
+    // server after the check below and fill the queue under the next call.
+    let t = std::time::Instant::now();
+    while in_flight() == 0 {
+        assert!(
+            t.elapsed() < Duration::from_secs(30),
+            "the call never reached the server"
+        );
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
     h.abort();
     // Its queue places (reserved on arrival, before decoding) are released once the server sees the
-    // cancellation; until then the 4-item queue is full.
+    // cancellation, or once the worker has passed its items; until then the 4-item queue is full.
     let t = std::time::Instant::now();
-    while server.state.admission.reserved() > 0 {
+    while in_flight() > 0 {
         assert!(
             t.elapsed() < Duration::from_secs(30),
             "cancelled call kept its places"
         );
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
+    drop(engine);
     let mut after = seg.clone();
     after.segment(segment_req(img, &["q-1"])).await.unwrap();
     server.shutdown().await.unwrap();
