@@ -15,6 +15,8 @@ use std::path::PathBuf;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use skupatch::model::config::ModelConfig;
+use skupatch::model::conv3x3::im2col;
+use skupatch::model::kernels::shifted_conv::ShiftedConv;
 use skupatch::model::net::SkuPatchNet;
 use skupatch::model::sampling::bilinear_sample;
 use skupatch::model::swin::{WindowBlock, WindowBlockConfig};
@@ -324,6 +326,45 @@ fn main() -> anyhow::Result<()> {
         ms: bs_ms,
         gflop: Some(8.0 * (cfg.heads * q * (d / cfg.heads)) as f64 / 1e9),
     });
+
+    // The refinement head's 3x3 conv over one pass of its queries (chunking::REFINE_QUERIES_PER_CONV
+    // grids of 32 x 32 cells, 32 channels): the serving kernel against the im2col columns it replaces.
+    {
+        let (n, g, c) = (8, 32, 32);
+        let x = Tensor::randn(0f32, 1.0, (n, g, g, c), &dev)?;
+        let weight = Tensor::randn(0f32, 0.1, (c, 9 * c), &dev)?;
+        let (xs, ws) = (
+            x.flatten_all()?.to_vec1::<f32>()?,
+            weight.flatten_all()?.to_vec1::<f32>()?,
+        );
+        let bias = vec![0.0f32; c];
+        let conv = ShiftedConv {
+            n,
+            h: g,
+            w: g,
+            c_in: c,
+            c_out: c,
+            dilation: 1,
+        };
+        let gflop = Some(2.0 * (n * g * g * 9 * c * c) as f64 / 1e9);
+        let shifted_ms = median_ms(iters, || {
+            conv.forward(&xs, &ws, Some(&bias));
+        });
+        let wt = weight.t()?;
+        let im2col_ms = median_ms(iters, || {
+            im2col(&x, 1).unwrap().matmul(&wt).unwrap();
+        });
+        rows.push(Row {
+            name: format!("  refinement conv {n}x{g}x{g}x{c}, shifted matmuls"),
+            ms: shifted_ms,
+            gflop,
+        });
+        rows.push(Row {
+            name: format!("  refinement conv {n}x{g}x{g}x{c}, im2col + matmul"),
+            ms: im2col_ms,
+            gflop,
+        });
+    }
 
     // One training step's cost: forward + backward at batch 2 (trainable layers only).
     let vm = VarMap::new();

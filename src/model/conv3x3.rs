@@ -6,12 +6,13 @@
 //! (differentiable through candle, one gradient buffer per node), taken where the single-node ops do
 //! not apply (`fused::fused_applies`).
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
 use crate::model::attention::{linear, linear_const};
 use crate::model::fused;
+use crate::model::kernels::shifted_conv::ShiftedConv;
 use crate::model::linear::Linear;
 use crate::model::sampling::with_f32;
 
@@ -48,7 +49,27 @@ impl Conv3x3 {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, h, w, _) = x.dims4()?;
+        let (n, h, w, c_in) = x.dims4()?;
+        let weight = self.proj.weight();
+        let bias = self.proj.bias();
+        let no_gradient = !x.track_op() && !weight.track_op() && bias.is_none_or(|b| !b.track_op());
+        if no_gradient && fused::fused_applies(x) && weight.dtype() == DType::F32 {
+            let conv = ShiftedConv {
+                n,
+                h,
+                w,
+                c_in,
+                c_out: weight.dim(0)?,
+                dilation: self.dilation,
+            };
+            let out = with_f32(x, "conv3x3", |x| {
+                with_f32(weight, "conv3x3 weight", |wt| match bias {
+                    Some(b) => with_f32(b, "conv3x3 bias", |b| conv.forward(x, wt, Some(b))),
+                    None => Ok(conv.forward(x, wt, None)),
+                })
+            })???;
+            return Tensor::from_vec(out, (n, h, w, conv.c_out), x.device());
+        }
         let cols = if fused::fused_applies(x) {
             im2col(x, self.dilation)?
         } else {
@@ -229,8 +250,8 @@ mod tests {
         // ...and plain copies of them the no-gradient one.
         let plain = Conv3x3 {
             proj: Linear::new(
-                conv.proj.weight().copy()?,
-                conv.proj.bias().map(|b| b.copy()).transpose()?,
+                conv.proj.weight().detach(),
+                conv.proj.bias().map(|b| b.detach()),
             ),
             dilation: 1,
         };

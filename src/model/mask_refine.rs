@@ -412,6 +412,33 @@ impl MaskRefiner {
         (h + change)?.relu()
     }
 
+    /// `trunk_proj` of the trunk map at `points` (`[B, Q, 2]`) -> `[B, Q, c]`. Without gradients the
+    /// map is projected first, once per scene for all its SKUs' queries, and `c` channels are sampled
+    /// instead of the trunk's; the bias is added after sampling, so points near the edge (whose
+    /// corners off the map count zero) agree with projecting the samples.
+    fn trunk_at(&self, x: &RefineInput, points: &Tensor) -> Result<Tensor> {
+        let (s, ct, th, tw) = x.trunk.dims4()?;
+        let weight = self.trunk_proj.weight();
+        let bias = self.trunk_proj.bias();
+        let trainable = weight.track_op() || bias.is_some_and(|b| b.track_op());
+        if trainable || x.trunk.dtype() != DType::F32 {
+            let trunk = bilinear_sample_shared(&x.trunk.detach(), th, tw, points, x.scene_of)?;
+            return self.trunk_proj.forward(&trunk);
+        }
+        let map = x
+            .trunk
+            .detach()
+            .reshape((s, ct, th * tw))?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let projected = Linear::new(weight.clone(), None).forward(&map)?;
+        let sampled = bilinear_sample_shared(&projected, th, tw, points, x.scene_of)?;
+        match bias {
+            Some(b) => sampled.broadcast_add(b),
+            None => Ok(sampled),
+        }
+    }
+
     /// `[n, G*G, palette::DISTANCES]` palette features at the grid points (no gradient: colours only).
     fn palette_input(
         &self,
@@ -677,9 +704,7 @@ impl MaskRefiner {
         let fine = bilinear_sample(&fine, fh, fw, &points)?.reshape((b, t, g * g, c))?;
         let gate = candle_nn::ops::sigmoid(&self.gate.forward(&objects)?)?.unsqueeze(2)?;
         let fine = fine.broadcast_mul(&gate)?.reshape((n, g * g, c))?;
-        let (_, _, th, tw) = x.trunk.dims4()?;
-        let trunk = bilinear_sample_shared(&x.trunk.detach(), th, tw, &points, x.scene_of)?;
-        let trunk = self.trunk_proj.forward(&trunk)?.reshape((n, g * g, c))?;
+        let trunk = self.trunk_at(x, &points)?.reshape((n, g * g, c))?;
         let (_, _, ih, iw) = x.image.dims4()?;
         let rgb = bilinear_sample_shared(&x.image.detach(), ih, iw, &points, x.scene_of)?
             .reshape((n, g * g, 3))?;
@@ -864,6 +889,80 @@ mod tests {
         assert!(p(1, 10, 4) > 0.97 && p(1, 10, 15) > 0.97);
         // Slot 0 is query 1 (left half): left inside, right outside.
         assert!(p(0, 10, 4) > 0.9 && p(0, 10, 15) < 0.1);
+        Ok(())
+    }
+
+    /// Serving's no-gradient path (the trunk projected before sampling, the shifted-matmul convs)
+    /// gives the training path's masks, with every weight non-zero and boxes that reach past the
+    /// canvas, for two items on two scenes.
+    #[test]
+    fn no_gradient_path_equals_the_graph_path() -> Result<()> {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let cfg = MaskRefineConfig {
+            grid: 8,
+            channels: 8,
+            expand: 1.25,
+            palette: true,
+            others: true,
+            context: 2,
+            context_pool: true,
+        };
+        let graph = head(&vm, cfg);
+        let mut plain = std::collections::HashMap::new();
+        for (name, v) in vm.data().lock().unwrap().iter() {
+            v.set(&Tensor::randn(0f32, 0.3, v.dims(), &dev)?)?;
+            plain.insert(name.clone(), v.as_tensor().detach());
+        }
+        let vb = VarBuilder::from_tensors(plain, DType::F32, &dev);
+        let served = MaskRefiner::new(vb, cfg, 16, 8, MaskCodecConfig::default())?;
+        // Variables take the graph path, plain tensors serving's.
+        assert!(graph.trunk_proj.weight().track_op() && !served.trunk_proj.weight().track_op());
+        let coeffs = Tensor::randn(0f32, 1.0, (2, 3, 256), &dev)?;
+        let boxes = Tensor::from_slice(
+            &[
+                0.5f32, 0.5, 0.4, 0.4, 0.05, 0.9, 0.3, 0.4, 0.95, 0.1, 0.2, 0.3, //
+                0.3, 0.6, 0.2, 0.5, 0.5, 0.5, 1.2, 1.1, 0.8, 0.8, 0.3, 0.3,
+            ],
+            (2, 3, 4),
+            &dev,
+        )?;
+        let input = |f: &dyn Fn(&RefineInput) -> Result<RefinedMasks>| -> Result<RefinedMasks> {
+            f(&RefineInput {
+                fine: &Tensor::randn(0f32, 1.0, (2, 36, 16), &dev)?,
+                fine_hw: (6, 6),
+                trunk: &Tensor::randn(0f32, 1.0, (2, 8, 12, 12), &dev)?,
+                image: &Tensor::randn(0f32, 1.0, (2, 3, 48, 48), &dev)?,
+                raw: &Tensor::rand(0f32, 255.0, (2, 3, 48, 48), &dev)?,
+                scene_of: &[1, 0],
+                palettes: &[
+                    Tensor::rand(0f32, 1.0, (5, 3), &dev)?,
+                    Tensor::rand(0f32, 1.0, (7, 3), &dev)?,
+                ],
+                objects: &Tensor::randn(0f32, 1.0, (2, 3, 16), &dev)?,
+                boxes: &boxes,
+                coeffs: &coeffs,
+                scores: &Tensor::from_slice(&[0.9f32, 0.6, 0.3, 0.8, 0.7, 0.2], (2, 3), &dev)?,
+                query: &Tensor::from_slice(&[1u32, 0, 2, 2, 0, 1], (2, 3), &dev)?,
+                min_score: 0.0,
+            })
+        };
+        // The same random inputs for both: one seeded draw, reused.
+        let x = input(&|x| {
+            let a = graph.forward(x)?;
+            let b = served.forward(x)?;
+            let diff = (&a.logits - &b.logits)?
+                .abs()?
+                .max_all()?
+                .to_scalar::<f32>()?;
+            let scale = a.logits.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(
+                diff < 1e-4 * scale.max(1.0),
+                "{diff} (logits up to {scale})"
+            );
+            Ok(b)
+        })?;
+        assert_eq!(x.logits.dims(), &[2, 3, 8, 8]);
         Ok(())
     }
 
