@@ -54,12 +54,20 @@ impl Conv3x3 {
         let bias = self.proj.bias();
         let no_gradient = !x.track_op() && !weight.track_op() && bias.is_none_or(|b| !b.track_op());
         if no_gradient && fused::fused_applies(x) && weight.dtype() == DType::F32 {
+            let c_out = weight.dim(0)?;
+            if weight.dims() != [c_out, 9 * c_in] || bias.is_some_and(|b| b.dims() != [c_out]) {
+                candle_core::bail!(
+                    "conv3x3: weight {:?} / bias {:?} do not fit {c_in} input channels",
+                    weight.dims(),
+                    bias.map(|b| b.dims())
+                );
+            }
             let conv = ShiftedConv {
                 n,
                 h,
                 w,
                 c_in,
-                c_out: weight.dim(0)?,
+                c_out,
                 dilation: self.dilation,
             };
             let out = with_f32(x, "conv3x3", |x| {
@@ -259,6 +267,27 @@ mod tests {
         for got in [&graph, &fast] {
             assert!(max_diff(got, &want) < 1e-5);
         }
+        Ok(())
+    }
+
+    /// Weights that do not fit the input are an error on the serving path, as on the graph one.
+    #[test]
+    fn mismatched_weights_are_an_error() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (1, 4, 4, 2), &dev)?;
+        let conv = Conv3x3 {
+            proj: Linear::new(Tensor::zeros((4, 27), DType::F32, &dev)?, None),
+            dilation: 1,
+        };
+        assert!(conv.forward(&x).is_err());
+        let conv = Conv3x3 {
+            proj: Linear::new(
+                Tensor::zeros((4, 18), DType::F32, &dev)?,
+                Some(Tensor::zeros(3, DType::F32, &dev)?),
+            ),
+            dilation: 1,
+        };
+        assert!(conv.forward(&x).is_err());
         Ok(())
     }
 

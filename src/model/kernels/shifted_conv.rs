@@ -59,6 +59,7 @@ impl ShiftedConv {
             });
         out
     }
+
     /// Output rows `y0..y0 + rows` of one image `src` into `dst` (`rows x w x c_out`).
     fn band(
         &self,
