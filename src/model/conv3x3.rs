@@ -4,7 +4,8 @@
 //! slow at these sizes (docs/TRAINING.md, "Speed"). im2col is one graph node with its own backward
 //! (col2im); the reference builds the same columns from pads, narrows and a concatenation
 //! (differentiable through candle, one gradient buffer per node), taken where the single-node ops do
-//! not apply (`fused::fused_applies`).
+//! not apply (`fused::fused_applies`). Where nothing needs a gradient (serving) the convolution is
+//! `kernels::shifted_conv` instead, with no columns at all.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
@@ -50,33 +51,9 @@ impl Conv3x3 {
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (n, h, w, c_in) = x.dims4()?;
-        let weight = self.proj.weight();
-        let bias = self.proj.bias();
-        let no_gradient = !x.track_op() && !weight.track_op() && bias.is_none_or(|b| !b.track_op());
-        if no_gradient && fused::fused_applies(x) && weight.dtype() == DType::F32 {
-            let c_out = weight.dim(0)?;
-            if weight.dims() != [c_out, 9 * c_in] || bias.is_some_and(|b| b.dims() != [c_out]) {
-                candle_core::bail!(
-                    "conv3x3: weight {:?} / bias {:?} do not fit {c_in} input channels",
-                    weight.dims(),
-                    bias.map(|b| b.dims())
-                );
-            }
-            let conv = ShiftedConv {
-                n,
-                h,
-                w,
-                c_in,
-                c_out,
-                dilation: self.dilation,
-            };
-            let out = with_f32(x, "conv3x3", |x| {
-                with_f32(weight, "conv3x3 weight", |wt| match bias {
-                    Some(b) => with_f32(b, "conv3x3 bias", |b| conv.forward(x, wt, Some(b))),
-                    None => Ok(conv.forward(x, wt, None)),
-                })
-            })???;
-            return Tensor::from_vec(out, (n, h, w, conv.c_out), x.device());
+        let serving = !x.track_op() && !self.proj.trainable() && fused::fused_applies(x);
+        if serving && self.proj.weight().dtype() == DType::F32 {
+            return self.forward_shifted(x, (n, h, w, c_in));
         }
         let cols = if fused::fused_applies(x) {
             im2col(x, self.dilation)?
@@ -85,6 +62,41 @@ impl Conv3x3 {
         };
         let out = self.proj.forward(&cols)?;
         out.reshape((n, h, w, out.dim(1)?))
+    }
+
+    /// Serving's path: [`ShiftedConv`] on the f32 contents, no graph.
+    fn forward_shifted(
+        &self,
+        x: &Tensor,
+        (n, h, w, c_in): (usize, usize, usize, usize),
+    ) -> Result<Tensor> {
+        let weight = self.proj.weight();
+        let c_out = weight.dim(0)?;
+        let bias = self.proj.bias();
+        if weight.dims() != [c_out, 9 * c_in] || bias.is_some_and(|b| b.dims() != [c_out]) {
+            candle_core::bail!(
+                "conv3x3: weight {:?} / bias {:?} do not fit {c_in} input channels",
+                weight.dims(),
+                bias.map(|b| b.dims())
+            );
+        }
+        let bias = bias
+            .map(|b| b.to_dtype(DType::F32)?.to_vec1::<f32>())
+            .transpose()?;
+        let conv = ShiftedConv {
+            n,
+            h,
+            w,
+            c_in,
+            c_out,
+            dilation: self.dilation,
+        };
+        let out = with_f32(x, "conv3x3", |x| {
+            with_f32(weight, "conv3x3 weight", |wt| {
+                conv.forward(x, wt, bias.as_deref())
+            })
+        })??;
+        Tensor::from_vec(out, (n, h, w, c_out), x.device())
     }
 }
 

@@ -26,6 +26,12 @@ impl Linear {
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
     }
+
+    /// Whether a gradient can reach the weight or the bias (they are variables, or computed from
+    /// them): serving's fast paths apply only when not.
+    pub fn trainable(&self) -> bool {
+        self.weight.track_op() || self.bias.as_ref().is_some_and(|b| b.track_op())
+    }
 }
 
 impl Module for Linear {

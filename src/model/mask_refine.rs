@@ -137,6 +137,14 @@ pub struct RefineInput<'a> {
     pub min_score: f32,
 }
 
+/// The trunk map as [`MaskRefiner::trunk_map`] prepared it for one forward call.
+enum TrunkMap {
+    /// `RefineInput::trunk` itself, projected after sampling (training).
+    AsGiven,
+    /// `[S, H*W, c]`: projected by `trunk_proj`'s weight, its bias not yet added (serving).
+    Projected(Tensor),
+}
+
 /// The query index of a slot the head left unrefined ([`RefineInput::min_score`]).
 pub const UNREFINED: u32 = u32::MAX;
 
@@ -412,30 +420,41 @@ impl MaskRefiner {
         (h + change)?.relu()
     }
 
-    /// `trunk_proj` of the trunk map at `points` (`[B, Q, 2]`) -> `[B, Q, c]`. Without gradients the
-    /// map is projected first, once per scene for all its SKUs' queries, and `c` channels are sampled
-    /// instead of the trunk's; the bias is added after sampling, so points near the edge (whose
-    /// corners off the map count zero) agree with projecting the samples.
-    fn trunk_at(&self, x: &RefineInput, points: &Tensor) -> Result<Tensor> {
-        let (s, ct, th, tw) = x.trunk.dims4()?;
-        let weight = self.trunk_proj.weight();
-        let bias = self.trunk_proj.bias();
-        let trainable = weight.track_op() || bias.is_some_and(|b| b.track_op());
-        if trainable || x.trunk.dtype() != DType::F32 {
-            let trunk = bilinear_sample_shared(&x.trunk.detach(), th, tw, points, x.scene_of)?;
-            return self.trunk_proj.forward(&trunk);
+    /// The trunk map as the head will read it. Without gradients it is projected to `channels`
+    /// here, once per forward call for every item and scene (channels-last `[S, H*W, c]`, no bias):
+    /// a point then reads `c` values instead of the trunk's channels-first ones. Training keeps the
+    /// map as given and projects the samples, so the projection's gradient is taken per point.
+    fn trunk_map(&self, trunk: &Tensor) -> Result<TrunkMap> {
+        if self.trunk_proj.trainable() || trunk.dtype() != DType::F32 {
+            return Ok(TrunkMap::AsGiven);
         }
-        let map = x
-            .trunk
+        let (s, ct, th, tw) = trunk.dims4()?;
+        let map = trunk
             .detach()
             .reshape((s, ct, th * tw))?
             .transpose(1, 2)?
             .contiguous()?;
-        let projected = Linear::new(weight.clone(), None).forward(&map)?;
-        let sampled = bilinear_sample_shared(&projected, th, tw, points, x.scene_of)?;
-        match bias {
-            Some(b) => sampled.broadcast_add(b),
-            None => Ok(sampled),
+        let weight_only = Linear::new(self.trunk_proj.weight().clone(), None);
+        Ok(TrunkMap::Projected(weight_only.forward(&map)?))
+    }
+
+    /// `trunk_proj` of the trunk map at `points` (`[B, Q, 2]`) -> `[B, Q, c]`. On a projected map the
+    /// bias is added after sampling, so points near the edge (whose corners off the map count zero)
+    /// agree with projecting the samples.
+    fn trunk_at(&self, x: &RefineInput, map: &TrunkMap, points: &Tensor) -> Result<Tensor> {
+        let (_, _, th, tw) = x.trunk.dims4()?;
+        match map {
+            TrunkMap::AsGiven => {
+                let trunk = bilinear_sample_shared(&x.trunk.detach(), th, tw, points, x.scene_of)?;
+                self.trunk_proj.forward(&trunk)
+            }
+            TrunkMap::Projected(projected) => {
+                let sampled = bilinear_sample_shared(projected, th, tw, points, x.scene_of)?;
+                match self.trunk_proj.bias() {
+                    Some(b) => sampled.broadcast_add(b),
+                    None => Ok(sampled),
+                }
+            }
         }
     }
 
@@ -560,8 +579,9 @@ impl MaskRefiner {
     /// are independent: other-instance inputs look within an item only).
     pub fn forward(&self, x: &RefineInput) -> Result<RefinedMasks> {
         let b = x.objects.dim(0)?;
+        let trunk = self.trunk_map(x.trunk)?;
         if b <= chunking::REFINE_ITEMS_PER_PASS {
-            return self.forward_gated(x);
+            return self.forward_gated(x, &trunk);
         }
         let parts = chunking::in_pieces(b, chunking::REFINE_ITEMS_PER_PASS, |start, len| {
             let rows = |t: &Tensor| t.narrow(0, start, len);
@@ -580,14 +600,14 @@ impl MaskRefiner {
                 query: &rows(x.query)?,
                 min_score: x.min_score,
             };
-            self.forward_gated(&part)
+            self.forward_gated(&part, &trunk)
         })?;
         RefinedMasks::cat(&parts.iter().collect::<Vec<_>>())
     }
 
     /// The slots of `x.query` worth refining at `x.min_score` (per item, up to its last query that
     /// reaches it; the most over the items), refined, and the rest padded [`UNREFINED`].
-    fn forward_gated(&self, x: &RefineInput) -> Result<RefinedMasks> {
+    fn forward_gated(&self, x: &RefineInput, trunk: &TrunkMap) -> Result<RefinedMasks> {
         let t = x.query.dim(1)?;
         let slots = if x.min_score > 0.0 && t > 0 {
             let scores = x.scores.detach().to_dtype(DType::F32)?.to_vec2::<f32>()?;
@@ -605,12 +625,17 @@ impl MaskRefiner {
         } else {
             t
         };
-        self.forward_items(x, slots)?.padded(t)
+        self.forward_items(x, slots, trunk)?.padded(t)
     }
 
     /// Refines the first `slots` queries of each item of `x.query`; all of `x.query` are the other
     /// instances the refined ones see.
-    fn forward_items(&self, x: &RefineInput, slots: usize) -> Result<RefinedMasks> {
+    fn forward_items(
+        &self,
+        x: &RefineInput,
+        slots: usize,
+        trunk: &TrunkMap,
+    ) -> Result<RefinedMasks> {
         let (b, k, d) = x.objects.dims3()?;
         let (qb, t_all) = x.query.dims2()?;
         if qb != b || x.scene_of.len() != b || slots > t_all {
@@ -704,7 +729,7 @@ impl MaskRefiner {
         let fine = bilinear_sample(&fine, fh, fw, &points)?.reshape((b, t, g * g, c))?;
         let gate = candle_nn::ops::sigmoid(&self.gate.forward(&objects)?)?.unsqueeze(2)?;
         let fine = fine.broadcast_mul(&gate)?.reshape((n, g * g, c))?;
-        let trunk = self.trunk_at(x, &points)?.reshape((n, g * g, c))?;
+        let trunk = self.trunk_at(x, trunk, &points)?.reshape((n, g * g, c))?;
         let (_, _, ih, iw) = x.image.dims4()?;
         let rgb = bilinear_sample_shared(&x.image.detach(), ih, iw, &points, x.scene_of)?
             .reshape((n, g * g, 3))?;
@@ -765,7 +790,11 @@ mod tests {
     use candle_nn::VarMap;
 
     fn head(vm: &VarMap, cfg: MaskRefineConfig) -> MaskRefiner {
-        let vb = VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu);
+        head_on(VarBuilder::from_varmap(vm, DType::F32, &Device::Cpu), cfg)
+    }
+
+    /// The tests' head (fine features 16 wide, trunk 8) on any weights.
+    fn head_on(vb: VarBuilder, cfg: MaskRefineConfig) -> MaskRefiner {
         MaskRefiner::new(vb, cfg, 16, 8, MaskCodecConfig::default()).unwrap()
     }
 
@@ -914,11 +943,9 @@ mod tests {
             v.set(&Tensor::randn(0f32, 0.3, v.dims(), &dev)?)?;
             plain.insert(name.clone(), v.as_tensor().detach());
         }
-        let vb = VarBuilder::from_tensors(plain, DType::F32, &dev);
-        let served = MaskRefiner::new(vb, cfg, 16, 8, MaskCodecConfig::default())?;
+        let served = head_on(VarBuilder::from_tensors(plain, DType::F32, &dev), cfg);
         // Variables take the graph path, plain tensors serving's.
-        assert!(graph.trunk_proj.weight().track_op() && !served.trunk_proj.weight().track_op());
-        let coeffs = Tensor::randn(0f32, 1.0, (2, 3, 256), &dev)?;
+        assert!(graph.trunk_proj.trainable() && !served.trunk_proj.trainable());
         let boxes = Tensor::from_slice(
             &[
                 0.5f32, 0.5, 0.4, 0.4, 0.05, 0.9, 0.3, 0.4, 0.95, 0.1, 0.2, 0.3, //
@@ -927,42 +954,33 @@ mod tests {
             (2, 3, 4),
             &dev,
         )?;
-        let input = |f: &dyn Fn(&RefineInput) -> Result<RefinedMasks>| -> Result<RefinedMasks> {
-            f(&RefineInput {
-                fine: &Tensor::randn(0f32, 1.0, (2, 36, 16), &dev)?,
-                fine_hw: (6, 6),
-                trunk: &Tensor::randn(0f32, 1.0, (2, 8, 12, 12), &dev)?,
-                image: &Tensor::randn(0f32, 1.0, (2, 3, 48, 48), &dev)?,
-                raw: &Tensor::rand(0f32, 255.0, (2, 3, 48, 48), &dev)?,
-                scene_of: &[1, 0],
-                palettes: &[
-                    Tensor::rand(0f32, 1.0, (5, 3), &dev)?,
-                    Tensor::rand(0f32, 1.0, (7, 3), &dev)?,
-                ],
-                objects: &Tensor::randn(0f32, 1.0, (2, 3, 16), &dev)?,
-                boxes: &boxes,
-                coeffs: &coeffs,
-                scores: &Tensor::from_slice(&[0.9f32, 0.6, 0.3, 0.8, 0.7, 0.2], (2, 3), &dev)?,
-                query: &Tensor::from_slice(&[1u32, 0, 2, 2, 0, 1], (2, 3), &dev)?,
-                min_score: 0.0,
-            })
+        let palettes = [
+            Tensor::rand(0f32, 1.0, (5, 3), &dev)?,
+            Tensor::rand(0f32, 1.0, (7, 3), &dev)?,
+        ];
+        let x = RefineInput {
+            fine: &Tensor::randn(0f32, 1.0, (2, 36, 16), &dev)?,
+            fine_hw: (6, 6),
+            trunk: &Tensor::randn(0f32, 1.0, (2, 8, 12, 12), &dev)?,
+            image: &Tensor::randn(0f32, 1.0, (2, 3, 48, 48), &dev)?,
+            raw: &Tensor::rand(0f32, 255.0, (2, 3, 48, 48), &dev)?,
+            scene_of: &[1, 0],
+            palettes: &palettes,
+            objects: &Tensor::randn(0f32, 1.0, (2, 3, 16), &dev)?,
+            boxes: &boxes,
+            coeffs: &Tensor::randn(0f32, 1.0, (2, 3, 256), &dev)?,
+            scores: &Tensor::from_slice(&[0.9f32, 0.6, 0.3, 0.8, 0.7, 0.2], (2, 3), &dev)?,
+            query: &Tensor::from_slice(&[1u32, 0, 2, 2, 0, 1], (2, 3), &dev)?,
+            min_score: 0.0,
         };
-        // The same random inputs for both: one seeded draw, reused.
-        let x = input(&|x| {
-            let a = graph.forward(x)?;
-            let b = served.forward(x)?;
-            let diff = (&a.logits - &b.logits)?
-                .abs()?
-                .max_all()?
-                .to_scalar::<f32>()?;
-            let scale = a.logits.abs()?.max_all()?.to_scalar::<f32>()?;
-            assert!(
-                diff < 1e-4 * scale.max(1.0),
-                "{diff} (logits up to {scale})"
-            );
-            Ok(b)
-        })?;
-        assert_eq!(x.logits.dims(), &[2, 3, 8, 8]);
+        let (a, b) = (graph.forward(&x)?.logits, served.forward(&x)?.logits);
+        assert_eq!(b.dims(), &[2, 3, 8, 8]);
+        let diff = (&a - &b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let scale = a.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(
+            diff < 1e-4 * scale.max(1.0),
+            "{diff} (logits up to {scale})"
+        );
         Ok(())
     }
 
