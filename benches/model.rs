@@ -2,8 +2,9 @@
 //! `embed_patches` for 5 patches, per-component timings with their GFLOP/s next to the machine's f32
 //! matmul GFLOP/s measured in the same run, and one training step (forward + backward).
 //!
-//! `cargo bench --bench model -- [--model models/cpu] [--iters 7]` (`--loop-forward N`, `--loop-trunk N`:
-//! only those passes, for `perf` and A/B runs)
+//! `cargo bench --bench model -- [--model models/cpu] [--iters 7]` (`--loop-forward N
+//! [--loop-batch B | --loop-skus K]`, `--loop-trunk N`, `--loop-embed N`, `--only-real`: only those passes, for `perf` and
+//! A/B runs)
 //! Random weights are used when the checkpoint is missing (timing does not depend on the values).
 
 // The same allocator as the `skupatch` binary, so the figures are the server's.
@@ -137,11 +138,18 @@ fn main() -> anyhow::Result<()> {
             .unwrap_or(1);
         let p = cfg.patch_size as usize;
         let emb = net.embed_patches(&Tensor::rand(0f32, 255.0, (5, 3, p, p), &dev)?)?;
-        let images = Tensor::rand(0f32, 255.0, (bsz, 3, ch, cw), &dev)?;
-        let embs: Vec<_> = (0..bsz).map(|_| &emb).collect();
-        for _ in 0..n {
-            net.forward(&images, &embs, &opts)?;
-        }
+        // `--loop-skus K`: instead K SKUs of one scene (its trunk shared).
+        let skus: Option<usize> = arg("--loop-skus").and_then(|s| s.parse().ok());
+        let scenes = if skus.is_some() { 1 } else { bsz };
+        let items = skus.unwrap_or(bsz);
+        let images = Tensor::rand(0f32, 255.0, (scenes, 3, ch, cw), &dev)?;
+        let scene_of: Vec<usize> = (0..items).map(|i| i.min(scenes - 1)).collect();
+        let embs: Vec<_> = (0..items).map(|_| &emb).collect();
+        let ms = median_ms(n, || {
+            net.forward_scenes(&images, &scene_of, &embs, &opts)
+                .unwrap();
+        });
+        println!("{items} items of {scenes} scenes, median of {n}: {ms:.2} ms");
         return Ok(());
     }
     // `--loop-trunk N`: N trunk passes on one scene (and N on 5 patches), their medians: for A/B runs.
@@ -160,6 +168,33 @@ fn main() -> anyhow::Result<()> {
             net.backbone().forward(&xp).unwrap();
         });
         println!("trunk median of {n}: scene {scene:.2} ms, 5 patches {patches:.2} ms");
+        return Ok(());
+    }
+    // `--loop-embed N`: N `embed_patches` calls on 5 patches, their median.
+    if let Some(n) = arg("--loop-embed").and_then(|s| s.parse::<usize>().ok()) {
+        let p = cfg.patch_size as usize;
+        let patches = Tensor::rand(0f32, 255.0, (5, 3, p, p), &dev)?;
+        let ms = median_ms(n, || {
+            net.embed_patches(&patches).unwrap();
+        });
+        println!("embed_patches (5 patches) median of {n}: {ms:.2} ms");
+        return Ok(());
+    }
+    // `--only-real`: only the real hard bins' rows (below), for A/B runs.
+    if std::env::args().any(|a| a == "--only-real") {
+        let served = inference.forward_options_keeping(inference.default_score_threshold());
+        let dir = arg("--real")
+            .map(PathBuf::from)
+            .unwrap_or_else(|| PathBuf::from("../shared/devset/skupatch_dev_v1"));
+        let Some((medians, skus)) = real_bins(&net, &cfg, &[&opts, &served], &dir, iters)? else {
+            anyhow::bail!("--only-real: no hard bins under {}", dir.display());
+        };
+        for (how, (one, all)) in ["all refined", "served"].iter().zip(medians) {
+            println!(
+                "real hard bins, {how}: 1 SKU {one:.2} ms, all {skus:.1} SKUs {all:.2} ms ({:.2}x)",
+                all / one
+            );
+        }
         return Ok(());
     }
     let mut rows: Vec<Row> = Vec::new();

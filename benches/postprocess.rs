@@ -48,7 +48,7 @@ fn ten_detections(lb: &Letterbox, codec: &MaskCodec) -> RawDetections {
 
 #[path = "support/timing.rs"]
 mod timing;
-use timing::time_ms;
+use timing::{median_ms, time_ms};
 
 fn postprocess_table(iters: usize) {
     let codec = MaskCodec::new(MaskCodecConfig::default());
@@ -147,6 +147,63 @@ fn codec_table() {
     }
 }
 
+/// Images in, as a Segment call takes them: decoding the bytes (`imageio::decode_rgb`) and
+/// letterboxing onto the 512x384 canvas (`preprocess::image_to_canvas`), on a shared dev-set bin
+/// (PNG as shipped, and the same pixels as JPEG at quality 90) when it is there, and on a flat
+/// synthetic 640x480 PNG like the load benchmark's.
+fn input_table(iters: usize) {
+    use skupatch::imageio::{decode_rgb, DecodeLimits};
+    use skupatch::model::preprocess::image_to_canvas;
+    let limits = DecodeLimits {
+        max_pixels: 1 << 26,
+        min_side: 8,
+    };
+    let mut inputs: Vec<(String, Vec<u8>)> = Vec::new();
+    let dev = std::path::Path::new("../shared/devset/skupatch_dev_v1/images/00000.png");
+    if let Ok(png) = std::fs::read(dev) {
+        let rgb = decode_rgb(&png, &limits).expect("dev-set bin decodes");
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
+            .encode_image(&rgb)
+            .expect("JPEG encodes");
+        inputs.push(("dev-set bin, PNG".into(), png));
+        inputs.push(("dev-set bin, JPEG q90".into(), jpeg));
+    }
+    let flat = RgbImage::from_fn(640, 480, |x, y| {
+        if (x / 9 + y / 9) % 2 == 0 {
+            Rgb([200, 60, 40])
+        } else {
+            Rgb([60, 70, 85])
+        }
+    });
+    let mut png = Vec::new();
+    flat.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .expect("PNG encodes");
+    inputs.push(("flat synthetic, PNG".into(), png));
+    println!(
+        "
+images in per Segment call (640x480 bin onto the 512x384 canvas)"
+    );
+    println!(
+        "| {:<21} | {:>8} | {:>16} | {:>16} |",
+        "bytes", "KiB", "decode median ms", "canvas median ms"
+    );
+    println!("|{}|", ["-"; 4].map(|_| "------------------").join("|"));
+    for (name, bytes) in &inputs {
+        let decode = median_ms(iters, || {
+            std::hint::black_box(decode_rgb(bytes, &limits).unwrap());
+        });
+        let rgb = decode_rgb(bytes, &limits).unwrap();
+        let canvas = median_ms(iters, || {
+            std::hint::black_box(image_to_canvas(&rgb, [512, 384]));
+        });
+        println!(
+            "| {name:<21} | {:>8.0} | {decode:>16.2} | {canvas:>16.2} |",
+            bytes.len() as f64 / 1024.0
+        );
+    }
+}
+
 /// `inference::monochrome::is_monochrome` on grey bins (every pixel read) and colour ones (it stops
 /// at the first 0.2 % of coloured pixels).
 fn monochrome_table(iters: usize) {
@@ -184,5 +241,6 @@ fn main() {
     println!("machine: {}", skupatch::machine::describe());
     postprocess_table(iters);
     monochrome_table(iters);
+    input_table(iters);
     codec_table();
 }

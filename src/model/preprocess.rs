@@ -48,10 +48,100 @@ struct Placement {
     canvas: (usize, usize),
 }
 
+/// Horizontal taps at one width per output, zero weights padded where an output has fewer (the
+/// window moved left at the right edge), so the inner loop has a fixed length. A zero tap adds an
+/// exact zero, so the sums equal those over the unpadded taps.
+struct FixedTaps {
+    width: usize,
+    left: Vec<usize>,
+    weights: Vec<f32>,
+}
+
+impl FixedTaps {
+    fn new(src: usize, dst: usize) -> FixedTaps {
+        let taps = triangle_taps(src, dst);
+        let width = taps
+            .iter()
+            .map(|(_, w)| w.len())
+            .max()
+            .unwrap_or(1)
+            .min(src);
+        let mut left = Vec::with_capacity(dst);
+        let mut weights = vec![0f32; dst * width];
+        for ((l, ws), row) in taps.iter().zip(weights.chunks_exact_mut(width)) {
+            let start = (*l).min(src - width);
+            row[l - start..l - start + ws.len()].copy_from_slice(ws);
+            left.push(start);
+        }
+        FixedTaps {
+            width,
+            left,
+            weights,
+        }
+    }
+
+    /// One channel's row `src` filtered into `dst`, then rounded (see [`round_pixel`]).
+    fn apply(&self, src: &[f32], dst: &mut [f32]) {
+        match self.width {
+            1 => self.apply_n::<1>(src, dst),
+            2 => self.apply_n::<2>(src, dst),
+            3 => self.apply_n::<3>(src, dst),
+            4 => self.apply_n::<4>(src, dst),
+            5 => self.apply_n::<5>(src, dst),
+            6 => self.apply_n::<6>(src, dst),
+            _ => {
+                let n = self.width;
+                for ((d, &l), ws) in dst
+                    .iter_mut()
+                    .zip(&self.left)
+                    .zip(self.weights.chunks_exact(n))
+                {
+                    let mut acc = 0f32;
+                    for (w, s) in ws.iter().zip(&src[l..l + n]) {
+                        acc += w * s;
+                    }
+                    *d = acc;
+                }
+            }
+        }
+        dst.iter_mut().for_each(|d| *d = round_pixel(*d));
+    }
+
+    fn apply_n<const N: usize>(&self, src: &[f32], dst: &mut [f32]) {
+        for ((d, &l), ws) in dst
+            .iter_mut()
+            .zip(&self.left)
+            .zip(self.weights.chunks_exact(N))
+        {
+            let s: &[f32; N] = src[l..l + N].try_into().expect("N source pixels");
+            let mut acc = 0f32;
+            for k in 0..N {
+                acc += ws[k] * s[k];
+            }
+            *d = acc;
+        }
+        dst.iter_mut().for_each(|d| *d = round_pixel(*d));
+    }
+}
+
+/// `v.clamp(0, 255).round()` (half away from zero) without the `roundf` call baseline x86-64 makes
+/// for `f32::round`, so a row of them vectorises: adding and taking away 2^23 rounds to nearest
+/// even, and a tie that went down to the even neighbour is put up again (`v - r` is exact here).
+#[inline]
+fn round_pixel(v: f32) -> f32 {
+    const TWO_23: f32 = 8_388_608.0;
+    let v = v.clamp(0.0, 255.0);
+    let r = (v + TWO_23) - TWO_23;
+    r + if v - r == 0.5 { 1.0 } else { 0.0 }
+}
+
 /// `img` resized with the triangle filter (vertical pass, then horizontal, as image-rs) straight into
-/// the planes of `out`: image-rs's `resize` went through generic RGBA f32 pixels and back to u8, ~4 ms
-/// of a 640x480 scene's 5 ms of preprocessing.
+/// the planes of `out`: image-rs's `resize` went through generic RGBA f32 pixels and back to u8.
+/// Output rows are independent (each sums its own source rows into a row buffer that stays in L1),
+/// so they are spread over the cores; per value the sums run in the same order as a whole-image
+/// vertical pass would, so the result does not depend on the split.
 fn resize_into_planes(img: &RgbImage, place: &Placement, out: &mut [f32]) {
+    use rayon::prelude::*;
     let (w, h) = (img.width() as usize, img.height() as usize);
     let ((sw, sh), (x0, y0), (cw, ch)) = (place.size, place.at, place.canvas);
     if w == 0 || h == 0 || sw == 0 || sh == 0 {
@@ -59,34 +149,40 @@ fn resize_into_planes(img: &RgbImage, place: &Placement, out: &mut [f32]) {
     }
     let raw = img.as_raw();
     let row = 3 * w;
-    let mut tmp = vec![0f32; sh * row];
-    for ((top, ws), dst) in triangle_taps(h, sh).iter().zip(tmp.chunks_exact_mut(row)) {
-        for (k, &wk) in ws.iter().enumerate() {
-            let src = &raw[(top + k) * row..(top + k + 1) * row];
-            dst.iter_mut()
-                .zip(src)
-                .for_each(|(d, &s)| *d += wk * s as f32);
-        }
-    }
+    let vertical = triangle_taps(h, sh);
+    let horizontal = FixedTaps::new(w, sw);
     let plane = cw * ch;
-    let taps = triangle_taps(w, sw);
-    for (oy, src) in tmp.chunks_exact(row).enumerate() {
-        let base = (y0 + oy) * cw + x0;
-        for (ox, (left, ws)) in taps.iter().enumerate() {
-            let mut acc = [0f32; 3];
-            for (k, &wk) in ws.iter().enumerate() {
-                let p = &src[3 * (left + k)..3 * (left + k) + 3];
-                acc[0] += wk * p[0];
-                acc[1] += wk * p[1];
-                acc[2] += wk * p[2];
-            }
-            // Rounded as image-rs's u8 output was: the shipped checkpoint was trained on those values,
-            // and unrounded ones cost it accuracy.
-            for (c, v) in acc.iter().enumerate() {
-                out[c * plane + base + ox] = v.clamp(0.0, 255.0).round();
-            }
-        }
-    }
+    let (r, rest) = out.split_at_mut(plane);
+    let (g, b) = rest.split_at_mut(plane);
+    r.par_chunks_mut(cw)
+        .zip(g.par_chunks_mut(cw))
+        .zip(b.par_chunks_mut(cw))
+        .skip(y0)
+        .take(sh)
+        .zip(vertical.par_iter())
+        .with_min_len(16)
+        .for_each_init(
+            || (vec![0f32; row], vec![0f32; row]),
+            |(tmp, planar), (((r, g), b), (top, ws))| {
+                tmp.fill(0.0);
+                for (k, &wk) in ws.iter().enumerate() {
+                    let src = &raw[(top + k) * row..(top + k + 1) * row];
+                    tmp.iter_mut()
+                        .zip(src)
+                        .for_each(|(d, &s)| *d += wk * s as f32);
+                }
+                let (pr, rest) = planar.split_at_mut(w);
+                let (pg, pb) = rest.split_at_mut(w);
+                for (i, px) in tmp.chunks_exact(3).enumerate() {
+                    (pr[i], pg[i], pb[i]) = (px[0], px[1], px[2]);
+                }
+                // Rounded as image-rs's u8 output was: the shipped checkpoint was trained on those
+                // values, and unrounded ones cost it accuracy.
+                for (src, dst) in [(&*pr, r), (&*pg, g), (&*pb, b)] {
+                    horizontal.apply(src, &mut dst[x0..x0 + sw]);
+                }
+            },
+        );
 }
 
 /// Resizes `img` keeping its aspect ratio to fit `canvas` `[W, H]`, places it top-left, pads with zeros.
@@ -173,6 +269,84 @@ mod tests {
             assert!(worst <= 1.0, "{w}x{h} -> {sw}x{sh}: differs by {worst}");
             // Outside the placement nothing was written.
             assert_eq!(got[0], -1.0);
+        }
+    }
+
+    /// The single-threaded whole-image form [`resize_into_planes`] replaced (a vertical pass over
+    /// every row into one buffer, then the horizontal one): the fast path must give its values exactly.
+    fn resize_reference(img: &RgbImage, place: &Placement, out: &mut [f32]) {
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        let ((sw, sh), (x0, y0), (cw, ch)) = (place.size, place.at, place.canvas);
+        let raw = img.as_raw();
+        let row = 3 * w;
+        let mut tmp = vec![0f32; sh * row];
+        for ((top, ws), dst) in triangle_taps(h, sh).iter().zip(tmp.chunks_exact_mut(row)) {
+            for (k, &wk) in ws.iter().enumerate() {
+                let src = &raw[(top + k) * row..(top + k + 1) * row];
+                dst.iter_mut()
+                    .zip(src)
+                    .for_each(|(d, &s)| *d += wk * s as f32);
+            }
+        }
+        let plane = cw * ch;
+        let taps = triangle_taps(w, sw);
+        for (oy, src) in tmp.chunks_exact(row).enumerate() {
+            let base = (y0 + oy) * cw + x0;
+            for (ox, (left, ws)) in taps.iter().enumerate() {
+                let mut acc = [0f32; 3];
+                for (k, &wk) in ws.iter().enumerate() {
+                    let p = &src[3 * (left + k)..3 * (left + k) + 3];
+                    acc[0] += wk * p[0];
+                    acc[1] += wk * p[1];
+                    acc[2] += wk * p[2];
+                }
+                for (c, v) in acc.iter().enumerate() {
+                    out[c * plane + base + ox] = v.clamp(0.0, 255.0).round();
+                }
+            }
+        }
+    }
+
+    /// Row by row over the cores, the same values as the whole-image reference, bit for bit, and
+    /// nothing written outside the placement.
+    #[test]
+    fn parallel_rows_equal_the_whole_image_reference() {
+        for ((w, h), (sw, sh), (x0, y0)) in [
+            ((640, 480), (512, 384), (0, 0)),
+            ((1920, 1080), (512, 288), (0, 0)),
+            ((100, 90), (128, 115), (0, 6)),
+            ((37, 300), (5, 41), (3, 2)),
+            ((7, 5), (7, 5), (1, 1)),
+        ] {
+            let img = textured(w, h);
+            let place = Placement {
+                size: (sw, sh),
+                at: (x0, y0),
+                canvas: (sw + x0 + 2, sh + y0 + 3),
+            };
+            let n = 3 * place.canvas.0 * place.canvas.1;
+            let (mut got, mut want) = (vec![-1f32; n], vec![-1f32; n]);
+            resize_into_planes(&img, &place, &mut got);
+            resize_reference(&img, &place, &mut want);
+            let same = got
+                .iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(same, "{w}x{h} -> {sw}x{sh} at ({x0}, {y0})");
+            assert!(got.contains(&-1.0) && got.iter().any(|&v| v > 0.0));
+        }
+    }
+
+    /// The branch-free rounding is `clamp` then `round` on every value a filter can give, ties and
+    /// the floats just below them included.
+    #[test]
+    fn round_pixel_is_clamp_then_round() {
+        let mut v = -3.0f32;
+        while v < 260.0 {
+            for x in [v, v.next_down(), v.next_up()] {
+                assert_eq!(round_pixel(x), x.clamp(0.0, 255.0).round(), "{x}");
+            }
+            v += 0.25;
         }
     }
 
