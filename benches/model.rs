@@ -149,7 +149,10 @@ fn main() -> anyhow::Result<()> {
             net.forward_scenes(&images, &scene_of, &embs, &opts)
                 .unwrap();
         });
-        println!("{items} items of {scenes} scenes, median of {n}: {ms:.2} ms");
+        println!(
+            "{items} items of {scenes} scenes, median of {n}: {ms:.2} ms ({})",
+            skupatch::machine::describe()
+        );
         return Ok(());
     }
     // `--loop-trunk N`: N trunk passes on one scene (and N on 5 patches), their medians: for A/B runs.
@@ -177,7 +180,10 @@ fn main() -> anyhow::Result<()> {
         let ms = median_ms(n, || {
             net.embed_patches(&patches).unwrap();
         });
-        println!("embed_patches (5 patches) median of {n}: {ms:.2} ms");
+        println!(
+            "embed_patches (5 patches) median of {n}: {ms:.2} ms ({})",
+            skupatch::machine::describe()
+        );
         return Ok(());
     }
     // `--only-real`: only the real hard bins' rows (below), for A/B runs.
@@ -189,6 +195,7 @@ fn main() -> anyhow::Result<()> {
         let Some((medians, skus)) = real_bins(&net, &cfg, &[&opts, &served], &dir, iters)? else {
             anyhow::bail!("--only-real: no hard bins under {}", dir.display());
         };
+        println!("machine: {}", skupatch::machine::describe());
         for (how, (one, all)) in ["all refined", "served"].iter().zip(medians) {
             println!(
                 "real hard bins, {how}: 1 SKU {one:.2} ms, all {skus:.1} SKUs {all:.2} ms ({:.2}x)",
