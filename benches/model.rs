@@ -3,8 +3,8 @@
 //! matmul GFLOP/s measured in the same run, and one training step (forward + backward).
 //!
 //! `cargo bench --bench model -- [--model models/cpu] [--iters 7]` (`--loop-forward N
-//! [--loop-batch B | --loop-skus K]`, `--loop-trunk N`, `--loop-embed N`, `--only-real`: only those passes, for `perf` and
-//! A/B runs)
+//! [--loop-batch B | --loop-skus K]`, `--loop-trunk N`, `--loop-embed N`, `--only-real`: only those
+//! passes, for `perf` and A/B runs)
 //! Random weights are used when the checkpoint is missing (timing does not depend on the values).
 
 // The same allocator as the `skupatch` binary, so the figures are the server's.
@@ -39,6 +39,13 @@ type RealBins = (Vec<(f64, f64)>, f64);
 /// format), for each of `opts` (the bins loaded and embedded once): median ms of a forward pass for
 /// the first asked SKU and for all of them; and the mean number asked. None when the directory is
 /// not there.
+/// `--real DIR`, else the shared dev set.
+fn real_dir(arg: impl Fn(&str) -> Option<String>) -> PathBuf {
+    arg("--real")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("../shared/devset/skupatch_dev_v1"))
+}
+
 fn real_bins(
     net: &SkuPatchNet,
     cfg: &ModelConfig,
@@ -189,9 +196,7 @@ fn main() -> anyhow::Result<()> {
     // `--only-real`: only the real hard bins' rows (below), for A/B runs.
     if std::env::args().any(|a| a == "--only-real") {
         let served = inference.forward_options_keeping(inference.default_score_threshold());
-        let dir = arg("--real")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| PathBuf::from("../shared/devset/skupatch_dev_v1"));
+        let dir = real_dir(arg);
         let Some((medians, skus)) = real_bins(&net, &cfg, &[&opts, &served], &dir, iters)? else {
             anyhow::bail!("--only-real: no hard bins under {}", dir.display());
         };
@@ -267,9 +272,7 @@ fn main() -> anyhow::Result<()> {
 
     // Real bins: hard dev-set scenes with the SKUs their query asks for (`--real DIR`, default the
     // shared dev set when it is there), one SKU against all of them.
-    let real_dir = arg("--real")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from("../shared/devset/skupatch_dev_v1"));
+    let real_dir = real_dir(arg);
     // As served: queries that cannot reach the operating threshold keep their coarse masks.
     let served = inference.forward_options_keeping(inference.default_score_threshold());
     if let Some((medians, skus)) =
