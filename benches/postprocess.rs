@@ -1,6 +1,7 @@
 //! Instances out: the time `postprocess::instances` takes for ten detections at three scene sizes (with
 //! and without dropping stray mask parts), the
-//! monochrome check every Segment call makes on its bin, and the mask codec's reconstruction IoU over
+//! monochrome check every Segment call makes on its bin, decoding and letterboxing a bin (images in),
+//! and the mask codec's reconstruction IoU over
 //! (resolution R, coefficients M), the table `MaskCodecConfig::default()` was chosen from.
 //!
 //! `cargo bench --bench postprocess -- [--iters 20]`
@@ -180,10 +181,7 @@ fn input_table(iters: usize) {
     flat.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
         .expect("PNG encodes");
     inputs.push(("flat synthetic, PNG".into(), png));
-    println!(
-        "
-images in per Segment call (640x480 bin onto the 512x384 canvas)"
-    );
+    println!("\nimages in per Segment call (640x480 bin onto the 512x384 canvas)");
     println!(
         "| {:<21} | {:>8} | {:>16} | {:>16} |",
         "bytes", "KiB", "decode median ms", "canvas median ms"
