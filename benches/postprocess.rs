@@ -1,7 +1,6 @@
 //! Instances out: the time `postprocess::instances` takes for ten detections at three scene sizes (with
-//! and without dropping stray mask parts), the
-//! monochrome check every Segment call makes on its bin, decoding and letterboxing a bin (images in),
-//! and the mask codec's reconstruction IoU over
+//! and without dropping stray mask parts), the monochrome check every Segment call makes on its bin,
+//! decoding and letterboxing a bin (images in), and the mask codec's reconstruction IoU over
 //! (resolution R, coefficients M), the table `MaskCodecConfig::default()` was chosen from.
 //!
 //! `cargo bench --bench postprocess -- [--iters 20]`
