@@ -136,34 +136,33 @@ fn round_pixel(v: f32) -> f32 {
 }
 
 /// The threads that resize, one per core, apart from rayon's global pool: the model's forward pass
-/// keeps that pool's workers busy, and a resize queued there waited for the batch to finish (under 8
-/// clients a call's preprocessing p50 doubled). Its own threads get their share of the cores from
-/// the OS instead, as the blocking thread that called it did before.
-fn resize_pool() -> &'static rayon::ThreadPool {
-    static POOL: std::sync::OnceLock<rayon::ThreadPool> = std::sync::OnceLock::new();
+/// keeps that pool's workers busy and a resize queued there waits for the batch (docs/TRAINING.md,
+/// "Images in"). Its own threads get their share of the cores from the OS. `None` when its threads
+/// could not be spawned.
+fn resize_pool() -> Option<&'static rayon::ThreadPool> {
+    static POOL: std::sync::OnceLock<Option<rayon::ThreadPool>> = std::sync::OnceLock::new();
     POOL.get_or_init(|| {
         let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
         rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .thread_name(|i| format!("skupatch-resize-{i}"))
             .build()
-            // Only a failure to spawn threads ends here; one thread still resizes.
-            .unwrap_or_else(|_| {
-                rayon::ThreadPoolBuilder::new()
-                    .num_threads(1)
-                    .build()
-                    .expect("a one-thread pool")
-            })
+            .ok()
     })
+    .as_ref()
 }
 
 /// `img` resized with the triangle filter (vertical pass, then horizontal, as image-rs) straight into
 /// the planes of `out`: image-rs's `resize` went through generic RGBA f32 pixels and back to u8.
 /// Output rows are independent (each sums its own source rows into a row buffer that stays in L1),
-/// so they are spread over the cores ([`resize_pool`]); per value the sums run in the same order as
-/// a whole-image vertical pass would, so the result does not depend on the split.
+/// so they are spread over the cores ([`resize_pool`], else the caller's pool); per value the sums
+/// run in the same order as a whole-image vertical pass would, so the result does not depend on the
+/// split.
 fn resize_into_planes(img: &RgbImage, place: &Placement, out: &mut [f32]) {
-    resize_pool().install(|| resize_rows(img, place, out));
+    match resize_pool() {
+        Some(pool) => pool.install(|| resize_rows(img, place, out)),
+        None => resize_rows(img, place, out),
+    }
 }
 
 fn resize_rows(img: &RgbImage, place: &Placement, out: &mut [f32]) {
