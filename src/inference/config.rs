@@ -276,6 +276,9 @@ pub struct InferenceOverrides {
     /// Colour re-scoring's exponent on the palette coverage instead of the checkpoint's (0: unused).
     #[arg(long)]
     pub coverage_power: Option<f32>,
+    /// Re-scoring's exponent on the refined mask's confidence instead of the checkpoint's (0: unused).
+    #[arg(long)]
+    pub confidence_power: Option<f32>,
     /// Soft-mask level at which a pixel is object instead of the checkpoint's.
     #[arg(long)]
     pub mask_threshold: Option<f32>,
@@ -312,13 +315,16 @@ impl InferenceOverrides {
         if self.colour_radius.is_some()
             || self.colour_power.is_some()
             || self.coverage_power.is_some()
+            || self.confidence_power.is_some()
         {
             let mut c = cfg.colour_rescore.unwrap_or_default();
             c.chroma_radius = self.colour_radius.unwrap_or(c.chroma_radius);
             c.power = self.colour_power.unwrap_or(c.power);
             c.coverage_power = self.coverage_power.unwrap_or(c.coverage_power);
+            c.confidence_power = self.confidence_power.unwrap_or(c.confidence_power);
             c.validate().map_err(anyhow::Error::msg)?;
-            out.colour_rescore = (c.power > 0.0 || c.coverage_power > 0.0).then_some(c);
+            let used = [c.power, c.coverage_power, c.confidence_power];
+            out.colour_rescore = used.iter().any(|&p| p > 0.0).then_some(c);
         }
         if let Some(t) = self.mask_threshold {
             out.mask_threshold = Some(t);

@@ -1,12 +1,15 @@
 //! Scoring: the network's outputs -> one detection score per query. The score rule's probability
 //! (`model::forward_options::ScoreRule`), then colour re-scoring, our addition to the paper: a refined
 //! query's score times the share of its mask whose colour occurs on the SKU and the share of the SKU's
-//! palette found in its mask, `score * (share + FLOOR)^power * (coverage + FLOOR)^coverage_power`.
+//! palette found in its mask, `score * (share + FLOOR)^power * (coverage + FLOOR)^coverage_power`,
+//! and by the mask's own confidence, `(confidence + FLOOR)^confidence_power`.
 //!
 //! Why: the class score judges the query's token; this judges the pixels it claims. Recoloured
 //! look-alikes and masks spilling onto a neighbour were the largest errors when it was added
 //! (docs/TRAINING.md, stages 11-12). The shares are read off the refinement head's grid, whose cells'
-//! chromaticity distances to the palette the head has already computed for its own input.
+//! chromaticity distances to the palette the head has already computed for its own input. A true
+//! match's mask settles on one item; a doubtful one's logits stay near the threshold (docs/TRAINING.md,
+//! "Mask confidence").
 //!
 //! Queries the head did not refine have no share; they are scaled by their item's smallest factor, so
 //! they stay below the refined queries they ranked below.
@@ -38,6 +41,11 @@ pub struct ColourRescoreConfig {
     /// little of it. 0 (and absent before it): unused.
     #[serde(default)]
     pub coverage_power: f32,
+    /// Exponent on the refined mask's confidence, the mean probability of its covered cells
+    /// ([`mask_confidence`]): a mask the head is unsure of marks a query whose pixels do not settle
+    /// on one item. 0 (and absent before it): unused.
+    #[serde(default)]
+    pub confidence_power: f32,
 }
 
 impl Default for ColourRescoreConfig {
@@ -48,6 +56,7 @@ impl Default for ColourRescoreConfig {
             chroma_radius: 0.04,
             power: 1.0,
             coverage_power: 2.0,
+            confidence_power: 0.0,
         }
     }
 }
@@ -56,18 +65,21 @@ impl ColourRescoreConfig {
     /// The largest factor re-scoring can apply (every cell and palette colour matched): a query
     /// scoring below `t / max_gain()` ends below `t`.
     pub fn max_gain(&self) -> f32 {
-        (1.0 + FLOOR).powf(self.power) * (1.0 + FLOOR).powf(self.coverage_power.max(0.0))
+        (1.0 + FLOOR).powf(self.power)
+            * (1.0 + FLOOR).powf(self.coverage_power.max(0.0))
+            * (1.0 + FLOOR).powf(self.confidence_power.max(0.0))
     }
 
     pub fn validate(&self) -> std::result::Result<(), String> {
         let radius_ok = self.chroma_radius > 0.0 && self.chroma_radius <= 1.0;
-        let power_ok =
-            (0.0..=8.0).contains(&self.power) && (0.0..=8.0).contains(&self.coverage_power);
+        let power_ok = [self.power, self.coverage_power, self.confidence_power]
+            .iter()
+            .all(|p| (0.0..=8.0).contains(p));
         if !(radius_ok && power_ok) {
             return Err(format!(
-                "colour_rescore: chroma_radius {} must be in (0, 1], power {} and coverage_power {} \
-                 in [0, 8]",
-                self.chroma_radius, self.power, self.coverage_power
+                "colour_rescore: chroma_radius {} must be in (0, 1], power {}, coverage_power {} \
+                 and confidence_power {} in [0, 8]",
+                self.chroma_radius, self.power, self.coverage_power, self.confidence_power
             ));
         }
         Ok(())
@@ -88,6 +100,20 @@ pub fn colour_share(logits: &[f32], chroma: &[f32], radius: f32) -> f32 {
         0.0
     } else {
         matched as f32 / covered as f32
+    }
+}
+
+/// Mean probability of the covered cells (logit >= 0), in [0.5, 1]; 0 for an empty mask.
+pub fn mask_confidence(logits: &[f32]) -> f32 {
+    let (mut covered, mut sum) = (0usize, 0f32);
+    for &l in logits.iter().filter(|&&l| l >= 0.0) {
+        covered += 1;
+        sum += 1.0 / (1.0 + (-l).exp());
+    }
+    if covered == 0 {
+        0.0
+    } else {
+        sum / covered as f32
     }
 }
 
@@ -123,6 +149,8 @@ pub fn palette_coverage(cells_rgb: &[f32], logits: &[f32], palette: &[f32], radi
 pub struct ColourEvidence {
     pub share: Vec<Vec<f32>>,
     pub coverage: Option<Vec<Vec<f32>>>,
+    /// [`mask_confidence`] per refined query, when the config uses it.
+    pub confidence: Option<Vec<Vec<f32>>>,
 }
 
 /// [`ColourEvidence`] of the refined masks; `None` when the head compared no colours.
@@ -156,10 +184,20 @@ pub fn colour_evidence(
                 .collect()
         })
         .collect();
+    let confidence = (cfg.confidence_power > 0.0).then(|| {
+        (0..b)
+            .map(|i| {
+                (0..t)
+                    .map(|ti| mask_confidence(&l[query(i * t + ti)]))
+                    .collect()
+            })
+            .collect()
+    });
     if cfg.coverage_power <= 0.0 {
         return Ok(Some(ColourEvidence {
             share,
             coverage: None,
+            confidence,
         }));
     }
     let measured: Vec<bool> = cells
@@ -183,6 +221,7 @@ pub fn colour_evidence(
     Ok(Some(ColourEvidence {
         share,
         coverage: Some(coverage),
+        confidence,
     }))
 }
 
@@ -198,6 +237,10 @@ pub fn rescore(
         .coverage
         .as_ref()
         .filter(|_| cfg.coverage_power > 0.0);
+    let confidence = evidence
+        .confidence
+        .as_ref()
+        .filter(|_| cfg.confidence_power > 0.0);
     for (i, ((row, q), sh)) in scores
         .iter_mut()
         .zip(query)
@@ -216,7 +259,10 @@ pub fn rescore(
                         .and_then(|v| v.get(i)?.get(t).copied())
                         .filter(|v| v.is_finite()) // NaN: not measured (one photo)
                         .map_or(1.0, |v| (v + FLOOR).powf(cfg.coverage_power));
-                    share * covered
+                    let sure = confidence
+                        .and_then(|v| v.get(i)?.get(t).copied())
+                        .map_or(1.0, |v| (v + FLOOR).powf(cfg.confidence_power));
+                    share * covered * sure
                 })
             })
             .collect();
@@ -277,6 +323,19 @@ mod tests {
     }
 
     #[test]
+    fn confidence_is_the_mean_probability_of_covered_cells() {
+        // Covered: logits 0 (p 0.5) and ln 3 (p 0.75); the negative one is outside the mask.
+        let c = mask_confidence(&[0.0, 3f32.ln(), -2.0]);
+        assert!((c - 0.625).abs() < 1e-6, "{c}");
+        assert_eq!(mask_confidence(&[-1.0; 3]), 0.0);
+        // Checkpoints from before the field re-score as they did.
+        let old: ColourRescoreConfig =
+            serde_json::from_str(r#"{"chroma_radius": 0.04, "power": 0.5, "coverage_power": 1.0}"#)
+                .unwrap();
+        assert_eq!(old.confidence_power, 0.0);
+    }
+
+    #[test]
     fn share_counts_covered_cells_only() {
         let logits = [1.0f32, 2.0, -1.0, 0.0];
         let chroma = [0.01f32, 0.5, 0.0, 0.03];
@@ -293,11 +352,13 @@ mod tests {
         let evidence = ColourEvidence {
             share: vec![vec![0.5, 1.0]],
             coverage: Some(vec![vec![0.25, 1.0]]),
+            confidence: Some(vec![vec![0.6, 0.9]]),
         };
         let cfg = ColourRescoreConfig {
             chroma_radius: 0.04,
             power: 1.0,
             coverage_power: 0.0,
+            confidence_power: 0.0,
         };
         let rescored = |evidence: &ColourEvidence, cfg: &ColourRescoreConfig| {
             let mut s = vec![vec![0.8f32, 0.5, 0.9, 0.1]];
@@ -327,6 +388,16 @@ mod tests {
         close(
             &rescored(&evidence, &with_coverage),
             [0.8 * 1.02 * 1.02, 0.5 * least, 0.9 * least, 0.1 * least],
+        );
+        // With the masks' confidence: query 2's factor x 0.62, query 0's x 0.92.
+        let with_confidence = ColourRescoreConfig {
+            confidence_power: 1.0,
+            ..cfg
+        };
+        let least = 0.52 * 0.62;
+        close(
+            &rescored(&evidence, &with_confidence),
+            [0.8 * 1.02 * 0.92, 0.5 * least, 0.9 * least, 0.1 * least],
         );
         // Coverage not measured (NaN: a one-photo SKU): the share alone, as without coverage.
         let unmeasured = ColourEvidence {
@@ -371,6 +442,7 @@ mod tests {
                 chroma_radius,
                 power,
                 coverage_power,
+                confidence_power: 0.0,
             };
             assert!(cfg.validate().is_err(), "{cfg:?}");
         }
