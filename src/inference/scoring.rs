@@ -431,18 +431,20 @@ mod tests {
 
     #[test]
     fn bad_settings_are_refused() {
-        for (chroma_radius, power, coverage_power) in [
-            (0.0, 1.0, 0.0),
-            (f32::NAN, 1.0, 0.0),
-            (0.04, -1.0, 0.0),
-            (0.04, 100.0, 0.0),
-            (0.04, 1.0, f32::NAN),
+        for (chroma_radius, power, coverage_power, confidence_power) in [
+            (0.0, 1.0, 0.0, 0.0),
+            (f32::NAN, 1.0, 0.0, 0.0),
+            (0.04, -1.0, 0.0, 0.0),
+            (0.04, 100.0, 0.0, 0.0),
+            (0.04, 1.0, f32::NAN, 0.0),
+            (0.04, 1.0, 0.0, f32::NAN),
+            (0.04, 1.0, 0.0, -2.0),
         ] {
             let cfg = ColourRescoreConfig {
                 chroma_radius,
                 power,
                 coverage_power,
-                confidence_power: 0.0,
+                confidence_power,
             };
             assert!(cfg.validate().is_err(), "{cfg:?}");
         }
