@@ -23,6 +23,12 @@ from pycocotools import mask as M
 from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from visibility_recall import rle_of  # noqa: E402
+
+# The dev set's scorer, for data laid out as the dev set (its copies under /tmp too).
+DEVSET = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "shared", "devset")
+
 
 def load(data, results):
     gt = json.load(open(os.path.join(data, "annotations.json")))
@@ -45,8 +51,8 @@ def trimmed_box(m, frac):
 def box_scores(data, gt, dets):
     """{subset: (box mAP50, box mAP75)} for easy and hard."""
     if "query_category_ids" in gt["images"][0]:
-        sys.path.insert(0, os.path.join(data, ".."))
-        import evaluate  # the dev set's scorer, next to its data
+        sys.path.insert(0, DEVSET)
+        import evaluate
 
         m = evaluate.evaluate(data, dets, verbose=False)["metrics"]
         return {k: (m[k]["bbox"]["mAP50"], m[k]["bbox"]["mAP75"]) for k in ("easy", "hard")}
@@ -100,15 +106,6 @@ def parts(m):
     return sorted(sizes, reverse=True)
 
 
-def gt_rle(a, h, w):
-    s = a["segmentation"]
-    if isinstance(s, list):
-        return M.merge(M.frPyObjects(s, h, w))
-    if isinstance(s["counts"], list):
-        return M.frPyObjects(s, h, w)
-    return s
-
-
 def gap(data, results):
     gt, dets = load(data, results)
     images = {i["id"]: i for i in gt["images"]}
@@ -124,7 +121,7 @@ def gap(data, results):
         cands = by.get((a["image_id"], a["category_id"]), [])
         if not cands:
             continue
-        g = gt_rle(a, im["height"], im["width"])
+        g = rle_of(a["segmentation"], im["height"], im["width"])
         ious = M.iou([d["segmentation"] for d in cands], [g], [0])[:, 0]
         k = int(np.argmax(ious))
         if ious[k] < 0.75:
