@@ -1,5 +1,6 @@
 //! Instances out: the time `postprocess::instances` takes for ten detections at three scene sizes (with
-//! and without dropping stray mask parts), the monochrome check every Segment call makes on its bin,
+//! and without dropping stray mask parts), the SKUs of a call weighing on each other (cross-SKU
+//! arbitration against pixel occupancy), the monochrome check every Segment call makes on its bin,
 //! decoding and letterboxing a bin (images in), and the mask codec's reconstruction IoU over
 //! (resolution R, coefficients M), the table `MaskCodecConfig::default()` was chosen from.
 //!
@@ -13,8 +14,11 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 mod mask_shapes;
 
 use image::{Rgb, RgbImage};
+use skupatch::inference::arbitration::{arbitrate, CrossSkuConfig};
 use skupatch::inference::config::DEFAULT_MASK_MIN_PART;
+use skupatch::inference::instance::{Instance, RotatedBox};
 use skupatch::inference::monochrome::is_monochrome;
+use skupatch::inference::occupancy;
 use skupatch::inference::postprocess::{
     instances, Letterbox, PostprocessConfig, RawDetections, DEFAULT_NMS_IOU,
 };
@@ -201,6 +205,86 @@ fn input_table(iters: usize) {
     }
 }
 
+/// `per_sku` SKUs with `each` overlapping ellipse instances apiece on a `w x h` bin, scores falling.
+fn crowded_bin(w: u32, h: u32, per_sku: usize, each: usize) -> Vec<Vec<Instance>> {
+    let n = per_sku * each;
+    (0..per_sku)
+        .map(|k| {
+            (0..each)
+                .map(|i| {
+                    let j = i * per_sku + k;
+                    // A 10 x 10 lattice of centres, each ellipse a little wider than its cell, so
+                    // neighbours overlap as a heap's items do.
+                    let (cx, cy) = (
+                        (j % 10) as f32 * w as f32 / 10.0 + w as f32 / 20.0,
+                        (j / 10 % 10) as f32 * h as f32 / 10.0 + h as f32 / 20.0,
+                    );
+                    let (rx, ry) = (w as f32 / 12.0, h as f32 / 12.0);
+                    let m: Vec<u8> = (0..w * h)
+                        .map(|p| {
+                            let (x, y) = ((p % w) as f32 - cx, (p / w) as f32 - cy);
+                            u8::from((x / rx).powi(2) + (y / ry).powi(2) <= 1.0)
+                        })
+                        .collect();
+                    let mask = skupatch::rle::Rle::from_mask(&m, h, w);
+                    Instance {
+                        score: 0.95 - 0.9 * j as f32 / n as f32,
+                        bbox: mask.bbox(),
+                        mask,
+                        rotated_box: RotatedBox {
+                            center_x: cx,
+                            center_y: cy,
+                            width: 2.0 * rx,
+                            height: 2.0 * ry,
+                            angle_deg: 0.0,
+                        },
+                    }
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// One call's per-SKU instance lists, changed in place.
+type Step = dyn Fn(&mut Vec<Vec<Instance>>);
+
+/// The SKUs of one call weighing on each other after post-processing: the cross-SKU arbitration
+/// (pairwise mask IoU) against pixel occupancy (each mask's runs against those already claimed).
+fn competition_table(iters: usize) {
+    println!(
+        "
+SKUs of a call weighing on each other (4 SKUs, overlapping instances)"
+    );
+    println!(
+        "| {:<11} | {:>9} | {:<12} | {:>9} | {:>9} |",
+        "scene", "instances", "step", "median ms", "best ms"
+    );
+    println!("|{}|", ["-"; 5].map(|_| "-----------").join("|"));
+    for (w, h) in [(640, 480), (1920, 1080)] {
+        for each in [5, 25] {
+            let bin = crowded_bin(w, h, 4, each);
+            let steps: [(&str, &Step); 2] = [
+                ("arbitration", &|l| {
+                    arbitrate(l, &CrossSkuConfig::default(), 0.0)
+                }),
+                ("occupancy", &|l| occupancy::rescore(l, 3.0, true, 0.0)),
+            ];
+            for (name, step) in steps {
+                let (median, best) = time_ms(iters, || {
+                    let mut l = bin.clone();
+                    step(&mut l);
+                    std::hint::black_box(l);
+                });
+                println!(
+                    "| {:<11} | {:>9} | {name:<12} | {median:>9.3} | {best:>9.3} |",
+                    format!("{w}x{h}"),
+                    4 * each
+                );
+            }
+        }
+    }
+}
+
 /// `inference::monochrome::is_monochrome` on grey bins (every pixel read) and colour ones (it stops
 /// at the first 0.2 % of coloured pixels).
 fn monochrome_table(iters: usize) {
@@ -237,6 +321,7 @@ fn main() {
     let iters = timing::flag("--iters", 20);
     println!("machine: {}", skupatch::machine::describe());
     postprocess_table(iters);
+    competition_table(iters);
     monochrome_table(iters);
     input_table(iters);
     codec_table();

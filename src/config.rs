@@ -106,6 +106,11 @@ pub struct ServeConfig {
     /// only the largest).
     #[arg(long, env = "SKUPATCH_MASK_MIN_PART")]
     pub mask_min_part: Option<f32>,
+    /// Pixel occupancy's decay: an instance is scaled by how much of its mask stronger ones of the
+    /// request claim (unset: the checkpoint's, 4 for the shipped one; 0: off, the cross-SKU
+    /// arbitration instead).
+    #[arg(long, env = "SKUPATCH_OCCUPANCY_DECAY")]
+    pub occupancy_decay: Option<f32>,
     /// Instances per request when a request leaves max_instances 0.
     #[arg(
         long,

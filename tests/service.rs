@@ -375,14 +375,19 @@ async fn segment_finds_unseen_skus_in_synthetic_bins() {
     server.shutdown().await.unwrap();
 }
 
-/// Cross-SKU arbitration through the service: one synthetic product registered twice from different
-/// photos ("twin-a" from photos 0-2, "twin-b" from 2-4), so both ids find the same items with different
-/// scores. With `independent_skus` the answer is each SKU's own (as asked alone); by default the weaker
-/// claim on an item (mask IoU > 0.3 with a higher-scored instance of the other id) is scaled by 0.6 and
-/// nothing else changes.
+/// SKUs competing for an item through the service: one synthetic product registered twice from
+/// different photos ("twin-a" from photos 0-2, "twin-b" from 2-4), so both ids find the same items with
+/// different scores. With `independent_skus` the answer is each SKU's own (as asked alone). Otherwise
+/// the SKUs weigh on each other: with `--occupancy-decay 0` the cross-SKU arbitration scales the weaker
+/// claim on an item (mask IoU > 0.3 with a higher-scored instance of the other id) by 0.6; with the
+/// shipped checkpoint's pixel occupancy every instance is scaled by `exp(-decay x occupancy)` among
+/// all the request's instances, and among its own SKU's when independent. Nothing else changes.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn skus_of_one_request_compete_for_an_item_unless_independent() {
     use skupatch::inference::arbitration::CrossSkuConfig;
+    use skupatch::inference::config::InferenceConfig;
+    use skupatch::inference::instance::{Instance as Found, RotatedBox};
+    use skupatch::inference::occupancy;
     let dir = tempfile::tempdir().unwrap();
     let ds = synth_bins(dir.path(), 1, 3);
     let image = &ds.coco.images[0];
@@ -400,28 +405,7 @@ async fn skus_of_one_request_compete_for_an_item_unless_independent() {
         .iter()
         .map(|p| std::fs::read(p).unwrap())
         .collect();
-    let server = start(config(&dir.path().join("t.db"))).await;
-    let (mut reg, seg) = clients(&server).await;
-    for (id, range) in [("twin-a", 0..3), ("twin-b", 2..5)] {
-        reg.register_sku(RegisterSkuRequest {
-            sku_id: id.into(),
-            patches: photos[range].to_vec(),
-            display_name: String::new(),
-        })
-        .await
-        .unwrap();
-    }
     let bytes = std::fs::read(ds.image_path(image)).unwrap();
-    let ask = |skus: &'static [&'static str], independent: bool| {
-        let mut req = segment_req(bytes.clone(), skus);
-        req.independent_skus = independent;
-        let mut seg = seg.clone();
-        async move { seg.segment(req).await.unwrap().into_inner().instances }
-    };
-    let alone_a = ask(&["twin-a"], false).await;
-    let alone_b = ask(&["twin-b"], false).await;
-    let independent = ask(&["twin-a", "twin-b"], true).await;
-    let arbitrated = ask(&["twin-a", "twin-b"], false).await;
     let rle = |i: &Instance| {
         let m = i.mask.as_ref().unwrap();
         Rle::from_compressed(&m.counts, m.height, m.width).unwrap()
@@ -436,10 +420,68 @@ async fn skus_of_one_request_compete_for_an_item_unless_independent() {
             .filter(|(_, iou)| *iou > 0.98)
             .max_by(|a, b| a.1.total_cmp(&b.1))
     };
-    // Independent: the two single-SKU answers (scores to float noise).
-    assert_eq!(independent.len(), alone_a.len() + alone_b.len());
-    let alone: Vec<Instance> = alone_a.iter().chain(&alone_b).cloned().collect();
-    for inst in &independent {
+    // Each instance of `before` has its `want` score in `answer`, or fell under the request's cut
+    // (0.01) by being scaled; returns how many were scaled.
+    let check = |before: &[&Instance], want: &[f32], answer: &[Instance]| -> usize {
+        let mut scaled = 0;
+        for (inst, &want) in before.iter().zip(want) {
+            let lowered = want < inst.score;
+            match same(inst, answer) {
+                Some((score, _)) => assert!((score - want).abs() < 1e-5, "{score} vs {want}"),
+                None => assert!(lowered && want < 0.01, "{inst:?} disappeared"),
+            }
+            scaled += usize::from(lowered);
+        }
+        assert!(answer.len() <= before.len());
+        assert!(answer.windows(2).all(|w| w[0].score >= w[1].score));
+        scaled
+    };
+    // Asks on a fresh server; `occupancy_decay` Some(0) turns occupancy off.
+    let answers = |occupancy_decay: Option<f32>, db: &'static str| {
+        let mut cfg = config(&dir.path().join(db));
+        cfg.occupancy_decay = occupancy_decay;
+        let (bytes, photos) = (bytes.clone(), photos.clone());
+        async move {
+            let server = start(cfg).await;
+            let (mut reg, seg) = clients(&server).await;
+            for (id, range) in [("twin-a", 0..3), ("twin-b", 2..5)] {
+                reg.register_sku(RegisterSkuRequest {
+                    sku_id: id.into(),
+                    patches: photos[range].to_vec(),
+                    display_name: String::new(),
+                })
+                .await
+                .unwrap();
+            }
+            let mut out = Vec::new();
+            for (skus, independent) in [
+                (&["twin-a"][..], false),
+                (&["twin-b"][..], false),
+                (&["twin-a", "twin-b"][..], true),
+                (&["twin-a", "twin-b"][..], false),
+            ] {
+                let mut req = segment_req(bytes.clone(), skus);
+                req.independent_skus = independent;
+                out.push(
+                    seg.clone()
+                        .segment(req)
+                        .await
+                        .unwrap()
+                        .into_inner()
+                        .instances,
+                );
+            }
+            server.shutdown().await.unwrap();
+            out
+        }
+    };
+
+    // Occupancy off: independent is the raw answer of each SKU, the arbitration scales.
+    let off = answers(Some(0.0), "off.db").await;
+    let (alone_a, alone_b, raw, arbitrated) = (&off[0], &off[1], &off[2], &off[3]);
+    assert_eq!(raw.len(), alone_a.len() + alone_b.len());
+    let alone: Vec<Instance> = alone_a.iter().chain(alone_b).cloned().collect();
+    for inst in raw {
         let (score, _) =
             same(inst, &alone).expect("an independent instance is its SKU's answer alone");
         assert!(
@@ -448,33 +490,65 @@ async fn skus_of_one_request_compete_for_an_item_unless_independent() {
             inst.score
         );
     }
-    let cfg = CrossSkuConfig::default();
-    let mut scaled = 0;
-    for inst in &independent {
-        let beaten = independent.iter().any(|o| {
-            o.sku_id != inst.sku_id
-                && o.score > inst.score
-                && skupatch::rle::iou(&rle(inst), &rle(o), false) > cfg.iou as f64
-        });
-        let want = if beaten {
-            inst.score * cfg.factor
-        } else {
-            inst.score
-        };
-        match same(inst, &arbitrated) {
-            Some((score, _)) => assert!((score - want).abs() < 1e-5, "{score} vs {want}"),
-            // Only a scaled instance may fall under the request's cut.
-            None => assert!(beaten && want < 0.01, "{inst:?} disappeared"),
-        }
-        scaled += usize::from(beaten);
-    }
-    assert!(arbitrated.len() <= independent.len());
+    let cross = CrossSkuConfig::default();
+    let want: Vec<f32> = raw
+        .iter()
+        .map(|inst| {
+            let beaten = raw.iter().any(|o| {
+                o.sku_id != inst.sku_id
+                    && o.score > inst.score
+                    && skupatch::rle::iou(&rle(inst), &rle(o), false) > cross.iou as f64
+            });
+            inst.score * if beaten { cross.factor } else { 1.0 }
+        })
+        .collect();
     assert!(
-        scaled > 0,
-        "two ids of one product never claimed the same item: {independent:?}"
+        check(&raw.iter().collect::<Vec<_>>(), &want, arbitrated) > 0,
+        "two ids of one product never claimed the same item: {raw:?}"
     );
-    assert!(arbitrated.windows(2).all(|w| w[0].score >= w[1].score));
-    server.shutdown().await.unwrap();
+
+    // The shipped checkpoint's occupancy, on the same raw scores and masks.
+    let decay = InferenceConfig::load(&model_dir())
+        .unwrap()
+        .occupancy_decay
+        .expect("the shipped checkpoint re-scores by pixel occupancy");
+    let shipped = answers(None, "shipped.db").await;
+    let found = |i: &Instance| Found {
+        score: i.score,
+        bbox: [0.0; 4],
+        mask: rle(i),
+        rotated_box: RotatedBox {
+            center_x: 0.0,
+            center_y: 0.0,
+            width: 0.0,
+            height: 0.0,
+            angle_deg: 0.0,
+        },
+    };
+    let lists: Vec<Vec<Found>> = ["twin-a", "twin-b"]
+        .iter()
+        .map(|id| raw.iter().filter(|i| i.sku_id == *id).map(found).collect())
+        .collect();
+    let scaled = |occ: Vec<f32>, of: &[&Instance]| -> Vec<f32> {
+        of.iter()
+            .zip(occ)
+            .map(|(i, o)| i.score * (-decay * o).exp())
+            .collect()
+    };
+    let by_sku: Vec<&Instance> = ["twin-a", "twin-b"]
+        .iter()
+        .flat_map(|id| raw.iter().filter(move |i| i.sku_id == *id))
+        .collect();
+    let own: Vec<f32> = lists
+        .iter()
+        .flat_map(|l| occupancy::occupancies(std::slice::from_ref(l)).remove(0))
+        .collect();
+    let all: Vec<f32> = occupancy::occupancies(&lists).concat();
+    check(&by_sku, &scaled(own, &by_sku), &shipped[2]);
+    assert!(
+        check(&by_sku, &scaled(all, &by_sku), &shipped[3]) > 0,
+        "no instance of one id lay under the other's: {raw:?}"
+    );
 }
 
 /// Test-time mirroring merges a scene's two views, so asking for the mirrored image must give the

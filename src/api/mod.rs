@@ -252,6 +252,7 @@ pub async fn start(
         local_features_weight: config.local_features_weight,
         luma_patches_for_monochrome: config.luma_patches_for_monochrome,
         mask_min_part: config.mask_min_part,
+        occupancy_decay: config.occupancy_decay,
         ..Default::default()
     };
     let batcher_cfg = config.batcher();

@@ -59,6 +59,7 @@ pub fn run(args: EvalArgs) -> Result<EvalReport> {
     let mask_threshold = cfg.default_mask_threshold();
     check_mask_threshold(mask_threshold).map_err(anyhow::Error::msg)?;
     let mask_min_part = cfg.mask_min_part;
+    let occupancy_decay = cfg.occupancy_decay;
     pipeline.set_inference(cfg);
     let cross_sku = CrossSkuConfig {
         iou: args.cross_sku_iou,
@@ -76,6 +77,7 @@ pub fn run(args: EvalArgs) -> Result<EvalReport> {
             mask_min_part,
             // Factor 1 changes nothing (`arbitrate` returns at once).
             cross_sku: Some(cross_sku),
+            occupancy_decay,
             detections_dir: args.detections,
             mirror: args.mirror,
         },

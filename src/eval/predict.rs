@@ -32,6 +32,8 @@ pub struct PredictConfig {
     pub mask_min_part: Option<f32>,
     /// Cross-SKU arbitration between the SKUs of an image (the service's default; `None`: off).
     pub cross_sku: Option<crate::inference::arbitration::CrossSkuConfig>,
+    /// Pixel occupancy's decay (the service uses the checkpoint's; replaces the arbitration).
+    pub occupancy_decay: Option<f32>,
     /// Also write each run's detections in COCO results format (pycocotools' `loadRes`) to
     /// `<dir>/detections_<N>patches.json`, for error analysis.
     pub detections_dir: Option<PathBuf>,
@@ -122,6 +124,7 @@ pub fn predict(
         mask_min_part: cfg.mask_min_part,
         nms_iou: cfg.nms_iou,
         cross_sku: cfg.cross_sku,
+        occupancy_decay: cfg.occupancy_decay,
     };
     let mut out = Vec::new();
     for image in &ds.coco.images {

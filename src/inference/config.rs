@@ -83,6 +83,10 @@ pub struct InferenceConfig {
     /// (`inference::mask_parts`). Absent: every part kept, as checkpoints before the field ran.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mask_min_part: Option<f32>,
+    /// Instances scaled by how much of their mask stronger ones claim (`inference::occupancy`), in
+    /// place of the cross-SKU arbitration. Absent: off, the arbitration as before.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub occupancy_decay: Option<f32>,
     /// Local-feature verification of the instances (`inference::verification`; absent: off).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub local_features: Option<LocalFeatureConfig>,
@@ -141,6 +145,7 @@ impl InferenceConfig {
             score_threshold: None,
             mask_threshold: None,
             mask_min_part: Some(DEFAULT_MASK_MIN_PART),
+            occupancy_decay: None,
             local_features: None,
             luma_patches_for_monochrome: true,
         }
@@ -158,6 +163,7 @@ impl InferenceConfig {
             score_threshold: l.score_threshold,
             mask_threshold: l.mask_threshold,
             mask_min_part: None,
+            occupancy_decay: None,
             local_features: None,
             luma_patches_for_monochrome: true,
         })
@@ -209,6 +215,9 @@ impl InferenceConfig {
             if !in_unit_interval(f) {
                 return Err(format!("mask_min_part {f} must be in (0, 1]"));
             }
+        }
+        if let Some(d) = self.occupancy_decay {
+            crate::inference::occupancy::check_decay(d)?;
         }
         if let Some(c) = &self.colour_rescore {
             c.validate()?;
@@ -286,6 +295,9 @@ pub struct InferenceOverrides {
     /// (0: keep every part; 1: only the largest).
     #[arg(long)]
     pub mask_min_part: Option<f32>,
+    /// Pixel occupancy's decay instead of the checkpoint's (0: off, the cross-SKU arbitration instead).
+    #[arg(long)]
+    pub occupancy_decay: Option<f32>,
     /// Local-feature verification's weight instead of the checkpoint's (0: off; turns it on with
     /// the default inlier count otherwise).
     #[arg(long)]
@@ -332,6 +344,9 @@ impl InferenceOverrides {
         if let Some(f) = self.mask_min_part {
             out.mask_min_part = (f != 0.0).then_some(f);
         }
+        if let Some(d) = self.occupancy_decay {
+            out.occupancy_decay = (d != 0.0).then_some(d);
+        }
         if self.local_features_weight.is_some() || self.local_features_inliers.is_some() {
             let mut c = cfg.local_features.unwrap_or_default();
             c.weight = self.local_features_weight.unwrap_or(c.weight);
@@ -369,6 +384,33 @@ mod tests {
         let old: InferenceConfig =
             serde_json::from_str(r#"{"score": "class_proposal_mean"}"#).unwrap();
         assert_eq!(old.mask_min_part, None);
+    }
+
+    #[test]
+    fn occupancy_flag_sets_clears_and_checks_the_decay() {
+        let base = InferenceConfig::for_model(&ModelConfig::cpu());
+        assert_eq!(base.occupancy_decay, None);
+        let with = |d: f32| {
+            InferenceOverrides {
+                occupancy_decay: Some(d),
+                ..Default::default()
+            }
+            .apply(&base)
+        };
+        assert_eq!(with(3.0).unwrap().occupancy_decay, Some(3.0));
+        assert_eq!(with(0.0).unwrap().occupancy_decay, None);
+        for bad in [-1.0, f32::NAN] {
+            let err = with(bad).unwrap_err().to_string();
+            assert!(err.contains("occupancy_decay"), "{err}");
+        }
+        let file: InferenceConfig =
+            serde_json::from_str(r#"{"score": "class_proposal_mean", "occupancy_decay": 3.0}"#)
+                .unwrap();
+        assert_eq!(file.occupancy_decay, Some(3.0));
+        let bad: InferenceConfig =
+            serde_json::from_str(r#"{"score": "class_proposal_mean", "occupancy_decay": -2}"#)
+                .unwrap();
+        assert!(bad.validate().unwrap_err().contains("occupancy_decay"));
     }
 
     #[test]

@@ -13,7 +13,7 @@ use crate::inference::monochrome::PatchView;
 use crate::inference::pipeline::{Pipeline, Scene, SegmentItem};
 use crate::inference::postprocess::{Letterbox, PostprocessConfig, RawDetections};
 use crate::inference::verification::{self, ImageFeatures};
-use crate::inference::{arbitration, mirror};
+use crate::inference::{arbitration, mirror, occupancy};
 use crate::model::net::PatchEmbedding;
 
 pub struct SegmentJob {
@@ -92,7 +92,8 @@ impl SegmentJob {
     }
 
     /// Raw detections of [`SegmentJob::items`], in that order -> instances per SKU in the order the
-    /// SKUs were given, best first, arbitrated between SKUs when `cfg.cross_sku` is set.
+    /// SKUs were given, best first, re-scored by pixel occupancy when `cfg.occupancy_decay` is set
+    /// (between SKUs when `cfg.cross_sku` is set too), else arbitrated between SKUs when that is.
     pub fn finish(
         &self,
         pipeline: &Pipeline,
@@ -104,8 +105,12 @@ impl SegmentJob {
             .iter()
             .map(|r| pipeline.postprocess(r, self.letterbox(), cfg))
             .collect();
-        if let Some(c) = &cfg.cross_sku {
-            arbitration::arbitrate(&mut per_sku, c, cfg.score_threshold);
+        match (cfg.occupancy_decay, &cfg.cross_sku) {
+            (Some(decay), c) => {
+                occupancy::rescore(&mut per_sku, decay, c.is_some(), cfg.score_threshold)
+            }
+            (None, Some(c)) => arbitration::arbitrate(&mut per_sku, c, cfg.score_threshold),
+            (None, None) => {}
         }
         if let (Some(scene), Some(c)) = (&self.features, &pipeline.inference().local_features) {
             for (instances, sku) in per_sku.iter_mut().zip(&self.embeddings) {

@@ -252,12 +252,13 @@ impl Pipeline {
     }
 
     /// Post-processing at this checkpoint's operating point: its score and mask thresholds and mask
-    /// parts, the default NMS and cross-SKU arbitration.
+    /// parts and pixel occupancy, the default NMS and cross-SKU arbitration.
     pub fn postprocess_defaults(&self) -> PostprocessConfig {
         PostprocessConfig {
             score_threshold: self.inference.default_score_threshold(),
             mask_threshold: self.inference.default_mask_threshold(),
             mask_min_part: self.inference.mask_min_part,
+            occupancy_decay: self.inference.occupancy_decay,
             ..PostprocessConfig::default()
         }
     }

@@ -123,6 +123,9 @@ pub struct PostprocessConfig {
     /// Between the SKUs of one scene ([`crate::inference::arbitration`]); `None`: each SKU on its own. Applied by
     /// [`crate::inference::job::SegmentJob::finish`], not by [`instances`] (one SKU).
     pub cross_sku: Option<CrossSkuConfig>,
+    /// Pixel occupancy's decay ([`crate::inference::occupancy`]); when set it replaces the cross-SKU
+    /// arbitration, and `cross_sku` only says whether the SKUs weigh on each other. `None`: off.
+    pub occupancy_decay: Option<f32>,
 }
 
 impl Default for PostprocessConfig {
@@ -135,6 +138,7 @@ impl Default for PostprocessConfig {
             nms_iou: Some(DEFAULT_NMS_IOU),
             mask_min_part: None,
             cross_sku: Some(CrossSkuConfig::default()),
+            occupancy_decay: None,
         }
     }
 }
@@ -658,6 +662,7 @@ mod tests {
             nms_iou: None,
             mask_min_part: None,
             cross_sku: None,
+            occupancy_decay: None,
         };
         let got: Vec<f32> = instances(&raw, &lb, &codec, &cfg)
             .iter()
@@ -791,6 +796,7 @@ mod tests {
             nms_iou: Some(0.5),
             mask_min_part: None,
             cross_sku: None,
+            occupancy_decay: None,
         };
         let kept: Vec<f32> = instances(&raw, &lb, &codec, &cfg)
             .iter()
@@ -886,6 +892,7 @@ mod tests {
             nms_iou: Some(0.7),
             mask_min_part: None,
             cross_sku: None,
+            occupancy_decay: None,
         };
         assert_eq!(instances(&raw, &lb, &codec, &cfg).len(), 10);
     }
