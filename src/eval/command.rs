@@ -11,7 +11,6 @@ use crate::eval::{EvalReport, ALL};
 use crate::inference::arbitration::CrossSkuConfig;
 use crate::inference::config::{check_mask_threshold, InferenceConfig, InferenceOverrides};
 use crate::inference::pipeline::Pipeline;
-use crate::inference::postprocess::DEFAULT_NMS_IOU;
 
 #[derive(clap::Args, Debug)]
 pub struct EvalArgs {
@@ -27,9 +26,10 @@ pub struct EvalArgs {
     /// Evaluate only the first N images.
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Mask NMS IoU threshold (1 keeps every detection).
-    #[arg(long, default_value_t = DEFAULT_NMS_IOU)]
-    pub nms_iou: f32,
+    /// Mask NMS IoU threshold instead of the checkpoint's (`mask_nms_iou` in its inference.json, else
+    /// 0.5; 1 keeps every detection).
+    #[arg(long)]
+    pub nms_iou: Option<f32>,
     #[command(flatten)]
     pub overrides: InferenceOverrides,
     /// Cross-SKU arbitration: mask IoU above which two SKUs' instances are one item.
@@ -60,6 +60,7 @@ pub fn run(args: EvalArgs) -> Result<EvalReport> {
     check_mask_threshold(mask_threshold).map_err(anyhow::Error::msg)?;
     let mask_min_part = cfg.mask_min_part;
     let occupancy_decay = cfg.occupancy_decay;
+    let nms_default = cfg.default_nms_iou();
     pipeline.set_inference(cfg);
     let cross_sku = CrossSkuConfig {
         iou: args.cross_sku_iou,
@@ -72,7 +73,7 @@ pub fn run(args: EvalArgs) -> Result<EvalReport> {
             data_dir: args.data,
             patch_counts: args.patches,
             limit: args.limit,
-            nms_iou: (args.nms_iou < 1.0).then_some(args.nms_iou),
+            nms_iou: Some(args.nms_iou.unwrap_or(nms_default)).filter(|&t| t < 1.0),
             mask_threshold,
             mask_min_part,
             // Factor 1 changes nothing (`arbitrate` returns at once).

@@ -24,7 +24,7 @@ pub struct PredictConfig {
     pub patch_counts: Vec<usize>,
     /// Only the first N images.
     pub limit: Option<usize>,
-    /// Mask NMS IoU (the service uses [`crate::inference::postprocess::DEFAULT_NMS_IOU`]; `None` turns NMS off).
+    /// Mask NMS IoU (the service uses the checkpoint's, `InferenceConfig::default_nms_iou`; `None` turns NMS off).
     pub nms_iou: Option<f32>,
     /// Soft-mask level at which a pixel is object (the service uses the checkpoint's).
     pub mask_threshold: f32,

@@ -10,6 +10,7 @@ use std::path::Path;
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
+use crate::inference::postprocess::DEFAULT_NMS_IOU;
 use crate::inference::scoring::ColourRescoreConfig;
 use crate::inference::verification::LocalFeatureConfig;
 use crate::model::checkpoint::CONFIG_FILE;
@@ -83,6 +84,10 @@ pub struct InferenceConfig {
     /// (`inference::mask_parts`). Absent: every part kept, as checkpoints before the field ran.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mask_min_part: Option<f32>,
+    /// Mask NMS: an instance whose mask IoU with a higher-scored one of its SKU exceeds this is
+    /// dropped. Absent: [`DEFAULT_NMS_IOU`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mask_nms_iou: Option<f32>,
     /// Instances scaled by how much of their mask stronger ones claim (`inference::occupancy`), in
     /// place of the cross-SKU arbitration. Absent: off, the arbitration as before.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -145,6 +150,7 @@ impl InferenceConfig {
             score_threshold: None,
             mask_threshold: None,
             mask_min_part: Some(DEFAULT_MASK_MIN_PART),
+            mask_nms_iou: None,
             occupancy_decay: None,
             local_features: None,
             luma_patches_for_monochrome: true,
@@ -163,6 +169,7 @@ impl InferenceConfig {
             score_threshold: l.score_threshold,
             mask_threshold: l.mask_threshold,
             mask_min_part: None,
+            mask_nms_iou: None,
             occupancy_decay: None,
             local_features: None,
             luma_patches_for_monochrome: true,
@@ -216,6 +223,11 @@ impl InferenceConfig {
                 return Err(format!("mask_min_part {f} must be in (0, 1]"));
             }
         }
+        if let Some(t) = self.mask_nms_iou {
+            if !in_unit_interval(t) {
+                return Err(format!("mask_nms_iou {t} must be in (0, 1]"));
+            }
+        }
         if let Some(d) = self.occupancy_decay {
             crate::inference::occupancy::check_decay(d)?;
         }
@@ -259,6 +271,11 @@ impl InferenceConfig {
     /// The soft-mask level post-processing thresholds at (service, `segment`, `eval`).
     pub fn default_mask_threshold(&self) -> f32 {
         self.mask_threshold.unwrap_or(FALLBACK_MASK_THRESHOLD)
+    }
+
+    /// The mask NMS IoU post-processing drops duplicates at.
+    pub fn default_nms_iou(&self) -> f32 {
+        self.mask_nms_iou.unwrap_or(DEFAULT_NMS_IOU)
     }
 }
 
@@ -411,6 +428,24 @@ mod tests {
             serde_json::from_str(r#"{"score": "class_proposal_mean", "occupancy_decay": -2}"#)
                 .unwrap();
         assert!(bad.validate().unwrap_err().contains("occupancy_decay"));
+    }
+
+    #[test]
+    fn mask_nms_iou_defaults_to_half_and_is_checked() {
+        let old: InferenceConfig =
+            serde_json::from_str(r#"{"score": "class_proposal_mean"}"#).unwrap();
+        assert_eq!(old.default_nms_iou(), DEFAULT_NMS_IOU);
+        let set: InferenceConfig =
+            serde_json::from_str(r#"{"score": "class_proposal_mean", "mask_nms_iou": 0.7}"#)
+                .unwrap();
+        assert_eq!(set.default_nms_iou(), 0.7);
+        for bad in [0.0, 1.5, f32::NAN] {
+            let c = InferenceConfig {
+                mask_nms_iou: Some(bad),
+                ..set.clone()
+            };
+            assert!(c.validate().unwrap_err().contains("mask_nms_iou"));
+        }
     }
 
     #[test]

@@ -252,9 +252,10 @@ impl Pipeline {
     }
 
     /// Post-processing at this checkpoint's operating point: its score and mask thresholds and mask
-    /// parts and pixel occupancy, the default NMS and cross-SKU arbitration.
+    /// parts, mask NMS and pixel occupancy, and the default cross-SKU arbitration.
     pub fn postprocess_defaults(&self) -> PostprocessConfig {
         PostprocessConfig {
+            nms_iou: Some(self.inference.default_nms_iou()),
             score_threshold: self.inference.default_score_threshold(),
             mask_threshold: self.inference.default_mask_threshold(),
             mask_min_part: self.inference.mask_min_part,

@@ -100,7 +100,8 @@ pub struct SoftMask {
 }
 
 /// Mask IoU above which a lower-scored instance is dropped as a duplicate: two items of one SKU in a bin
-/// rarely share half their pixels; two queries on one item often do (docs/ARCHITECTURE.md).
+/// rarely share half their pixels; two queries on one item often do (docs/ARCHITECTURE.md). A checkpoint
+/// whose re-scoring weighs overlaps itself (pixel occupancy) sets a higher `mask_nms_iou`.
 pub const DEFAULT_NMS_IOU: f32 = 0.5;
 
 /// Instances per item when a caller sets no limit of its own (`serve --default-max-instances`,
