@@ -107,7 +107,7 @@ pub struct ServeConfig {
     #[arg(long, env = "SKUPATCH_MASK_MIN_PART")]
     pub mask_min_part: Option<f32>,
     /// Pixel occupancy's decay: an instance is scaled by how much of its mask stronger ones of the
-    /// request claim (unset: the checkpoint's, 4 for the shipped one; 0: off, the cross-SKU
+    /// request claim (unset: the checkpoint's, 3 for the shipped one; 0: off, the cross-SKU
     /// arbitration instead).
     #[arg(long, env = "SKUPATCH_OCCUPANCY_DECAY")]
     pub occupancy_decay: Option<f32>,
