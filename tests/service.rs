@@ -551,6 +551,70 @@ async fn skus_of_one_request_compete_for_an_item_unless_independent() {
     );
 }
 
+/// A capped answer is the first N of the whole one even where the competition between SKUs pushes an
+/// SKU's best instances down: SKU B's two instances under SKU A's item fall below B's third, which a
+/// cap of two taken before the competition would have dropped. Raw detections are set by hand and
+/// finished by the real pipeline (paste, NMS, occupancy).
+#[test]
+fn a_capped_answer_is_the_head_of_the_whole_answer() {
+    use skupatch::inference::job::SegmentJob;
+    use skupatch::inference::pipeline::Pipeline;
+    use skupatch::inference::postprocess::{PostprocessConfig, RawDetections};
+    use std::sync::Arc;
+    let pipeline = Pipeline::load(&model_dir()).unwrap();
+    let photos: Vec<RgbImage> = patches(2, 40)
+        .iter()
+        .map(|p| image::load_from_memory(p).unwrap().to_rgb8())
+        .collect();
+    let emb = Arc::new(pipeline.embed_patches(&photos).unwrap());
+    let job = SegmentJob::prepare(&pipeline, &scene(40), vec![emb.clone(), emb], false).unwrap();
+    let r = pipeline.codec().config().resolution;
+    let full_box = pipeline.codec().encode(&vec![1.0; r * r]);
+    let raw = |dets: &[([f32; 4], f32)]| {
+        let mut raw = RawDetections::default();
+        for &(xyxy, score) in dets {
+            raw.scores.push(score);
+            raw.boxes.push(job.letterbox().orig_to_normalized(xyxy));
+            raw.mask_coeffs.push(full_box.clone());
+        }
+        raw
+    };
+    let raws = || {
+        vec![
+            raw(&[([0.0, 0.0, 200.0, 200.0], 0.9)]),
+            raw(&[
+                ([0.0, 0.0, 200.0, 140.0], 0.8),
+                ([0.0, 60.0, 200.0, 200.0], 0.7),
+                ([300.0, 0.0, 400.0, 100.0], 0.5),
+            ]),
+        ]
+    };
+    let answer = |max_instances: usize| -> Vec<(usize, f32)> {
+        let cfg = PostprocessConfig {
+            score_threshold: 0.01,
+            max_instances,
+            ..pipeline.postprocess_defaults()
+        };
+        let mut all: Vec<(usize, f32)> = job
+            .finish(&pipeline, raws(), &cfg)
+            .iter()
+            .enumerate()
+            .flat_map(|(k, l)| l.iter().map(move |i| (k, i.score)))
+            .collect();
+        all.sort_by(|a, b| b.1.total_cmp(&a.1));
+        if max_instances > 0 {
+            all.truncate(max_instances);
+        }
+        all
+    };
+    let whole = answer(0);
+    assert_eq!(whole.len(), 4, "{whole:?}");
+    assert_eq!(whole[1], (1, 0.5), "B's free item ranks second: {whole:?}");
+    for n in 1..=4 {
+        assert_eq!(answer(n), whole[..n], "max_instances {n}");
+    }
+}
+
 /// Test-time mirroring merges a scene's two views, so asking for the mirrored image must give the
 /// mirror image of the answer: the same scores and left-right mirrored masks. That pins the mapping of
 /// the mirrored view back onto the image (boxes, refined grids, DCT mask vectors). The mirrored

@@ -101,9 +101,16 @@ impl SegmentJob {
         cfg: &PostprocessConfig,
     ) -> Vec<Vec<Instance>> {
         let raws = self.merge_views(pipeline, raws);
+        // Instances weigh on each other before the cap: one pushed down makes room for the next, so a
+        // caller that asks for the best N gets the first N of the whole answer.
+        let competes = cfg.occupancy_decay.is_some() || cfg.cross_sku.is_some();
+        let each = PostprocessConfig {
+            max_instances: if competes { 0 } else { cfg.max_instances },
+            ..*cfg
+        };
         let mut per_sku: Vec<Vec<Instance>> = raws
             .iter()
-            .map(|r| pipeline.postprocess(r, self.letterbox(), cfg))
+            .map(|r| pipeline.postprocess(r, self.letterbox(), &each))
             .collect();
         match (cfg.occupancy_decay, &cfg.cross_sku) {
             (Some(decay), c) => {
@@ -111,6 +118,11 @@ impl SegmentJob {
             }
             (None, Some(c)) => arbitration::arbitrate(&mut per_sku, c, cfg.score_threshold),
             (None, None) => {}
+        }
+        if cfg.max_instances > 0 {
+            for list in per_sku.iter_mut() {
+                list.truncate(cfg.max_instances);
+            }
         }
         if let (Some(scene), Some(c)) = (&self.features, &pipeline.inference().local_features) {
             for (instances, sku) in per_sku.iter_mut().zip(&self.embeddings) {
