@@ -16,7 +16,7 @@ mod mask_shapes;
 use image::{Rgb, RgbImage};
 use skupatch::inference::arbitration::{arbitrate, CrossSkuConfig};
 use skupatch::inference::config::DEFAULT_MASK_MIN_PART;
-use skupatch::inference::instance::{Instance, RotatedBox};
+use skupatch::inference::instance::Instance;
 use skupatch::inference::monochrome::is_monochrome;
 use skupatch::inference::occupancy;
 use skupatch::inference::postprocess::{
@@ -226,19 +226,10 @@ fn crowded_bin(w: u32, h: u32, per_sku: usize, each: usize) -> Vec<Vec<Instance>
                             u8::from((x / rx).powi(2) + (y / ry).powi(2) <= 1.0)
                         })
                         .collect();
-                    let mask = skupatch::rle::Rle::from_mask(&m, h, w);
-                    Instance {
-                        score: 0.95 - 0.9 * j as f32 / n as f32,
-                        bbox: mask.bbox(),
-                        mask,
-                        rotated_box: RotatedBox {
-                            center_x: cx,
-                            center_y: cy,
-                            width: 2.0 * rx,
-                            height: 2.0 * ry,
-                            angle_deg: 0.0,
-                        },
-                    }
+                    Instance::of_mask(
+                        0.95 - 0.9 * j as f32 / n as f32,
+                        skupatch::rle::Rle::from_mask(&m, h, w),
+                    )
                 })
                 .collect()
         })

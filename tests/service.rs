@@ -386,7 +386,7 @@ async fn segment_finds_unseen_skus_in_synthetic_bins() {
 async fn skus_of_one_request_compete_for_an_item_unless_independent() {
     use skupatch::inference::arbitration::CrossSkuConfig;
     use skupatch::inference::config::InferenceConfig;
-    use skupatch::inference::instance::{Instance as Found, RotatedBox};
+    use skupatch::inference::instance::Instance as Found;
     use skupatch::inference::occupancy;
     let dir = tempfile::tempdir().unwrap();
     let ds = synth_bins(dir.path(), 1, 3);
@@ -513,18 +513,7 @@ async fn skus_of_one_request_compete_for_an_item_unless_independent() {
         .occupancy_decay
         .expect("the shipped checkpoint re-scores by pixel occupancy");
     let shipped = answers(None, "shipped.db").await;
-    let found = |i: &Instance| Found {
-        score: i.score,
-        bbox: [0.0; 4],
-        mask: rle(i),
-        rotated_box: RotatedBox {
-            center_x: 0.0,
-            center_y: 0.0,
-            width: 0.0,
-            height: 0.0,
-            angle_deg: 0.0,
-        },
-    };
+    let found = |i: &Instance| Found::of_mask(i.score, rle(i));
     let lists: Vec<Vec<Found>> = ["twin-a", "twin-b"]
         .iter()
         .map(|id| raw.iter().filter(|i| i.sku_id == *id).map(found).collect())

@@ -10,7 +10,7 @@
 //! Only SKUs named in the same request compete, so a controller that asks for one SKU gets what it got
 //! before; `SegmentRequest.independent_skus` turns it off for ids that name one product twice.
 
-use crate::inference::instance::Instance;
+use crate::inference::instance::{cut_and_sort, Instance};
 use crate::rle;
 
 /// Settings; the defaults were the best of a grid on validation draws (docs/ARCHITECTURE.md).
@@ -75,8 +75,7 @@ pub fn arbitrate(per_sku: &mut [Vec<Instance>], cfg: &CrossSkuConfig, score_thre
                 inst.score *= cfg.factor;
             }
         }
-        list.retain(|i| i.score >= score_threshold);
-        list.sort_by(|x, y| y.score.total_cmp(&x.score));
+        cut_and_sort(list, score_threshold);
     }
 }
 
@@ -88,41 +87,7 @@ fn boxes_meet(a: &[f32; 4], b: &[f32; 4]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::inference::instance::RotatedBox;
-    use crate::rle::Rle;
-
-    const W: u32 = 20;
-    const H: u32 = 10;
-
-    /// An instance whose mask is the rectangle x0..x1 (all rows).
-    fn inst(score: f32, x0: usize, x1: usize) -> Instance {
-        let mut m = vec![0u8; (W * H) as usize];
-        for y in 0..H as usize {
-            for x in x0..x1 {
-                m[y * W as usize + x] = 1;
-            }
-        }
-        let mask = Rle::from_mask(&m, H, W);
-        Instance {
-            score,
-            bbox: [x0 as f32, 0.0, (x1 - x0) as f32, H as f32],
-            mask,
-            rotated_box: RotatedBox {
-                center_x: 0.0,
-                center_y: 0.0,
-                width: 1.0,
-                height: 1.0,
-                angle_deg: 0.0,
-            },
-        }
-    }
-
-    fn scores(per_sku: &[Vec<Instance>]) -> Vec<Vec<f32>> {
-        per_sku
-            .iter()
-            .map(|l| l.iter().map(|i| i.score).collect())
-            .collect()
-    }
+    use crate::inference::instance::test_support::{band as inst, scores};
 
     #[test]
     fn the_weaker_claim_on_one_item_is_scaled() {

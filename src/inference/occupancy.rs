@@ -15,7 +15,7 @@
 
 use std::collections::BTreeMap;
 
-use crate::inference::instance::Instance;
+use crate::inference::instance::{cut_and_sort, Instance};
 
 /// Checks a decay (`occupancy_decay` in `inference.json`, `--occupancy-decay`): finite, positive.
 pub fn check_decay(decay: f32) -> Result<(), String> {
@@ -40,8 +40,7 @@ pub fn rescore(per_sku: &mut [Vec<Instance>], decay: f32, across_skus: bool, sco
         }
     }
     for list in per_sku.iter_mut() {
-        list.retain(|i| i.score >= score_threshold);
-        list.sort_by(|x, y| y.score.total_cmp(&x.score));
+        cut_and_sort(list, score_threshold);
     }
 }
 
@@ -75,23 +74,21 @@ pub fn occupancies(per_sku: &[Vec<Instance>]) -> Vec<Vec<f32>> {
                 .iter()
                 .take_while(|o| o.0.total_cmp(&score).is_eq())
                 .count();
-        let group = &order[start..end];
-        for &(_, k, i) in group {
-            let mask = &per_sku[k][i].mask;
-            if (mask.height, mask.width) != size {
-                continue;
-            }
-            let runs = one_runs(&mask.counts);
+        // Masks of another size (none in one request's answer) neither weigh nor are weighed.
+        let group: Vec<(usize, usize, Runs)> = order[start..end]
+            .iter()
+            .map(|&(_, k, i)| (k, i, &per_sku[k][i].mask))
+            .filter(|(_, _, m)| (m.height, m.width) == size)
+            .map(|(k, i, m)| (k, i, one_runs(&m.counts)))
+            .collect();
+        for (k, i, runs) in &group {
             let area: u64 = runs.iter().map(|(a, b)| b - a).sum();
             if area > 0 {
-                out[k][i] = (claims.weight(&runs) / area as f64) as f32;
+                out[*k][*i] = (claims.weight(runs) / area as f64) as f32;
             }
         }
-        for &(s, k, i) in group {
-            let mask = &per_sku[k][i].mask;
-            if (mask.height, mask.width) == size {
-                claims.claim(&one_runs(&mask.counts), s);
-            }
+        for (_, _, runs) in &group {
+            claims.claim(runs, score);
         }
         start = end;
     }
@@ -107,8 +104,11 @@ fn scale(per_sku: &mut [Vec<Instance>], decay: f32) {
     }
 }
 
-/// `[start, end)` of a COCO RLE's runs of ones, in its (column-major) pixel order.
-fn one_runs(counts: &[u32]) -> Vec<(u64, u64)> {
+/// `[start, end)` pixel ranges in a COCO RLE's (column-major) order.
+type Runs = Vec<(u64, u64)>;
+
+/// A COCO RLE's runs of ones.
+fn one_runs(counts: &[u32]) -> Runs {
     let mut pos = 0u64;
     let mut out = Vec::with_capacity(counts.len() / 2);
     for (j, &c) in counts.iter().enumerate() {
@@ -177,41 +177,11 @@ impl Claims {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::inference::instance::RotatedBox;
+    use crate::inference::instance::test_support::{band as inst, scores, H, W};
     use crate::rle::Rle;
 
-    const W: u32 = 20;
-    const H: u32 = 10;
-
     fn from_pixels(m: &[u8], score: f32) -> Instance {
-        Instance {
-            score,
-            bbox: [0.0, 0.0, W as f32, H as f32],
-            mask: Rle::from_mask(m, H, W),
-            rotated_box: RotatedBox {
-                center_x: 0.0,
-                center_y: 0.0,
-                width: 1.0,
-                height: 1.0,
-                angle_deg: 0.0,
-            },
-        }
-    }
-
-    /// An instance whose mask is the rectangle x0..x1 (all rows).
-    fn inst(score: f32, x0: usize, x1: usize) -> Instance {
-        let mut m = vec![0u8; (W * H) as usize];
-        for y in 0..H as usize {
-            m[y * W as usize + x0..y * W as usize + x1].fill(1);
-        }
-        from_pixels(&m, score)
-    }
-
-    fn scores(per_sku: &[Vec<Instance>]) -> Vec<Vec<f32>> {
-        per_sku
-            .iter()
-            .map(|l| l.iter().map(|i| i.score).collect())
-            .collect()
+        Instance::of_mask(score, Rle::from_mask(m, H, W))
     }
 
     /// Per pixel, the best strictly higher score covering it, averaged over each mask: the reference

@@ -205,20 +205,7 @@ pub fn instances(
                 continue;
             }
         }
-        let bbox = mask.bbox();
-        let rotated_box = min_area_rect(&mask).unwrap_or(RotatedBox {
-            center_x: bbox[0] + 0.5 * bbox[2],
-            center_y: bbox[1] + 0.5 * bbox[3],
-            width: bbox[2],
-            height: bbox[3],
-            angle_deg: 0.0,
-        });
-        out.push(Instance {
-            score: raw.scores[i],
-            bbox,
-            mask,
-            rotated_box,
-        });
+        out.push(Instance::of_mask(raw.scores[i], mask));
     }
     out
 }

@@ -9,7 +9,7 @@
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::inference::instance::Instance;
+use crate::inference::instance::{cut_and_sort, Instance};
 use crate::local_features::homography::ransac_homography;
 use crate::local_features::matching::ratio_matches;
 use crate::local_features::sift::{detect_and_describe, GreyImage, Keypoints, SiftConfig};
@@ -174,8 +174,7 @@ pub fn verify(
             .unwrap_or(0);
         inst.score *= cfg.factor(best);
     }
-    instances.retain(|i| i.score >= score_threshold);
-    instances.sort_by(|a, b| b.score.total_cmp(&a.score));
+    cut_and_sort(instances, score_threshold);
 }
 
 /// A keypoint (fitted-scene position) within [`MASK_MARGIN`] px of the instance's box.
@@ -209,7 +208,6 @@ fn on_mask(inst: &Instance, scene: &Keypoints, to_original: f32) -> Vec<bool> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::inference::instance::RotatedBox;
     use crate::local_features::rng::SplitMix64;
     use crate::rle::Rle;
 
@@ -246,19 +244,7 @@ mod tests {
         let mask: Vec<u8> = (0..h)
             .flat_map(|y| (0..w).map(move |x| u8::from(x >= x0 && x < x1 && y >= y0 && y < y1)))
             .collect();
-        let mask = Rle::from_mask(&mask, h, w);
-        Instance {
-            score,
-            bbox: mask.bbox(),
-            mask,
-            rotated_box: RotatedBox {
-                center_x: 0.0,
-                center_y: 0.0,
-                width: 0.0,
-                height: 0.0,
-                angle_deg: 0.0,
-            },
-        }
+        Instance::of_mask(score, Rle::from_mask(&mask, h, w))
     }
 
     #[test]
